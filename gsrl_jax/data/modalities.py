@@ -1,0 +1,244 @@
+"""The four observation modalities of the paper's comparison (Sec. V-A), as pure JAX transforms.
+
+Each transform maps ONE observation dict (robomimic keys, see `robomimic_io`) to a new dict
+holding the proprio keys plus exactly one modality key:
+
+    "image"      (H, W, 3V) uint8   task cameras stacked along channels
+    "points"     (N, 6)  float32    world-frame xyz + rgb in [0, 1], fused from GT depth
+    "voxels"     (R, R, R, 4) float32  occupancy + rgb, points trilinearly splatted; axis order
+                                     (x, y, z, channel) over the workspace box
+    "gaussians"  (N, 14) float32    `Gaussians.features()` of the frozen encoder's output
+
+They are written for a single observation; `jax.vmap` lifts them to a batch of env observations
+or a dataset batch (leading axes (B,) or (B, T) via nested vmap), and they trace inside `jit`.
+Shapes are static: every sampler draws a fixed N with masks, never a data-dependent count.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from gsrl_jax.camera import unproject_depth
+from gsrl_jax.data.robomimic_io import camera_keys
+from gsrl_jax.types import Camera, Gaussians
+
+MODALITIES = ("image", "points", "voxels", "gaussians")
+
+
+@dataclass(frozen=True)
+class WorkspaceBox:
+    """Axis-aligned world-frame crop (metres). Defaults cover each robosuite task's table(s)."""
+
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+
+
+# Tables from robosuite 1.5.1: Lift table 0.8 x 0.8 top at z = 0.8 (lift.py table_offset);
+# PickPlace bins at (0.1, -0.25, 0.8) / (0.1, 0.28, 0.8), bin table 0.39 x 0.49 (pick_place.py);
+# NutAssembly table top at z = 0.82 (nut_assembly.py); Transport tables 0.8 x 1.2 boundary at
+# y = +-0.45, z = 0.8 (two_arm_transport.py). The box keeps 1 cm of table surface (the paper's
+# points come from raw GT depth; no foreground mask) and ~0.5 m above it for the arm.
+WORKSPACES: dict[str, WorkspaceBox] = {
+    "lift": WorkspaceBox((-0.4, -0.4, 0.79), (0.4, 0.4, 1.3)),
+    "can": WorkspaceBox((-0.15, -0.55, 0.79), (0.35, 0.55, 1.3)),
+    "square": WorkspaceBox((-0.4, -0.4, 0.81), (0.4, 0.4, 1.3)),
+    "transport": WorkspaceBox((-0.4, -0.75, 0.79), (0.4, 0.75, 1.3)),
+}
+
+
+@dataclass(frozen=True)
+class ModalityConfig:
+    modality: str = "image"
+    camera_names: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")  # robomimic image PH
+    proprio_keys: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+    num_points: int = 4096  # paper Table II: 2048 / 4096 / 8192; 4096 performs as well as 8192
+    voxel_resolution: int = 64  # paper Sec. V-A: V in R^{64^3}
+    workspace: WorkspaceBox = WORKSPACES["lift"]
+    max_depth: float = 5.0  # beyond this the ray hit nothing useful (sky / far plane)
+
+    def __post_init__(self):
+        if self.modality not in MODALITIES:
+            raise ValueError(f"modality must be one of {MODALITIES}, got {self.modality!r}")
+        if self.num_points <= 0 or self.voxel_resolution <= 1:
+            raise ValueError(f"num_points > 0 and voxel_resolution > 1 needed, got "
+                             f"{self.num_points}, {self.voxel_resolution}")
+        if not self.camera_names:
+            raise ValueError("camera_names must name at least one camera")
+
+
+def proprio_keys_for(task: str) -> tuple[str, ...]:
+    arms = ("robot0", "robot1") if task == "transport" else ("robot0",)
+    return tuple(f"{a}_{k}" for a in arms for k in ("eef_pos", "eef_quat", "gripper_qpos"))
+
+
+def _require(obs: Mapping[str, Any], key: str) -> Any:
+    if key not in obs:
+        raise KeyError(f"observation lacks '{key}' (has {sorted(obs)})")
+    return obs[key]
+
+
+def cameras_from_obs(obs: Mapping[str, Any], camera_names: Sequence[str]) -> Camera:
+    """A batched Camera (V leading) from the per-step <cam>_intrinsics / <cam>_extrinsics keys."""
+    Ks, w2cs = [], []
+    for cam in camera_names:
+        keys = camera_keys(cam)
+        Ks.append(jnp.asarray(_require(obs, keys["intrinsics"]), jnp.float32))
+        w2cs.append(jnp.asarray(_require(obs, keys["extrinsics"]), jnp.float32))
+    height, width = _require(obs, camera_keys(camera_names[0])["image"]).shape[-3:-1]
+    return Camera(K=jnp.stack(Ks), world_to_cam=jnp.stack(w2cs), height=height, width=width)
+
+
+def stack_images(obs: Mapping[str, Any], camera_names: Sequence[str]) -> jax.Array:
+    """(H, W, 3V) uint8: the cameras' images concatenated along channels, in camera order."""
+    images = [jnp.asarray(_require(obs, camera_keys(c)["image"])) for c in camera_names]
+    return jnp.concatenate(images, axis=-1).astype(jnp.uint8)
+
+
+def fused_points(obs: Mapping[str, Any], camera_names: Sequence[str], workspace: WorkspaceBox,
+                 max_depth: float = 5.0) -> tuple[jax.Array, jax.Array]:
+    """All cameras' pixels lifted to the world: ((V*H*W, 6) xyz+rgb, (V*H*W,) valid mask)."""
+    cameras = cameras_from_obs(obs, camera_names)
+    xyz, rgb, valid = [], [], []
+    for i, cam in enumerate(camera_names):
+        keys = camera_keys(cam)
+        depth = jnp.asarray(_require(obs, keys["depth"]), jnp.float32)
+        if depth.ndim == 3:  # robosuite-style (H, W, 1)
+            depth = depth[..., 0]
+        camera = Camera(K=cameras.K[i], world_to_cam=cameras.world_to_cam[i],
+                        height=cameras.height, width=cameras.width)
+        pts = unproject_depth(depth, camera).reshape(-1, 3)
+        col = jnp.asarray(_require(obs, keys["image"])).reshape(-1, 3).astype(jnp.float32) / 255.0
+        ok = (depth.reshape(-1) > 1e-4) & (depth.reshape(-1) < max_depth)
+        xyz.append(pts)
+        rgb.append(col)
+        valid.append(ok)
+    xyz, rgb, valid = (jnp.concatenate(a, axis=0) for a in (xyz, rgb, valid))
+    low, high = jnp.asarray(workspace.low), jnp.asarray(workspace.high)
+    inside = jnp.all((xyz >= low) & (xyz <= high), axis=-1)
+    return jnp.concatenate([xyz, rgb], axis=-1), valid & inside & jnp.all(jnp.isfinite(xyz), -1)
+
+
+def masked_sample(key: jax.Array, values: jax.Array, mask: jax.Array, num: int
+                  ) -> tuple[jax.Array, jax.Array]:
+    """Draw `num` rows of `values` uniformly among rows where `mask` holds; static shapes.
+
+    Without replacement while enough rows are valid (random scores, valid rows ranked first,
+    `lax.top_k`); when fewer than `num` are valid the valid ones repeat cyclically; with none
+    valid the rows are zeros. Returns (rows (num, D), row_is_valid (num,)).
+    """
+    count = jnp.sum(mask)
+    scores = jax.random.uniform(key, mask.shape) + mask.astype(jnp.float32)  # valid in [1, 2)
+    k = min(num, mask.shape[0])
+    _, order = jax.lax.top_k(scores, k)
+    slot = jnp.arange(num)
+    take = jnp.where(slot < count, slot, slot % jnp.maximum(count, 1))
+    picked = values[order[jnp.minimum(take, k - 1)]]
+    ok = count > 0
+    return jnp.where(ok, picked, 0.0), jnp.broadcast_to(ok, (num,))
+
+
+def point_cloud(obs: Mapping[str, Any], key: jax.Array, config: ModalityConfig) -> jax.Array:
+    """(N, 6) world xyz + rgb sampled from the fused, cropped GT-depth point cloud."""
+    values, mask = fused_points(obs, config.camera_names, config.workspace, config.max_depth)
+    points, _ = masked_sample(key, values, mask, config.num_points)
+    return points
+
+
+def splat_voxels(points: jax.Array, workspace: WorkspaceBox, resolution: int = 64,
+                 weights: jax.Array | None = None) -> jax.Array:
+    """Trilinear splat of (N, 6) xyz+rgb points into an (R, R, R, 4) occupancy+rgb grid.
+
+    Voxel (i, j, k) is centred at low + (idx + 0.5) * size. Each point spreads unit mass over the
+    8 nearest centres with trilinear weights; occupancy = min(1, mass), colour = mass-weighted
+    mean colour (zero where empty).
+    """
+    low = jnp.asarray(workspace.low, jnp.float32)
+    size = (jnp.asarray(workspace.high, jnp.float32) - low) / resolution
+    xyz, rgb = points[:, :3], points[:, 3:6]
+    w_pt = jnp.ones(points.shape[0]) if weights is None else weights.astype(jnp.float32)
+    g = (xyz - low) / size - 0.5  # continuous index of the voxel centres
+    base = jnp.floor(g)
+    frac = g - base
+    base = base.astype(jnp.int32)
+    mass = jnp.zeros((resolution ** 3,), jnp.float32)
+    color = jnp.zeros((resolution ** 3, 3), jnp.float32)
+    for corner in range(8):
+        offset = jnp.array([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1], jnp.int32)
+        idx = base + offset
+        w = jnp.prod(jnp.where(offset == 1, frac, 1.0 - frac), axis=-1) * w_pt
+        inside = jnp.all((idx >= 0) & (idx < resolution), axis=-1)
+        w = jnp.where(inside, w, 0.0)
+        flat = jnp.ravel_multi_index(tuple(jnp.clip(idx, 0, resolution - 1).T),
+                                     (resolution,) * 3, mode="clip")
+        mass = mass.at[flat].add(w)
+        color = color.at[flat].add(w[:, None] * rgb)
+    occupancy = jnp.minimum(mass, 1.0)
+    mean_color = color / jnp.maximum(mass, 1e-8)[:, None]
+    grid = jnp.concatenate([occupancy[:, None], mean_color], axis=-1)
+    return grid.reshape(resolution, resolution, resolution, 4)
+
+
+def voxel_grid(obs: Mapping[str, Any], key: jax.Array, config: ModalityConfig) -> jax.Array:
+    """(R, R, R, 4): every valid fused point splatted (no subsampling: the grid has fixed size)."""
+    del key
+    values, mask = fused_points(obs, config.camera_names, config.workspace, config.max_depth)
+    return splat_voxels(values, config.workspace, config.voxel_resolution, weights=mask)
+
+
+EncodeFn = Callable[[jax.Array, Camera], Gaussians]
+
+
+def gaussian_features(obs: Mapping[str, Any], key: jax.Array, config: ModalityConfig,
+                      encode_fn: EncodeFn) -> jax.Array:
+    """(N, 14) features of N Gaussians drawn from the frozen encoder's output.
+
+    `encode_fn(images (V, H, W, 3) float32 in [0, 1], cameras: Camera with V leading) ->
+    Gaussians (M leading)` is the user's closure over frozen parameters, e.g.
+    `functools.partial(gsrl_jax.encoder.model.encode, params)`; only it knows the encoder.
+    Gaussians with zero opacity are treated as empty slots.
+    """
+    images = jnp.stack([jnp.asarray(_require(obs, camera_keys(c)["image"]))
+                        for c in config.camera_names]).astype(jnp.float32) / 255.0
+    gaussians = encode_fn(images, cameras_from_obs(obs, config.camera_names))
+    features = gaussians.features().reshape(-1, 14)
+    mask = features[:, -1] > 0.0
+    sampled, _ = masked_sample(key, features, mask, config.num_points)
+    return sampled
+
+
+def make_transform(config: ModalityConfig, encode_fn: EncodeFn | None = None
+                   ) -> Callable[[Mapping[str, Any], jax.Array], dict]:
+    """fn(obs, key) -> {proprio keys..., config.modality: array}; vmap/jit-able."""
+    if config.modality == "gaussians" and encode_fn is None:
+        raise ValueError("modality 'gaussians' needs encode_fn (the frozen encoder closure)")
+
+    def transform(obs: Mapping[str, Any], key: jax.Array) -> dict:
+        out = {k: jnp.asarray(_require(obs, k), jnp.float32) for k in config.proprio_keys}
+        if config.modality == "image":
+            out["image"] = stack_images(obs, config.camera_names)
+        elif config.modality == "points":
+            out["points"] = point_cloud(obs, key, config)
+        elif config.modality == "voxels":
+            out["voxels"] = voxel_grid(obs, key, config)
+        else:
+            out["gaussians"] = gaussian_features(obs, key, config, encode_fn)
+        return out
+
+    return transform
+
+
+def required_obs_keys(config: ModalityConfig) -> tuple[str, ...]:
+    """The raw dataset keys a transform reads (so a sampler loads only those)."""
+    keys = list(config.proprio_keys)
+    for cam in config.camera_names:
+        ck = camera_keys(cam)
+        keys.append(ck["image"])
+        if config.modality != "image":
+            keys += [ck["intrinsics"], ck["extrinsics"]]
+        if config.modality in ("points", "voxels"):
+            keys.append(ck["depth"])
+    return tuple(keys)
