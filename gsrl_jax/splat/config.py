@@ -1,0 +1,58 @@
+"""Rasterizer settings. Defaults follow gsplat (nerfstudio-project/gsplat, `rasterization`)
+and the Inria reference rasterizer (graphdeco-inria/diff-gaussian-rasterization)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+COMPOSITORS = ("cumsum", "scan", "custom_vjp")
+SELECTIONS = ("sort", "top_k")
+
+
+@dataclasses.dataclass(frozen=True)
+class RasterConfig:
+    # 16x16 pixel tiles: gsplat `tile_size=16`, Inria BLOCK_X = BLOCK_Y = 16.
+    tile_size: int = 16
+    # Per-tile capacity: the K nearest overlapping Gaussians are kept (static shapes);
+    # tiles with more report as overflowed in `RenderOutput.num_overflow_tiles`.
+    capacity: int = 256
+    # Near plane: gsplat `near_plane=0.01` (Inria culls at z <= 0.2).
+    near: float = 0.01
+    # Far plane: gsplat `far_plane=1e10`.
+    far: float = 1e10
+    # Low-pass dilation of the 2D covariance diagonal: gsplat `eps2d=0.3`, Inria `+ 0.3f`.
+    eps2d: float = 0.3
+    # alpha = min(max_alpha, o * exp(-sigma)): Inria and gsplat clamp at 0.99.
+    max_alpha: float = 0.99
+    # Contributions with alpha < 1/255 are skipped (gsplat ALPHA_THRESHOLD, Inria `1.0f / 255.0f`).
+    alpha_threshold: float = 1.0 / 255.0
+    # Compositing stops before transmittance would fall below 1e-4 (Inria and gsplat `0.0001f`).
+    min_transmittance: float = 1e-4
+    # Screen extent cap in standard deviations: gsplat's opacity-aware radius
+    # min(3.33, sqrt(2 ln(o / ALPHA_THRESHOLD))); Inria uses a flat 3 sigma.
+    max_extent_sigmas: float = 3.33
+    # Jacobian clamp: x/z, y/z limited to 1.3 tan(fov/2) (Inria `limx = 1.3f * tan_fovx`,
+    # gsplat `persp_proj` with its 0.3 tan(fov/2) margin around the image).
+    fov_clamp: float = 1.3
+    # (1 - alpha) floored here wherever a backward pass divides by it (gsplat / Inria use 1e-6
+    # style guards in their backward kernels).
+    min_one_minus_alpha: float = 1e-6
+    # Compositing implementation: "cumsum" (vectorised log-space cumulative sum, autodiff),
+    # "scan" (front-to-back lax.scan over the K slots, autodiff), or "custom_vjp"
+    # (analytic back-to-front backward that recomputes alphas instead of storing them).
+    compositor: str = "custom_vjp"
+    # Per-tile selection of the K nearest: "sort" (one global depth argsort, then the first K
+    # hits per tile) or "top_k" (`lax.top_k` per tile). Same result; speed differs by backend.
+    selection: str = "sort"
+
+    def __post_init__(self):
+        if self.compositor not in COMPOSITORS:
+            raise ValueError(f"compositor={self.compositor!r}; expected one of {COMPOSITORS}")
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection={self.selection!r}; expected one of {SELECTIONS}")
+        if self.tile_size < 1 or self.capacity < 1:
+            raise ValueError(
+                f"tile_size={self.tile_size}, capacity={self.capacity}; both must be >= 1"
+            )
+        if not 0.0 < self.near < self.far:
+            raise ValueError(f"near={self.near}, far={self.far}; expected 0 < near < far")
