@@ -1,0 +1,41 @@
+"""Sharded learner updates and evaluation equal their single-device versions (4 fake CPU devices)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+HERE = Path(__file__).resolve().parent
+
+
+def _run_case(name: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PYTHONPATH"] = os.pathsep.join([str(HERE.parent), env.get("PYTHONPATH", "")])
+    out = subprocess.run([sys.executable, str(HERE / "parallel_cases.py"), name],
+                         capture_output=True, text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_sharded_update_equals_single_device():
+    r = _run_case("regression_update")
+    assert r["devices"] == 4
+    assert r["param_specs"] in (["P()"], ["PartitionSpec()"])  # parameters stay replicated
+    assert r["param_diff"] < 1e-5
+    for single, sharded in r["losses"]:
+        assert sharded == pytest.approx(single, rel=1e-5, abs=1e-7)
+    assert r["losses"][-1][0] < r["losses"][0][0]  # and it actually trains
+
+
+def test_sharded_rollout_equals_unsharded():
+    r = _run_case("rollout_equality")
+    assert r["num_shards"] == 4
+    assert r["diff"] < 1e-6
+
+
+def test_indivisible_batch_is_rejected_with_shape():
+    r = _run_case("indivisible_batch_message")
+    assert r["message"] and "(6, 2)" in r["message"] and "4 devices" in r["message"]
