@@ -92,4 +92,5 @@ def indivisible_batch_message():
 
 
 if __name__ == "__main__":
-    print(json.dumps(globals()[sys.argv[1]]()))
+    names = sys.argv[1:]
+    print(json.dumps({name: globals()[name]() for name in names}))

@@ -11,17 +11,22 @@ import pytest
 HERE = Path(__file__).resolve().parent
 
 
-def _run_case(name: str) -> dict:
+CASES = ("regression_update", "rollout_equality", "indivisible_batch_message")
+
+
+@pytest.fixture(scope="module")
+def results() -> dict:
+    """All cases in one subprocess: the fake device count must be set before jax starts."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["PYTHONPATH"] = os.pathsep.join([str(HERE.parent), env.get("PYTHONPATH", "")])
-    out = subprocess.run([sys.executable, str(HERE / "parallel_cases.py"), name],
+    out = subprocess.run([sys.executable, str(HERE / "parallel_cases.py"), *CASES],
                          capture_output=True, text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_sharded_update_equals_single_device():
-    r = _run_case("regression_update")
+def test_sharded_update_equals_single_device(results):
+    r = results["regression_update"]
     assert r["devices"] == 4
     assert r["param_specs"] in (["P()"], ["PartitionSpec()"])  # parameters stay replicated
     assert r["param_diff"] < 1e-5
@@ -30,12 +35,12 @@ def test_sharded_update_equals_single_device():
     assert r["losses"][-1][0] < r["losses"][0][0]  # and it actually trains
 
 
-def test_sharded_rollout_equals_unsharded():
-    r = _run_case("rollout_equality")
+def test_sharded_rollout_equals_unsharded(results):
+    r = results["rollout_equality"]
     assert r["num_shards"] == 4
     assert r["diff"] < 1e-6
 
 
-def test_indivisible_batch_is_rejected_with_shape():
-    r = _run_case("indivisible_batch_message")
+def test_indivisible_batch_is_rejected_with_shape(results):
+    r = results["indivisible_batch_message"]
     assert r["message"] and "(6, 2)" in r["message"] and "4 devices" in r["message"]
