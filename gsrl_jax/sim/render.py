@@ -1,0 +1,326 @@
+"""Batched RGB, depth and body segmentation from MuJoCo / MJX poses, in pure JAX.
+
+Rays from each pixel centre are cast against the convex polytopes of
+`gsrl_jax.sim.proxies`. In the camera frame every ray is r = (x, y, 1), so the ray parameter t
+is the depth along the optical axis, and a plane n . p <= d of a polytope bounds it by
+t (n . r) <= d: an entry bound where n . r < 0, an exit bound where n . r > 0. The ray hits
+the polytope at t_in = max(entry bounds) when t_in <= min(exit bounds) and t_in lies beyond the
+near clip. The nearest hit over polytopes gives depth, the body id and the colour; the normal
+of the entry plane gives Lambert shading. A camera inside a polytope sees out of it, as
+MuJoCo's back-face-culled OpenGL renderer does.
+
+Memory is bounded: a `lax.scan` over chunks of `geom_chunk` polytopes keeps only the running
+nearest hit per pixel, and XLA fuses the per-plane arithmetic into the per-polytope reduction,
+so no [envs x pixels x polytopes] array exists; `pixel_chunk` additionally splits the pixels.
+Polytopes whose bounding sphere lies wholly behind the camera or outside its view are masked.
+
+Image orientation. Row 0 is the TOP of the image (the `gsrl_jax.types` convention), which is
+what robomimic's policies and datasets see: robosuite 1.5 defaults to
+`macros.IMAGE_CONVENTION = "opengl"`, whose camera observables keep OpenGL's bottom-to-top row
+order (robot_env.py indexes rows with IMAGE_CONVENTION_MAPPING["opengl"] = 1, i.e. no flip), and
+robomimic's EnvRobosuite.get_observation flips every rgb/depth observation with `[::-1]` ("by
+default images from mujoco are flipped in height"). Pass `opengl_rows=True` to get robosuite's
+raw bottom-to-top order instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+
+from gsrl_jax.camera import intrinsics_from_fovy, look_at, pixel_centers
+from gsrl_jax.sim.proxies import RenderScene, build_render_scene  # noqa: F401  (re-exported)
+from gsrl_jax.types import Camera
+
+# OpenCV camera axes in MuJoCo's camera frame (x right, y up, looking down -z).
+_MJ_TO_CV = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderConfig:
+    """Shading and chunking. Defaults give a neutral, readable look; none come from robosuite."""
+
+    light_dir: tuple[float, float, float] = (0.3, 0.2, 1.0)  # direction towards a fixed light (world)
+    ambient: float = 0.35
+    diffuse: float = 0.5  # times max(0, n . light)
+    headlight: float = 0.25  # times |n . view|: faces turned from the light still read
+    background_rgb: tuple[int, int, int] = (0, 0, 0)
+    geom_chunk: int = 4  # polytopes per scan step
+    pixel_chunk: int | None = None  # pixels per map step (None: all pixels at once)
+    opengl_rows: bool = False  # True: rows bottom-to-top, as robosuite's raw "opengl" images
+
+
+@struct.dataclass
+class Poses:
+    """The fields of mjx.Data the renderer reads (an mjx.Data works in its place)."""
+
+    geom_xpos: jax.Array  # (ngeom, 3)
+    geom_xmat: jax.Array  # (ngeom, 3, 3) or (ngeom, 9)
+    cam_xpos: jax.Array  # (ncam, 3)
+    cam_xmat: jax.Array  # (ncam, 3, 3) or (ncam, 9)
+
+
+def poses_from_mjdata(data: mujoco.MjData) -> Poses:
+    """Copy the poses of a MuJoCo C MjData (after mj_forward / mj_kinematics) into a Poses."""
+    return Poses(
+        geom_xpos=jnp.asarray(data.geom_xpos, jnp.float32),
+        geom_xmat=jnp.asarray(data.geom_xmat, jnp.float32).reshape(-1, 3, 3),
+        cam_xpos=jnp.asarray(data.cam_xpos, jnp.float32),
+        cam_xmat=jnp.asarray(data.cam_xmat, jnp.float32).reshape(-1, 3, 3),
+    )
+
+
+def camera_id(model, camera: int | str) -> int:
+    """Model camera id of a name or id; `model` is an MjModel, mjx.Model or RenderScene."""
+    ncam = len(model.camera_names) if isinstance(model, RenderScene) else int(model.ncam)
+    if isinstance(camera, (int, np.integer)):
+        if not 0 <= int(camera) < ncam:
+            raise ValueError(f"camera id {camera} out of range: the model has {ncam} cameras")
+        return int(camera)
+    if isinstance(model, RenderScene):
+        names = model.camera_names
+    elif isinstance(model, mujoco.MjModel):
+        names = tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in range(ncam))
+    else:  # mjx.Model: names are a bytes blob addressed by name_camadr
+        blob = bytes(model.names)
+        names = tuple(blob[int(a) :].split(b"\0", 1)[0].decode() for a in model.name_camadr)
+    if camera not in names:
+        raise ValueError(f"camera {camera!r} is not in the model; expected one of {names}")
+    return names.index(camera)
+
+
+def camera_from_pose(cam_xpos, cam_xmat, fovy_deg, height: int, width: int) -> Camera:
+    """Camera from MuJoCo's world pose of a camera (columns of cam_xmat: x right, y up, z back)."""
+    rot_mj = jnp.asarray(cam_xmat, jnp.float32).reshape(3, 3)
+    rot = jnp.asarray(_MJ_TO_CV) @ rot_mj.T  # rows: OpenCV camera axes in world coordinates
+    w2c = jnp.eye(4, dtype=jnp.float32).at[:3, :3].set(rot)
+    w2c = w2c.at[:3, 3].set(-rot @ jnp.asarray(cam_xpos, jnp.float32))
+    K = intrinsics_from_fovy(jnp.asarray(fovy_deg, jnp.float32), height, width)
+    return Camera(K=K, world_to_cam=w2c, height=height, width=width)
+
+
+def camera_params(model, data, camera: int | str, height: int = 84, width: int = 84) -> Camera:
+    """Intrinsics (from cam_fovy) and OpenCV extrinsics (from cam_xpos / cam_xmat) of a model camera."""
+    cid = camera_id(model, camera)
+    return camera_from_pose(data.cam_xpos[cid], data.cam_xmat[cid], model.cam_fovy[cid], height, width)
+
+
+def arc_cameras(
+    center,
+    radius: float,
+    height: float,
+    n: int,
+    azimuth_range_deg: tuple[float, float] = (-60.0, 60.0),
+    image_height: int = 84,
+    image_width: int = 84,
+    fovy_deg: float = 45.0,
+) -> Camera:
+    """n cameras on a horizontal arc of `radius` around `center`, `height` above it, looking at it.
+
+    Azimuth 0 is the +x side of the centre, where robosuite's agentview and frontview cameras
+    stand (facing the robot); robosuite's cameras use fovy 45 degrees.
+    """
+    if n < 1:
+        raise ValueError(f"arc_cameras needs n >= 1 cameras, got {n}")
+    center = jnp.asarray(center, jnp.float32)
+    lo, hi = azimuth_range_deg
+    az = jnp.deg2rad(jnp.linspace(lo, hi, n) if n > 1 else jnp.array([(lo + hi) / 2.0]))
+    eyes = center + jnp.stack([radius * jnp.cos(az), radius * jnp.sin(az), jnp.full_like(az, height)], -1)
+    w2c = jax.vmap(lambda e: look_at(e, center))(eyes).astype(jnp.float32)
+    K = jnp.broadcast_to(intrinsics_from_fovy(fovy_deg, image_height, image_width), (n, 3, 3)).astype(jnp.float32)
+    return Camera(K=K, world_to_cam=w2c, height=image_height, width=image_width)
+
+
+def _world_planes(scene: RenderScene, data):
+    """Per group: world-frame planes (G, F, 4) from the geom poses in `data`."""
+    out = []
+    for grp in scene.groups:
+        rot = jnp.asarray(data.geom_xmat, jnp.float32).reshape(-1, 3, 3)[grp.geom]  # (G, 3, 3)
+        pos = jnp.asarray(data.geom_xpos, jnp.float32)[grp.geom]  # (G, 3)
+        n = jnp.einsum("gij,gfj->gfi", rot, grp.planes[..., :3])
+        d = grp.planes[..., 3] + jnp.einsum("gfi,gi->gf", n, pos)
+        center = pos
+        out.append((n, d, center, grp))
+    return out
+
+
+def _nearest_hits(n_c, d_c, visible, rays, near, geom_chunk):
+    """Scan polytopes, keep the nearest hit per pixel.
+
+    n_c (C, G, F, 3), d_c (C, G, F) camera-frame planes; visible (C, G) bound-culling mask;
+    rays (C, P, 2). Returns depth (C, P) (inf where nothing is hit), polytope index (C, P)
+    and entry-face index (C, P).
+    """
+    C, G, F, _ = n_c.shape
+    pad = (-G) % geom_chunk
+    if pad:
+        n_c = jnp.concatenate([n_c, jnp.zeros((C, pad, F, 3), n_c.dtype)], axis=1)
+        d_c = jnp.concatenate([d_c, jnp.ones((C, pad, F), d_c.dtype)], axis=1)
+        visible = jnp.concatenate([visible, jnp.zeros((C, pad), bool)], axis=1)
+    steps = (G + pad) // geom_chunk
+    # Scan over the leading axis: (steps, C, chunk, ...)
+    xs = (
+        jnp.moveaxis(n_c.reshape(C, steps, geom_chunk, F, 3), 1, 0),
+        jnp.moveaxis(d_c.reshape(C, steps, geom_chunk, F), 1, 0),
+        jnp.moveaxis(visible.reshape(C, steps, geom_chunk), 1, 0),
+        jnp.arange(steps * geom_chunk, dtype=jnp.int32).reshape(steps, geom_chunk),
+    )
+    x = rays[..., 0][:, :, None, None]  # (C, P, 1, 1)
+    y = rays[..., 1][:, :, None, None]
+
+    def step(carry, chunk):
+        best_t, best_g, best_f = carry
+        n, d, vis, ids = chunk  # (C, k, F, 3), (C, k, F), (C, k), (k,)
+        den = n[:, None, ..., 0] * x + n[:, None, ..., 1] * y + n[:, None, ..., 2]  # (C, P, k, F)
+        t = d[:, None] / den
+        entry = jnp.where(den < 0, t, -jnp.inf)
+        exit_ = jnp.where(den > 0, t, jnp.inf)
+        # A plane parallel to the ray with the ray outside it rules the polytope out.
+        outside = (den == 0) & (d[:, None] < 0)
+        t_in = jnp.max(entry, axis=-1)  # (C, P, k)
+        f_in = jnp.argmax(entry, axis=-1).astype(jnp.int32)
+        t_out = jnp.min(exit_, axis=-1)
+        hit = (t_in <= t_out) & (t_in > near) & ~jnp.any(outside, axis=-1) & vis[:, None, :]
+        t_hit = jnp.where(hit, t_in, jnp.inf)
+        k_best = jnp.argmin(t_hit, axis=-1)  # (C, P)
+        t_k = jnp.min(t_hit, axis=-1)
+        f_k = jnp.take_along_axis(f_in, k_best[..., None], axis=-1)[..., 0]
+        closer = t_k < best_t
+        return (
+            jnp.where(closer, t_k, best_t),
+            jnp.where(closer, ids[k_best], best_g),
+            jnp.where(closer, f_k, best_f),
+        ), None
+
+    P = rays.shape[1]
+    init = (
+        jnp.full((C, P), jnp.inf, jnp.float32),
+        jnp.full((C, P), -1, jnp.int32),
+        jnp.zeros((C, P), jnp.int32),
+    )
+    (t, g, f), _ = jax.lax.scan(step, init, xs)
+    return t, g, f
+
+
+def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = RenderConfig()):
+    """Render a batch of C cameras of one state.
+
+    `cams` is a Camera whose K is (C, 3, 3) and world_to_cam (C, 4, 4). Returns
+    rgb uint8 (C, H, W, 3), depth float32 metres along the optical axis (C, H, W)
+    (`scene.background_depth` where nothing is hit) and segmentation int32 (C, H, W), the
+    MuJoCo body id of the visible geom or -1. vmap it over a batch of `data`.
+    """
+    if cams.K.ndim != 3:
+        raise ValueError(f"render_views expects a batch of cameras with K of shape (C, 3, 3), got {cams.K.shape}")
+    H, W = cams.height, cams.width
+    C = cams.K.shape[0]
+    uv = pixel_centers(H, W, jnp.float32).reshape(-1, 2)  # (P, 2)
+    k_inv = jnp.linalg.inv(cams.K.astype(jnp.float32))  # (C, 3, 3)
+    homog = jnp.concatenate([uv, jnp.ones_like(uv[:, :1])], -1)
+    dirs = jnp.einsum("cij,pj->cpi", k_inv, homog)
+    rays = dirs[..., :2] / dirs[..., 2:]  # (C, P, 2) camera-frame (x, y) at depth 1
+    rot = cams.world_to_cam[:, :3, :3].astype(jnp.float32)
+    trans = cams.world_to_cam[:, :3, 3].astype(jnp.float32)
+    # Half-angle of the cone holding every pixel ray, for view culling of bounding spheres.
+    half_angle = jnp.arctan(jnp.max(jnp.linalg.norm(rays, axis=-1), axis=-1))  # (C,)
+
+    groups = _world_planes(scene, data)
+    n_all, rgb_all, body_all = [], [], []
+    fmax = max(g[0].shape[1] for g in groups)
+    for n_w, d_w, center, grp in groups:
+        n_c = jnp.einsum("cij,gfj->cgfi", rot, n_w)  # (C, G, F, 3)
+        d_c = d_w[None] + jnp.einsum("cgfi,ci->cgf", n_c, trans)
+        c_cam = jnp.einsum("cij,gj->cgi", rot, center) + trans[:, None]  # sphere centres, camera frame
+        dist = jnp.linalg.norm(c_cam, axis=-1)
+        r = grp.radius[None]
+        # A sphere meets the cone of pixel rays iff its centre's angle off the axis, less the
+        # cone's half-angle, is at most asin(r / dist); it must also reach past the near clip.
+        off_axis = jnp.arccos(jnp.clip(c_cam[..., 2] / jnp.maximum(dist, 1e-9), -1.0, 1.0))
+        reach = jnp.arcsin(jnp.clip(r / jnp.maximum(dist, 1e-9), 0.0, 1.0))
+        vis = ((dist <= r) | (off_axis - half_angle[:, None] <= reach)) & (c_cam[..., 2] + r > scene.near_depth)
+        pad_f = fmax - n_c.shape[2]
+        if pad_f:  # same plane count everywhere for the final normal gather only
+            n_pad = jnp.concatenate([n_w, jnp.zeros(n_w.shape[:1] + (pad_f, 3), n_w.dtype)], 1)
+        else:
+            n_pad = n_w
+        n_all.append((n_c, d_c, vis, n_pad))
+        rgb_all.append(grp.rgb)
+        body_all.append(grp.body)
+
+    def cast(rays_part):
+        best = None
+        offset = 0
+        for (n_c, d_c, vis, _), grp in zip(n_all, scene.groups):
+            t, g, f = _nearest_hits(n_c, d_c, vis, rays_part, scene.near_depth, config.geom_chunk)
+            g = jnp.where(g >= 0, g + offset, -1)
+            offset += n_c.shape[1]
+            if best is None:
+                best = (t, g, f)
+            else:
+                closer = t < best[0]
+                best = tuple(jnp.where(closer, a, b) for a, b in zip((t, g, f), best))
+        return best
+
+    P = rays.shape[1]
+    chunk = config.pixel_chunk
+    if chunk is None or chunk >= P:
+        t, g, f = cast(rays)
+    else:
+        pad = (-P) % chunk
+        rays_p = jnp.concatenate([rays, jnp.zeros((C, pad, 2), rays.dtype)], 1)
+        parts = jnp.moveaxis(rays_p.reshape(C, -1, chunk, 2), 1, 0)
+        t, g, f = jax.lax.map(cast, parts)
+        t, g, f = (jnp.moveaxis(a, 0, 1).reshape(C, -1)[:, :P] for a in (t, g, f))
+
+    hit = g >= 0
+    gi = jnp.maximum(g, 0)
+    normals_w = jnp.concatenate([n for *_, n in n_all], 0)  # (Gtot, Fmax, 3)
+    rgb_tab = jnp.concatenate(rgb_all, 0)
+    body_tab = jnp.concatenate(body_all, 0)
+    normal = normals_w[gi, f]  # (C, P, 3) world-frame outward normal of the entry face
+    light = jnp.asarray(config.light_dir, jnp.float32)
+    light = light / jnp.linalg.norm(light)
+    view_w = jnp.einsum("cji,cpj->cpi", rot, jnp.concatenate([rays, jnp.ones_like(rays[..., :1])], -1))
+    view_w = view_w / jnp.linalg.norm(view_w, axis=-1, keepdims=True)
+    shade = (
+        config.ambient
+        + config.diffuse * jnp.maximum(normal @ light, 0.0)
+        + config.headlight * jnp.abs(jnp.sum(normal * view_w, -1))
+    )
+    color = jnp.clip(rgb_tab[gi] * shade[..., None], 0.0, 1.0)
+    background = jnp.asarray(config.background_rgb, jnp.float32) / 255.0
+    color = jnp.where(hit[..., None], color, background)
+    rgb = jnp.round(color * 255.0).astype(jnp.uint8).reshape(C, H, W, 3)
+    depth = jnp.where(hit, t, scene.background_depth).astype(jnp.float32).reshape(C, H, W)
+    seg = jnp.where(hit, body_tab[gi], -1).astype(jnp.int32).reshape(C, H, W)
+    if config.opengl_rows:
+        rgb, depth, seg = rgb[:, ::-1], depth[:, ::-1], seg[:, ::-1]
+    return rgb, depth, seg
+
+
+def render_cameras(
+    scene: RenderScene,
+    data,
+    cameras: Sequence[int | str],
+    height: int = 84,
+    width: int = 84,
+    config: RenderConfig = RenderConfig(),
+):
+    """Render the model cameras `cameras` (static names or ids) of one state; vmap over envs.
+
+    Returns rgb uint8 (C, H, W, 3), depth float32 metres (C, H, W), segmentation int32
+    (C, H, W) body id or -1; see `render_views`.
+    """
+    if isinstance(cameras, (str, int)):
+        raise TypeError(f"cameras must be a sequence of camera names or ids, got {cameras!r}")
+    ids = [camera_id(scene, c) for c in cameras]
+    cams = [camera_from_pose(data.cam_xpos[i], data.cam_xmat[i], scene.cam_fovy[i], height, width) for i in ids]
+    batch = jax.tree.map(lambda *a: jnp.stack(a), *cams)
+    return render_views(scene, data, batch, config)
