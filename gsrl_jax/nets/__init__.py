@@ -1,0 +1,1 @@
+"""Observation encoders for offline RL: images, point clouds, voxels, Gaussians, plus MLPs."""

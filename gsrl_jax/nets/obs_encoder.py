@@ -1,0 +1,128 @@
+"""Observation dict -> one feature vector: modality features concatenated with proprioception.
+
+The observation contract (shared with gsrl_jax.data and gsrl_jax.evaluate): a dict of arrays with
+the proprio keys below (robot1_* too for Transport) and exactly one modality key:
+  "image"     (H, W, 3V) uint8, V camera views stacked along channels (84x84 by default)
+  "points"    (N, 6)  float32 xyz + rgb
+  "voxels"    (D, D, D, C) float32, channels last (D = 64, C = 4: occupancy + rgb)
+  "gaussians" (N, 14) float32, `gsrl_jax.types.Gaussians.features()` order
+  "low_dim" / "object" (K,) float32, a state-based run (passed through, as robomimic does)
+As in robomimic's ObservationEncoder, low-dimensional keys are concatenated unencoded, and each
+camera view gets its own VisualCore.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Mapping, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from gsrl_jax.nets.resnet import VisualCore
+from gsrl_jax.nets.set_transformer import SetTransformer
+from gsrl_jax.nets.voxel_resnet import VoxelResNet
+
+PROPRIO_SUFFIXES = ("eef_pos", "eef_quat", "gripper_qpos")  # robomimic's proprio for the paper
+PROPRIO_SHAPES = {"eef_pos": (3,), "eef_quat": (4,), "gripper_qpos": (2,)}
+MODALITY_RANKS = {"image": 3, "points": 2, "voxels": 4, "gaussians": 2, "low_dim": 1, "object": 1}
+SET_FEATURES = {"points": 6, "gaussians": 14}
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    feature_dim: int = 64  # robomimic obs encoder feature_dimension
+    # image (robomimic VisualCore / CropRandomizer)
+    crop_size: int = 76
+    num_kp: int = 32
+    resnet_widths: Sequence[int] = (64, 128, 256, 512)  # torchvision resnet18
+    resnet_blocks: Sequence[int] = (2, 2, 2, 2)
+    # points / gaussians
+    set_dim: int = 128
+    set_heads: int = 4
+    set_inducing: int = 32
+    set_blocks: int = 2
+    # voxels
+    voxel_widths: Sequence[int] = (32, 64, 128, 256)
+    voxel_blocks: Sequence[int] = (1, 1, 1, 1)
+
+    def small(self) -> "EncoderConfig":
+        """A tiny variant for CPU tests and quick runs (same structure, fewer channels)."""
+        return dataclasses.replace(
+            self, feature_dim=16, num_kp=8, resnet_widths=(8, 8, 16, 16), resnet_blocks=(1, 1, 1, 1),
+            set_dim=16, set_heads=2, set_inducing=4, set_blocks=1, voxel_widths=(4, 8, 8, 16),
+        )
+
+
+def parse_obs_spec(obs_spec: Mapping[str, jax.ShapeDtypeStruct]) -> tuple[str, tuple[str, ...]]:
+    """Validate an observation spec; return (modality key, proprio keys in concatenation order)."""
+    modality = [k for k in obs_spec if k in MODALITY_RANKS]
+    if len(modality) != 1:
+        raise ValueError(
+            f"an observation needs exactly one modality key out of {sorted(MODALITY_RANKS)}, "
+            f"got {sorted(obs_spec)}"
+        )
+    key = modality[0]
+    shape = tuple(obs_spec[key].shape)
+    if len(shape) != MODALITY_RANKS[key]:
+        raise ValueError(f"obs '{key}' must have rank {MODALITY_RANKS[key]} (no batch dim), got {shape}")
+    if key == "image" and shape[-1] % 3:
+        raise ValueError(f"obs 'image' channels must be 3 per view, got shape {shape}")
+    if key in SET_FEATURES and shape[-1] != SET_FEATURES[key]:
+        raise ValueError(f"obs '{key}' must have {SET_FEATURES[key]} features, got shape {shape}")
+    proprio = []
+    for robot in ("robot0", "robot1"):
+        for suffix in PROPRIO_SUFFIXES:
+            name = f"{robot}_{suffix}"
+            if name in obs_spec:
+                if tuple(obs_spec[name].shape) != PROPRIO_SHAPES[suffix]:
+                    raise ValueError(
+                        f"obs '{name}' must have shape {PROPRIO_SHAPES[suffix]}, "
+                        f"got {tuple(obs_spec[name].shape)}"
+                    )
+                proprio.append(name)
+    unknown = sorted(set(obs_spec) - set(proprio) - {key})
+    if unknown:
+        raise ValueError(f"unknown observation keys {unknown}; expected proprio keys and one of "
+                         f"{sorted(MODALITY_RANKS)}")
+    return key, tuple(proprio)
+
+
+def example_obs(obs_spec: Mapping[str, jax.ShapeDtypeStruct], batch_shape=(1,)) -> dict:
+    """Zeros with the spec's shapes and dtypes (for `init`)."""
+    return {k: jnp.zeros(tuple(batch_shape) + tuple(s.shape), s.dtype) for k, s in obs_spec.items()}
+
+
+class ObsEncoder(nn.Module):
+    """obs dict with leading batch dims (...) -> (..., features). `train` turns on image crops
+    (needs the 'crop' rng)."""
+
+    modality: str
+    proprio_keys: tuple[str, ...]
+    config: EncoderConfig = EncoderConfig()
+
+    @nn.compact
+    def __call__(self, obs: Mapping[str, jax.Array], train: bool = False) -> jax.Array:
+        c = self.config
+        x = obs[self.modality]
+        batch_shape = x.shape[: x.ndim - MODALITY_RANKS[self.modality]]
+        x = x.reshape((-1,) + x.shape[len(batch_shape):])
+        if self.modality == "image":
+            views = x.shape[-1] // 3
+            feats = [
+                VisualCore(c.feature_dim, c.crop_size, c.num_kp, c.resnet_widths, c.resnet_blocks,
+                           name=f"view_{v}")(x[..., 3 * v : 3 * v + 3], train)
+                for v in range(views)
+            ]
+            x = jnp.concatenate(feats, axis=-1)
+        elif self.modality in SET_FEATURES:
+            x = SetTransformer(c.feature_dim, c.set_dim, c.set_heads, c.set_inducing, c.set_blocks,
+                               name=self.modality)(x)
+        elif self.modality == "voxels":
+            x = VoxelResNet(c.feature_dim, c.voxel_widths, c.voxel_blocks, name="voxels")(x)
+        else:
+            x = x.astype(jnp.float32)
+        x = x.reshape(batch_shape + x.shape[1:])
+        parts = [obs[k].astype(jnp.float32) for k in self.proprio_keys] + [x]
+        return jnp.concatenate(parts, axis=-1)

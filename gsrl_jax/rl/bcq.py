@@ -1,0 +1,193 @@
+"""Batch-Constrained Q-learning (Fujimoto et al. 2019) as robomimic runs it (algo/bcq.py).
+
+An action VAE models the data's actions; n Q networks with Polyak targets are trained on
+  y = r + (1 - done) * gamma * max_j [w * min_k Q'_k(s', a_j) + (1 - w) * max_k Q'_k(s', a_j)],
+a_j ~ VAE(s'), j = 1..10, w = 0.75; the perturbation actor is off (robomimic's default), so the
+policy is argmax_j Q_1(s, a_j) over 100 VAE samples. As in robomimic the VAE steps first and the
+target uses the updated VAE. Unlike robomimic, the observation is encoded once and its features
+tiled over the action samples (robomimic re-encodes the tiled observations), which is equivalent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from flax.training.train_state import TrainState
+
+from gsrl_jax.nets.obs_encoder import EncoderConfig
+from gsrl_jax.rl import common
+from gsrl_jax.rl.vae import ConditionalVAE, VAEConfig
+from gsrl_jax.types import Batch
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """robomimic BCQ, image PH paper config (DESIGN.md); bcq_config.py where that is silent."""
+
+    discount: float = 0.99  # bcq_config algo.discount
+    target_tau: float = 5e-4  # image paper config (bcq_config default 0.005)
+    critic_lr: float = 1e-3  # bcq_config optim_params.critic
+    critic_dims: tuple[int, ...] = (300, 400)  # bcq_config critic.layer_dims
+    num_critics: int = 2  # bcq_config critic.ensemble.n
+    ensemble_weight: float = 0.75  # bcq_config critic.ensemble.weight
+    num_action_samples: int = 10  # bcq_config critic.num_action_samples
+    num_action_samples_rollout: int = 100  # bcq_config critic.num_action_samples_rollout
+    vae: VAEConfig = VAEConfig(  # image paper config: latent 14, kl 0.05, (1024, 1024)
+        latent_dim=14, kl_weight=0.05, encoder_dims=(1024, 1024), decoder_dims=(1024, 1024)
+    )
+    vae_lr: float = 1e-4  # image paper config (bcq_config default 1e-3)
+    encoder: EncoderConfig = EncoderConfig()
+    share_encoder: bool = False  # robomimic: every network has its own observation encoder
+
+
+@struct.dataclass
+class State:
+    critic: TrainState  # params {"encoder", "head"}, stacked over the ensemble axis
+    critic_target: Any
+    vae: TrainState  # params {"head"} (+ "encoder" unless shared)
+    rng: jax.Array
+    config: Config = struct.field(pytree_node=False)
+    obs_info: common.ObsInfo = struct.field(pytree_node=False)
+    action_dim: int = struct.field(pytree_node=False)
+
+
+def _nets(config: Config, obs_info: common.ObsInfo, action_dim: int):
+    encoder = obs_info.encoder(config.encoder)
+    q_head = common.QHead(tuple(config.critic_dims))
+    vae = ConditionalVAE(action_dim, config.vae, squash=True)
+    return encoder, q_head, vae
+
+
+def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -> State:
+    if action_dim <= 0:
+        raise ValueError(f"action_dim must be positive, got {action_dim}")
+    obs_info = common.ObsInfo.from_spec(obs_spec)
+    encoder, q_head, vae = _nets(config, obs_info, action_dim)
+    k_enc, k_q, k_venc, k_vae, rng = jax.random.split(key, 5)
+    n = config.num_critics
+    enc_params = common.init_encoder(encoder, k_enc, obs_info, None if config.share_encoder else n)
+    feats = encoder.apply({"params": enc_params if config.share_encoder else
+                           jax.tree.map(lambda p: p[0], enc_params)}, obs_info.example())
+    actions = jnp.zeros((1, action_dim))
+    critic_params = {"encoder": enc_params,
+                     "head": common.init_head(q_head, k_q, feats, actions, ensemble=n)}
+    vae_params = {"head": common.init_head(vae, k_vae, actions, feats, k_vae)}
+    if not config.share_encoder:
+        vae_params["encoder"] = common.init_encoder(encoder, k_venc, obs_info, None)
+    return State(
+        critic=common.make_train_state(critic_params, config.critic_lr),
+        critic_target=critic_params,
+        vae=common.make_train_state(vae_params, config.vae_lr),
+        rng=rng, config=config, obs_info=obs_info, action_dim=action_dim,
+    )
+
+
+def _critic_features(state: State, params, obs, train, key):
+    """(features, stacked): (n, ..., F) per-critic features, or shared (..., F)."""
+    encoder, _, _ = _nets(state.config, state.obs_info, state.action_dim)
+    n = None if state.config.share_encoder else state.config.num_critics
+    return common.encode(encoder, params["encoder"], obs, train, key, n), n is not None
+
+
+def _vae_features(state: State, vae_params, critic_params, obs, train, key):
+    encoder, _, _ = _nets(state.config, state.obs_info, state.action_dim)
+    if state.config.share_encoder:
+        feats = common.encode(encoder, critic_params["encoder"], obs, train, key, None)
+        return jax.lax.stop_gradient(feats)
+    return common.encode(encoder, vae_params["encoder"], obs, train, key, None)
+
+
+def _q_values(state: State, params, feats, stacked, actions):
+    _, q_head, _ = _nets(state.config, state.obs_info, state.action_dim)
+    return common.apply_ensemble(q_head, params["head"], feats, actions, features_stacked=stacked)
+
+
+def _sample_actions(state: State, vae_params, cond, num: int, key):
+    """(..., F) conditions -> (..., num, A) VAE samples."""
+    _, _, vae = _nets(state.config, state.obs_info, state.action_dim)
+    tiled = jnp.broadcast_to(cond[..., None, :], cond.shape[:-1] + (num, cond.shape[-1]))
+    return vae.apply({"params": vae_params["head"]}, tiled, key, method=ConditionalVAE.sample)
+
+
+def _target_values(state: State, vae_params, batch: Batch, key):
+    c = state.config
+    k_cond, k_samp, k_feat = jax.random.split(key, 3)
+    cond = _vae_features(state, vae_params, state.critic.params, batch.next_obs, True, k_cond)
+    next_actions = _sample_actions(state, vae_params, cond, c.num_action_samples, k_samp)
+    feats, stacked = _critic_features(state, state.critic_target, batch.next_obs, True, k_feat)
+    feats = feats[..., None, :]  # broadcast over the action samples
+    q = _q_values(state, state.critic_target, feats, stacked, next_actions)  # (n, B, S)
+    mixed = c.ensemble_weight * q.min(0) + (1 - c.ensemble_weight) * q.max(0)
+    value = mixed.max(-1)
+    not_done = 1.0 - batch.dones.astype(jnp.float32)
+    return batch.rewards.astype(jnp.float32) + not_done * c.discount * value
+
+
+def _update(state: State, batch: Batch):
+    c = state.config
+    rng, k_vae_feat, k_vae, k_target, k_critic = jax.random.split(state.rng, 5)
+    _, _, vae = _nets(c, state.obs_info, state.action_dim)
+    actions = batch.actions.astype(jnp.float32)
+
+    def vae_loss(vae_params):
+        cond = _vae_features(state, vae_params, state.critic.params, batch.obs, True, k_vae_feat)
+        loss, recon, kl = vae.apply({"params": vae_params["head"]}, actions, cond, k_vae)
+        return loss, (recon, kl)
+
+    (loss_vae, (recon, kl)), grads = jax.value_and_grad(vae_loss, has_aux=True)(state.vae.params)
+    vae_state = state.vae.apply_gradients(grads=grads)
+
+    targets = jax.lax.stop_gradient(_target_values(state, vae_state.params, batch, k_target))
+
+    def critic_loss(params):
+        feats, stacked = _critic_features(state, params, batch.obs, True, k_critic)
+        q = _q_values(state, params, feats, stacked, actions)  # (n, B)
+        # robomimic: one MSE per critic, each with its own optimizer -> the sum of the losses.
+        return jnp.sum(jnp.mean((q - targets) ** 2, axis=-1)), q
+
+    (loss_q, q), grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic.params)
+    critic_state = state.critic.apply_gradients(grads=grads)
+    critic_target = common.soft_update(state.critic_target, critic_state.params, c.target_tau)
+    new_state = state.replace(critic=critic_state, critic_target=critic_target, vae=vae_state, rng=rng)
+    metrics = {"vae/loss": loss_vae, "vae/recon": recon, "vae/kl": kl,
+               "critic/loss": loss_q / c.num_critics, "critic/q": jnp.mean(q),
+               "critic/target": jnp.mean(targets)}
+    return new_state, metrics
+
+
+update = jax.jit(_update)
+
+
+def q_value(state: State, obs, actions) -> jax.Array:
+    """Q_1(s, a) of the first critic for a batch (evaluation mode), as robomimic's value queries."""
+    feats, stacked = _critic_features(state, state.critic.params, obs, False, jax.random.PRNGKey(0))
+    return _q_values(state, state.critic.params, feats, stacked, actions)[0]
+
+
+def best_value_and_action(state: State, obs, key, num_samples: int | None = None, target=False):
+    """robomimic `_get_best_value`: max_j Q_1(s, a_j) over VAE samples, for a batch of obs.
+    With `target=True` the target critic is used (IRIS plans in the target encoder's space)."""
+    num = state.config.num_action_samples_rollout if num_samples is None else num_samples
+    k_cond, k_samp = jax.random.split(key)
+    critic = state.critic_target if target else state.critic.params
+    cond = _vae_features(state, state.vae.params, critic, obs, False, k_cond)
+    candidates = _sample_actions(state, state.vae.params, cond, num, k_samp)  # (B, S, A)
+    feats, stacked = _critic_features(state, critic, obs, False, k_cond)
+    q = _q_values(state, critic, feats[..., None, :], stacked, candidates)[0]  # (B, S)
+    best = jnp.argmax(q, axis=-1)
+    take = lambda x: jnp.take_along_axis(x, best[..., None], axis=-1)[..., 0]  # noqa: E731
+    action = jnp.take_along_axis(candidates, best[..., None, None], axis=-2)[..., 0, :]
+    return take(q), action
+
+
+def act(state: State, obs, key: jax.Array) -> jax.Array:
+    """One observation (no batch dim) -> action (A,)."""
+    _, action = best_value_and_action(state, common.add_batch_dim(obs), key)
+    return action[0]
+
+
+initial_policy_state, policy_step = common.stateless_policy(act)

@@ -1,0 +1,154 @@
+"""Pieces every learner shares: observation encoders owned by networks, ensembles, targets.
+
+Each network is an (encoder, head) pair with params {"encoder": ..., "head": ...}. With
+`share_encoder=False` (robomimic's default: every network has its own ObservationEncoder) each
+network trains its own encoder. With `share_encoder=True` the critic's encoder is the only one:
+other networks read its features through `stop_gradient`, so only the critic loss trains it.
+Ensembles (twin Q nets) stack their params along a leading axis and run under `jax.vmap`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Mapping
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax.training.train_state import TrainState
+
+from gsrl_jax.nets.mlp import MLP
+from gsrl_jax.nets.obs_encoder import EncoderConfig, ObsEncoder, example_obs, parse_obs_spec
+
+Params = Any
+
+
+@dataclasses.dataclass(frozen=True)
+class ObsInfo:
+    """The static part of an observation spec: which modality and which proprio keys."""
+
+    modality: str
+    proprio_keys: tuple[str, ...]
+    shapes: tuple[tuple[str, tuple[int, ...], str], ...]  # (key, shape, dtype name)
+
+    @classmethod
+    def from_spec(cls, obs_spec: Mapping[str, jax.ShapeDtypeStruct]) -> "ObsInfo":
+        modality, proprio = parse_obs_spec(obs_spec)
+        shapes = tuple(
+            (k, tuple(int(d) for d in s.shape), jnp.dtype(s.dtype).name) for k, s in sorted(obs_spec.items())
+        )
+        return cls(modality, proprio, shapes)
+
+    @property
+    def spec(self) -> dict[str, jax.ShapeDtypeStruct]:
+        return {k: jax.ShapeDtypeStruct(shape, jnp.dtype(dt)) for k, shape, dt in self.shapes}
+
+    def example(self, batch_shape=(1,)) -> dict:
+        return example_obs(self.spec, batch_shape)
+
+    def encoder(self, config: EncoderConfig) -> ObsEncoder:
+        return ObsEncoder(self.modality, self.proprio_keys, config)
+
+    def batch_shape(self, obs: Mapping[str, jax.Array]) -> tuple[int, ...]:
+        key, shape, _ = next(s for s in self.shapes if s[0] == self.modality)
+        x = obs[key]
+        return tuple(x.shape[: x.ndim - len(shape)])
+
+
+def adam(learning_rate: float) -> optax.GradientTransformation:
+    # robomimic: torch.optim.Adam with L2 regularisation 0 and no LR decay in these configs.
+    return optax.adam(learning_rate)
+
+
+def make_train_state(params: Params, learning_rate: float) -> TrainState:
+    return TrainState.create(apply_fn=None, params=params, tx=adam(learning_rate))
+
+
+def soft_update(target: Params, online: Params, tau: float) -> Params:
+    """Polyak averaging target <- tau * online + (1 - tau) * target (robomimic soft_update)."""
+    return optax.incremental_update(online, target, tau)
+
+
+def init_encoder(encoder: ObsEncoder, key: jax.Array, obs_info: ObsInfo, ensemble: int | None):
+    obs = obs_info.example()
+    init = lambda k: encoder.init({"params": k, "crop": k}, obs, train=False).get("params", {})  # noqa: E731
+    if ensemble is None:
+        return init(key)
+    return jax.vmap(init)(jax.random.split(key, ensemble))
+
+
+def encode(encoder: ObsEncoder, params: Params, obs, train: bool, key: jax.Array,
+           ensemble: int | None) -> jax.Array:
+    """Features (..., F), or (n, ..., F) for an ensemble of n encoders (independent crops)."""
+    apply = lambda p, k: encoder.apply({"params": p}, obs, train=train, rngs={"crop": k})  # noqa: E731
+    if ensemble is None:
+        return apply(params, key)
+    return jax.vmap(apply)(params, jax.random.split(key, ensemble))
+
+
+def init_head(module: nn.Module, key: jax.Array, *example_inputs, ensemble: int | None = None,
+              method: str | None = None, extra_rngs: tuple[str, ...] = ()):
+    def init(k):
+        rngs = {"params": k, **{name: k for name in extra_rngs}}
+        kwargs = {} if method is None else {"method": method}
+        return module.init(rngs, *example_inputs, **kwargs)["params"]
+
+    if ensemble is None:
+        return init(key)
+    return jax.vmap(init)(jax.random.split(key, ensemble))
+
+
+def apply_ensemble(module: nn.Module, params: Params, features: jax.Array, *args,
+                   features_stacked: bool) -> jax.Array:
+    """Run n stacked heads. `features` is (n, ..., F) if stacked (separate encoders) else shared."""
+    in_axes = (0, 0 if features_stacked else None) + (None,) * len(args)
+    return jax.vmap(lambda p, f, *a: module.apply({"params": p}, f, *a), in_axes=in_axes)(
+        params, features, *args
+    )
+
+
+class QHead(nn.Module):
+    """Q(features, action) -> (...,): robomimic ActionValueNetwork's MLP on [features, action]."""
+
+    hidden_dims: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, features: jax.Array, actions: jax.Array) -> jax.Array:
+        lead = jnp.broadcast_shapes(features.shape[:-1], actions.shape[:-1])
+        features = jnp.broadcast_to(features, lead + features.shape[-1:])
+        actions = jnp.broadcast_to(actions.astype(features.dtype), lead + actions.shape[-1:])
+        x = jnp.concatenate([features, actions], axis=-1)
+        return MLP(self.hidden_dims, out_dim=1)(x)[..., 0]
+
+
+class VHead(nn.Module):
+    """V(features) -> (...,): robomimic ValueNetwork's MLP."""
+
+    hidden_dims: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, features: jax.Array) -> jax.Array:
+        return MLP(self.hidden_dims, out_dim=1)(features)[..., 0]
+
+
+def add_batch_dim(obs: Mapping[str, jax.Array]) -> dict:
+    return {k: v[None] for k, v in obs.items()}
+
+
+def stateless_policy(act: Callable) -> tuple[Callable, Callable]:
+    """(initial_policy_state, policy_step) for a memoryless `act(state, obs, key)`: the carry is an
+    empty tuple, so BCQ and IQL share IRIS's recurrent rollout interface."""
+
+    def initial_policy_state(state) -> tuple:
+        del state
+        return ()
+
+    def policy_step(state, obs, carry, key):
+        return act(state, obs, key), carry
+
+    return initial_policy_state, policy_step
+
+
+def metrics_mean(**values: jax.Array) -> dict[str, jax.Array]:
+    return {k: jnp.mean(v) for k, v in values.items()}
