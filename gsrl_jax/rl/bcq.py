@@ -191,3 +191,27 @@ def act(state: State, obs, key: jax.Array) -> jax.Array:
 
 
 initial_policy_state, policy_step = common.stateless_policy(act)
+
+
+def value_of_features(state: State, feats: jax.Array, key: jax.Array, num_samples: int | None = None,
+                      target: bool = False) -> jax.Array:
+    """max_j Q_1(z, a_j), a_j ~ VAE(z), for features z (..., F) of the shared encoder.
+
+    Only meaningful with `share_encoder=True`, where the VAE and every critic read the same
+    features; IRIS uses it to score subgoals given in that feature space."""
+    if not state.config.share_encoder:
+        raise ValueError("value_of_features needs a BCQ state built with share_encoder=True")
+    num = state.config.num_action_samples_rollout if num_samples is None else num_samples
+    critic = state.critic_target if target else state.critic.params
+    candidates = _sample_actions(state, state.vae.params, feats, num, key)  # (..., S, A)
+    q = _q_values(state, critic, feats[..., None, :], False, candidates)[0]
+    return q.max(-1)
+
+
+def encode_shared(state: State, obs, target: bool = False) -> jax.Array:
+    """Evaluation-mode features of the shared critic encoder (the space IRIS plans in)."""
+    if not state.config.share_encoder:
+        raise ValueError("encode_shared needs a BCQ state built with share_encoder=True")
+    critic = state.critic_target if target else state.critic.params
+    feats, _ = _critic_features(state, critic, obs, False, jax.random.PRNGKey(0))
+    return feats

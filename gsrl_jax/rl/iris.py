@@ -1,0 +1,230 @@
+"""IRIS (Mandlekar et al. 2020), robomimic's algo/iris.py: a value planner over subgoals plus a
+goal-conditioned BC-RNN.
+
+- Planner: a cVAE p(g | s) with a learned 10-mode GMM prior over the state H = 10 steps ahead.
+- Value: BCQ (see bcq.py) trained on single transitions from the same sequences.
+- Actor: BC-RNN (LSTM 2x400, then MLP) on [obs features, subgoal], trained by MSE on the data's
+  actions with the subgoal g = s_{t+H} of the sequence (robomimic "separate" mode).
+- Acting: every 10 steps draw 100 subgoals from the cVAE, keep the one whose BCQ value
+  max_j Q(g, a_j) is highest; the LSTM state is reset every 10 steps (robomimic RNN horizon).
+
+Subgoal space (our decision; robomimic only ran IRIS on low-dimensional states, where the subgoal
+is the raw future observation): the subgoal is the FEATURE VECTOR of the value BCQ's observation
+encoder, z(s) = [proprio, modality features]. The value BCQ therefore shares one encoder between its
+critics and action VAE (`share_encoder=True`, trained by its TD loss), and subgoals are read
+through its slowly moving TARGET encoder (Polyak tau), in evaluation mode (centre crop), so that
+the cVAE's targets do not chase a fast-moving encoder. The same target-encoder features condition
+the cVAE, give the actor's training subgoal z(s_{t+H}), and are scored by the target critics.
+For "low_dim"/"object" runs the encoder is the identity concatenation, so this is exactly
+robomimic's IRIS on raw states. The actor has its own encoder for its observation input.
+
+Batches are sequences (B, T, ...) with T >= H: the planner uses (s_0, s_H), the value BCQ the
+transitions at t = 0, the actor the whole sequence.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+from flax.training.train_state import TrainState
+
+from gsrl_jax.nets.mlp import MLP
+from gsrl_jax.nets.obs_encoder import EncoderConfig
+from gsrl_jax.rl import bcq, common
+from gsrl_jax.rl.vae import ConditionalVAE, VAEConfig
+from gsrl_jax.types import Batch
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """robomimic iris_config.py + the paper settings in DESIGN.md."""
+
+    subgoal_horizon: int = 10  # value_planner.planner.subgoal_horizon
+    subgoal_update_interval: int = 10  # algo.subgoal_update_interval
+    num_subgoal_samples: int = 100  # value_planner.num_samples
+    planner_vae: VAEConfig = VAEConfig(  # paper: latent 14, kl 5e-4, GMM prior 10 modes, (1024, 1024)
+        latent_dim=14, kl_weight=5e-4, encoder_dims=(1024, 1024), decoder_dims=(1024, 1024),
+        gmm_modes=10,
+    )
+    planner_lr: float = 1e-3  # paper: planner lr 1e-3
+    value: bcq.Config = bcq.Config(share_encoder=True)  # the subgoal space needs one encoder
+    actor_lr: float = 1e-4  # bc_config optim_params.policy
+    rnn_hidden: int = 400  # bc_config rnn.hidden_dim
+    rnn_layers: int = 2  # bc_config rnn.num_layers
+    rnn_horizon: int = 10  # bc_config rnn.horizon (LSTM state reset at rollout)
+    actor_dims: tuple[int, ...] = (1024, 1024)  # bc_config actor_layer_dims (after the RNN)
+    encoder: EncoderConfig = EncoderConfig()  # the actor's own observation encoder
+
+
+class RNNActor(nn.Module):
+    """[obs features, goal] sequence (B, T, F) -> actions (B, T, A) through stacked LSTMs."""
+
+    action_dim: int
+    hidden: int
+    layers: int
+    dims: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, x, carry):
+        new_carry = []
+        for i in range(self.layers):
+            rnn = nn.RNN(nn.OptimizedLSTMCell(self.hidden), name=f"lstm_{i}")
+            c, x = rnn(x, initial_carry=carry[i], return_carry=True)
+            new_carry.append(c)
+        actions = jnp.tanh(MLP(self.dims, out_dim=self.action_dim, name="mlp")(x))
+        return actions, tuple(new_carry)
+
+    def initial_carry(self, batch_shape):
+        zeros = jnp.zeros(tuple(batch_shape) + (self.hidden,))
+        return tuple((zeros, zeros) for _ in range(self.layers))
+
+
+@struct.dataclass
+class State:
+    value: bcq.State
+    planner: TrainState  # cVAE over subgoal features
+    actor: TrainState  # {"encoder", "head"}
+    rng: jax.Array
+    config: Config = struct.field(pytree_node=False)
+    obs_info: common.ObsInfo = struct.field(pytree_node=False)
+    action_dim: int = struct.field(pytree_node=False)
+
+
+@struct.dataclass
+class PolicyState:
+    """What IRIS carries between rollout steps (one environment)."""
+
+    subgoal: jax.Array  # (F,) current subgoal features
+    lstm: Any  # per-layer (c, h)
+    step: jax.Array  # int32 steps taken so far
+
+
+def _nets(c: Config, obs_info: common.ObsInfo, action_dim: int, feature_dim: int):
+    return (obs_info.encoder(c.encoder), ConditionalVAE(feature_dim, c.planner_vae, squash=False),
+            RNNActor(action_dim, c.rnn_hidden, c.rnn_layers, tuple(c.actor_dims)))
+
+
+def _feature_dim(value: bcq.State) -> int:
+    return int(bcq.encode_shared(value, value.obs_info.example()).shape[-1])
+
+
+def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -> State:
+    if not config.value.share_encoder:
+        raise ValueError("IRIS's value BCQ must use share_encoder=True (subgoals are its features)")
+    if config.subgoal_horizon < 1:
+        raise ValueError(f"subgoal_horizon must be >= 1, got {config.subgoal_horizon}")
+    k_value, k_plan, k_enc, k_actor, rng = jax.random.split(key, 5)
+    value = bcq.init(k_value, obs_spec, action_dim, config.value)
+    obs_info = value.obs_info
+    fdim = _feature_dim(value)
+    encoder, planner, actor = _nets(config, obs_info, action_dim, fdim)
+    z = jnp.zeros((1, fdim))
+    planner_params = common.init_head(planner, k_plan, z, z, k_plan)
+    enc_params = common.init_encoder(encoder, k_enc, obs_info, None)
+    feats = encoder.apply({"params": enc_params}, obs_info.example((1, 1)))
+    x = jnp.concatenate([feats, jnp.zeros((1, 1, fdim))], -1)
+    head = common.init_head(actor, k_actor, x, actor.initial_carry((1,)))
+    return State(
+        value=value, planner=common.make_train_state(planner_params, config.planner_lr),
+        actor=common.make_train_state({"encoder": enc_params, "head": head}, config.actor_lr),
+        rng=rng, config=config, obs_info=obs_info, action_dim=action_dim,
+    )
+
+
+def _at(tree, t):
+    return jax.tree.map(lambda x: x[:, t], tree)
+
+
+def _update(state: State, batch: Batch):
+    c = state.config
+    h = c.subgoal_horizon
+    if batch.actions.ndim != 3 or batch.actions.shape[1] < h:
+        raise ValueError(f"IRIS needs sequence batches (B, T >= {h}, A), got actions {batch.actions.shape}")
+    rng, k_plan, k_actor = jax.random.split(state.rng, 3)
+    fdim = _feature_dim(state.value)
+    encoder, planner, actor = _nets(c, state.obs_info, state.action_dim, fdim)
+
+    # Value: BCQ on the first transition of every sequence.
+    first = Batch(_at(batch.obs, 0), batch.actions[:, 0], batch.rewards[:, 0], _at(batch.next_obs, 0),
+                  batch.dones[:, 0])
+    value_state, value_metrics = bcq._update(state.value, first)
+
+    # Planner: p(z(s_H) | z(s_0)) in the value's target-encoder space.
+    z_now = bcq.encode_shared(state.value, _at(batch.obs, 0), target=True)
+    z_goal = bcq.encode_shared(state.value, _at(batch.next_obs, h - 1), target=True)
+    z_now, z_goal = jax.lax.stop_gradient(z_now), jax.lax.stop_gradient(z_goal)
+
+    def planner_loss(params):
+        loss, recon, kl = planner.apply({"params": params}, z_goal, z_now, k_plan)
+        return loss, (recon, kl)
+
+    (loss_plan, (recon, kl)), grads = jax.value_and_grad(planner_loss, has_aux=True)(state.planner.params)
+    planner_state = state.planner.apply_gradients(grads=grads)
+
+    # Actor: goal-conditioned BC-RNN over the sequence, goal z(s_H) at every step.
+    actions = batch.actions.astype(jnp.float32)
+
+    def actor_loss(params):
+        feats = common.encode(encoder, params["encoder"], batch.obs, True, k_actor, None)  # (B, T, F)
+        goal = jnp.broadcast_to(z_goal[:, None, :], feats.shape[:2] + (fdim,))
+        pred, _ = actor.apply({"params": params["head"]}, jnp.concatenate([feats, goal], -1),
+                              actor.initial_carry(feats.shape[:1]))
+        return jnp.mean((pred - actions) ** 2)
+
+    loss_actor, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+    actor_state = state.actor.apply_gradients(grads=grads)
+
+    metrics = {f"value/{k}": v for k, v in value_metrics.items()}
+    metrics.update({"planner/loss": loss_plan, "planner/recon": recon, "planner/kl": kl,
+                    "actor/loss": loss_actor})
+    return state.replace(value=value_state, planner=planner_state, actor=actor_state, rng=rng), metrics
+
+
+update = jax.jit(_update)
+
+
+def plan(state: State, obs, key: jax.Array) -> jax.Array:
+    """Best of `num_subgoal_samples` cVAE subgoals by BCQ value, for a batch of obs -> (B, F)."""
+    c = state.config
+    fdim = _feature_dim(state.value)
+    _, planner, _ = _nets(c, state.obs_info, state.action_dim, fdim)
+    k_goal, k_value = jax.random.split(key)
+    z_now = bcq.encode_shared(state.value, obs, target=True)  # (B, F)
+    cond = jnp.broadcast_to(z_now[:, None, :], z_now.shape[:1] + (c.num_subgoal_samples, fdim))
+    goals = planner.apply({"params": state.planner.params}, cond, k_goal, method=ConditionalVAE.sample)
+    values = bcq.value_of_features(state.value, goals, k_value, target=True)  # (B, S)
+    best = jnp.argmax(values, axis=-1)
+    return jnp.take_along_axis(goals, best[:, None, None], axis=1)[:, 0]
+
+
+def initial_policy_state(state: State) -> PolicyState:
+    fdim = _feature_dim(state.value)
+    _, _, actor = _nets(state.config, state.obs_info, state.action_dim, fdim)
+    lstm = jax.tree.map(lambda x: x[0], actor.initial_carry((1,)))
+    return PolicyState(subgoal=jnp.zeros((fdim,)), lstm=lstm, step=jnp.zeros((), jnp.int32))
+
+
+def policy_step(state: State, obs, carry: PolicyState, key: jax.Array):
+    """One observation (no batch dim) + carry -> (action (A,), new carry)."""
+    c = state.config
+    fdim = _feature_dim(state.value)
+    encoder, _, actor = _nets(c, state.obs_info, state.action_dim, fdim)
+    batched = common.add_batch_dim(obs)
+    replan = carry.step % c.subgoal_update_interval == 0
+    subgoal = jax.lax.cond(replan, lambda: plan(state, batched, key)[0], lambda: carry.subgoal)
+    fresh = jax.tree.map(lambda x: x[0], actor.initial_carry((1,)))
+    lstm = jax.tree.map(lambda a, b: jnp.where(carry.step % c.rnn_horizon == 0, a, b), fresh, carry.lstm)
+    feats = common.encode(encoder, state.actor.params["encoder"], batched, False, key, None)  # (1, F)
+    x = jnp.concatenate([feats, subgoal[None]], -1)[:, None]  # (1, 1, F + G)
+    lstm_b = jax.tree.map(lambda v: v[None], lstm)
+    action, lstm_b = actor.apply({"params": state.actor.params["head"]}, x, lstm_b)
+    new_carry = PolicyState(subgoal=subgoal, lstm=jax.tree.map(lambda v: v[0], lstm_b), step=carry.step + 1)
+    return action[0, 0], new_carry
+
+
+act = policy_step  # IRIS's policy is recurrent: act(state, obs, carry, key) -> (action, carry)
