@@ -130,8 +130,11 @@ def _farthest_points(points: np.ndarray, k: int) -> np.ndarray:
     return points[chosen]
 
 
-def simplified_hull_planes(points: np.ndarray, max_planes: int) -> np.ndarray:
-    """Hull planes of `points`, at most `max_planes` of them (farthest-point vertex subsets)."""
+def simplified_hull_planes(points: np.ndarray, max_planes: int) -> tuple[np.ndarray, np.ndarray]:
+    """(hull planes of `points`, at most `max_planes` of them, the full hull's vertices).
+
+    Too many planes: re-hull a farthest-point subset of the hull's vertices.
+    """
     points = np.asarray(points, np.float64)
     try:
         hull = ConvexHull(points)
@@ -146,7 +149,7 @@ def simplified_hull_planes(points: np.ndarray, max_planes: int) -> np.ndarray:
         # A hull of k points in general position has at most 2k - 4 faces.
         k = min(k - 1, max(4, (max_planes + 4) // 2 if k > max_planes else k - 1))
         planes = _hull_planes(_farthest_points(verts, k))
-    return planes
+    return planes, verts
 
 
 def _material_rgb(m: mujoco.MjModel, geom: int) -> np.ndarray:
@@ -197,12 +200,12 @@ def _geom_planes(m: mujoco.MjModel, geom: int, cfg: ProxyConfig) -> tuple[np.nda
         else:  # capsule: hemispheres of radius size[0] at z = +-size[1]
             pts = unit * size[0] + np.sign(unit[:, 2:3] + 1e-12) * np.array([0.0, 0.0, size[1]])
             pts = np.concatenate([pts, unit * size[0] + [0, 0, size[1]], unit * size[0] - [0, 0, size[1]]])
-        return simplified_hull_planes(pts, cfg.max_planes), pts
+        return simplified_hull_planes(pts, cfg.max_planes)
     if gtype == _MESH:
         mesh = int(m.geom_dataid[geom])
         adr, num = int(m.mesh_vertadr[mesh]), int(m.mesh_vertnum[mesh])
         verts = np.asarray(m.mesh_vert[adr : adr + num], np.float64)  # already in the geom frame
-        return simplified_hull_planes(verts, cfg.max_planes), verts
+        return simplified_hull_planes(verts, cfg.max_planes)
     if gtype == _HFIELD:
         raise ValueError(f"geom {geom} is a height field, which the renderer does not support")
     return None
