@@ -6,8 +6,6 @@ pixel, sorted by depth, composited one Gaussian at a time with the Inria early s
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,25 +19,38 @@ H, W = 40, 48  # not multiples of 16: exercises the padded edge tiles
 BG = np.array([0.2, 0.4, 0.6])
 
 
-def random_scene(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
-    """Gaussians around the origin, a few behind the camera or off screen."""
+def camera_params(eye=(3.0, 0.4, 0.8)) -> dict[str, np.ndarray]:
+    k = np.array(intrinsics_from_fovy(50.0, H, W), np.float64)
+    k[0, 2] += 1.7  # off-centre principal point
+    w2c = np.array(look_at(jnp.array(eye), jnp.zeros(3)), np.float64)
+    return dict(K=k, world_to_cam=w2c)
+
+
+def random_scene(rng: np.random.Generator, n: int, cam=None) -> dict[str, np.ndarray]:
+    """Gaussians around the origin, some behind the camera or off screen; the last 5 are placed
+    in the camera frame to exercise the 0.99 alpha clamp and the transmittance stop (4 opaque
+    ones stacked in depth) and the Jacobian clamp (a wide one centred outside the view)."""
+    cam = camera_params() if cam is None else cam
     means = rng.normal(size=(n, 3)) * 0.6
     means[: n // 10] += np.array([6.0, 0.0, 0.0])  # behind the camera at x = 3
     means[n // 10 : n // 5] += np.array([0.0, 4.0, 0.0])  # off to the side
+    scales = np.exp(rng.normal(size=(n, 3)) * 0.5 - 2.7)
+    opacities = rng.uniform(0.05, 1.0, size=(n, 1))
+    k, w2c = cam["K"], cam["world_to_cam"]
+    p_cam = np.array(
+        [[0.1, 0.05, 2.6], [0.12, 0.04, 2.8], [0.08, 0.07, 3.0], [0.11, 0.06, 3.2], [2.4, 0.3, 2.0]]
+    )
+    p_cam[:, :2] *= p_cam[:, 2:] * (W / (2 * k[0, 0]))  # the last at x/z = 2.4 tan(fov_x/2)
+    means[-5:] = (p_cam - w2c[:3, 3]) @ w2c[:3, :3]
+    scales[-5:] = [[0.12, 0.12, 0.05]] * 4 + [[0.7, 0.3, 0.3]]
+    opacities[-5:] = [[0.999], [0.995], [1.0], [0.999], [0.6]]
     return dict(
         means=means,
         quats=rng.normal(size=(n, 4)),
-        scales=np.exp(rng.normal(size=(n, 3)) * 0.5 - 2.7),
+        scales=scales,
         colors=rng.uniform(size=(n, 3)),
-        opacities=rng.uniform(0.05, 1.0, size=(n, 1)),
+        opacities=opacities,
     )
-
-
-def camera_params(eye=(3.0, 0.4, 0.8)) -> dict[str, np.ndarray]:
-    k = np.asarray(intrinsics_from_fovy(50.0, H, W), np.float64)
-    k[0, 2] += 1.7  # off-centre principal point
-    w2c = np.asarray(look_at(jnp.array(eye), jnp.zeros(3)), np.float64)
-    return dict(K=k, world_to_cam=w2c)
 
 
 def to_jax(scene, cam, dtype):
@@ -113,10 +124,12 @@ def rel_err(a, b):
     return np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-12)
 
 
+# Selection only changes which slots are filled, so it is crossed with one compositor.
 VARIANTS = [
-    RasterConfig(compositor=c, selection=s, capacity=256)
-    for c in ("cumsum", "scan", "custom_vjp")
-    for s in ("sort", "top_k")
+    RasterConfig(compositor="cumsum"),
+    RasterConfig(compositor="scan"),
+    RasterConfig(compositor="custom_vjp", selection="sort"),
+    RasterConfig(compositor="custom_vjp", selection="top_k"),
 ]
 
 
@@ -159,9 +172,11 @@ GRAD_FIELDS = ("means", "quats", "scales", "colors", "opacities")
 
 def _loss_fn(cfg, weights):
     w_rgb, w_depth, w_alpha = weights
+    k = camera_params()["K"]
 
-    def loss(g, c):
-        out = render(g, c, jnp.asarray(BG), cfg)
+    def loss(g, w2c, bg):
+        cam = Camera(K=jnp.asarray(k), world_to_cam=w2c, height=H, width=W)
+        out = render(g, cam, bg, cfg)
         return (
             jnp.sum(out.rgb * w_rgb) + jnp.sum(out.depth * w_depth) + jnp.sum(out.alpha * w_alpha)
         )
@@ -169,58 +184,57 @@ def _loss_fn(cfg, weights):
     return loss
 
 
-@pytest.mark.parametrize("compositor", ["cumsum", "scan", "custom_vjp"])
-def test_gradients_match_central_differences(compositor):
+@pytest.fixture(scope="module")
+def fd_problem():
+    """A float64 scene, a random scalar loss of all outputs, and its central differences along
+    one random direction per input (the forward is shared by every compositor)."""
     rng = np.random.default_rng(1)
     scene = random_scene(rng, 24)
     scene["opacities"] = rng.uniform(0.3, 0.95, size=(24, 1))
     cam = camera_params()
+    with jax.enable_x64(True):
+        weights = tuple(jnp.asarray(rng.normal(size=s)) for s in ((H, W, 3), (H, W), (H, W)))
+        g, c = to_jax(scene, cam, jnp.float64)
+        args = (g, c.world_to_cam, jnp.asarray(BG))
+        loss = jax.jit(_loss_fn(RasterConfig(compositor="cumsum", capacity=64), weights))
+        eps = 1e-6
+        directions, fds = {}, {}
+        for field in GRAD_FIELDS + ("translation", "rotation", "background"):
+            if field in GRAD_FIELDS:
+                d = rng.normal(size=getattr(g, field).shape)
+                step = lambda e, d=d, field=field: (  # noqa: E731
+                    g.replace(**{field: getattr(g, field) + e * d}), args[1], args[2]
+                )
+            elif field == "background":
+                d = rng.normal(size=3)
+                step = lambda e, d=d: (g, args[1], args[2] + e * d)  # noqa: E731
+            else:
+                d = np.zeros((4, 4))
+                if field == "translation":
+                    d[:3, 3] = rng.normal(size=3)
+                else:
+                    d[:3, :3] = rng.normal(size=(3, 3))
+                step = lambda e, d=d: (g, args[1] + e * d, args[2])  # noqa: E731
+            directions[field] = d
+            fds[field] = float(loss(*step(eps)) - loss(*step(-eps))) / (2 * eps)
+    return weights, args, directions, fds
+
+
+@pytest.mark.parametrize("compositor", ["cumsum", "scan", "custom_vjp"])
+def test_gradients_match_central_differences(fd_problem, compositor):
+    weights, args, directions, fds = fd_problem
     cfg = RasterConfig(compositor=compositor, capacity=64)
     with jax.enable_x64(True):
-        weights = tuple(jnp.asarray(rng.normal(size=s)) for s in ((H, W, 3), (H, W), (H, W)))
-        loss = jax.jit(_loss_fn(cfg, weights))
-        g, c = to_jax(scene, cam, jnp.float64)
-        grads_g, grads_c = jax.jit(jax.grad(_loss_fn(cfg, weights), argnums=(0, 1)))(g, c)
-        eps = 1e-6
-        checks = [(f, getattr(g, f).shape) for f in GRAD_FIELDS] + [("translation", (3,))]
-        for field, shape in checks:
-            direction = rng.normal(size=shape)
-            if field == "translation":
-                d4 = np.zeros((4, 4))
-                d4[:3, 3] = direction
-                plus = dataclasses.replace(c, world_to_cam=c.world_to_cam + eps * d4)
-                minus = dataclasses.replace(c, world_to_cam=c.world_to_cam - eps * d4)
-                fd = (loss(g, plus) - loss(g, minus)) / (2 * eps)
-                analytic = np.sum(np.asarray(grads_c.world_to_cam) * d4)
-            else:
-                plus = g.replace(**{field: getattr(g, field) + eps * direction})
-                minus = g.replace(**{field: getattr(g, field) - eps * direction})
-                fd = (loss(plus, c) - loss(minus, c)) / (2 * eps)
-                analytic = np.sum(np.asarray(getattr(grads_g, field)) * direction)
-            assert abs(analytic) > 1e-3, field  # the loss depends on this field
-            assert abs(fd - analytic) <= 1e-5 * max(1.0, abs(analytic)), (field, fd, analytic)
-
-
-def test_gradient_wrt_camera_rotation_and_background():
-    rng = np.random.default_rng(2)
-    scene = random_scene(rng, 24)
-    cam = camera_params()
-    with jax.enable_x64(True):
-        weights = tuple(jnp.asarray(rng.normal(size=s)) for s in ((H, W, 3), (H, W), (H, W)))
-
-        def loss(w2c, bg):
-            g, c = to_jax(scene, cam, jnp.float64)
-            out = render(g, dataclasses.replace(c, world_to_cam=w2c), bg)
-            return jnp.sum(out.rgb * weights[0]) + jnp.sum(out.depth * weights[1])
-
-        w2c, bg = jnp.asarray(cam["world_to_cam"]), jnp.asarray(BG)
-        g_w2c, g_bg = jax.jit(jax.grad(loss, argnums=(0, 1)))(w2c, bg)
-        f = jax.jit(loss)
-        eps = 1e-6
-        d = np.zeros((4, 4))
-        d[:3, :3] = rng.normal(size=(3, 3))
-        fd = (f(w2c + eps * d, bg) - f(w2c - eps * d, bg)) / (2 * eps)
-        np.testing.assert_allclose(np.sum(np.asarray(g_w2c) * d), fd, rtol=1e-5)
-        db = rng.normal(size=3)
-        fd = (f(w2c, bg + eps * db) - f(w2c, bg - eps * db)) / (2 * eps)
-        np.testing.assert_allclose(np.sum(np.asarray(g_bg) * db), fd, rtol=1e-5)
+        grads = jax.jit(jax.grad(_loss_fn(cfg, weights), argnums=(0, 1, 2)))(*args)
+    g_gauss, g_w2c, g_bg = (jax.tree.map(np.asarray, x) for x in grads)
+    for field, d in directions.items():
+        if field in GRAD_FIELDS:
+            grad = getattr(g_gauss, field)
+        else:
+            grad = g_bg if field == "background" else g_w2c
+        analytic = float(np.sum(grad * d))
+        assert np.all(np.isfinite(grad)), field
+        assert abs(analytic) > 1e-3, field  # the loss really depends on this input
+        assert abs(fds[field] - analytic) <= 1e-5 * max(1.0, abs(analytic)), (
+            field, fds[field], analytic
+        )
