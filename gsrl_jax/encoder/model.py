@@ -1,0 +1,273 @@
+"""The generalizable Gaussian encoder G (paper Sec. IV-A) and its public function `encode`.
+
+    encode(params, images, cameras) -> Gaussians
+
+is a pure function of arrays: `params` is an `EncoderParams` pytree whose configuration is
+static metadata, so it can be closed over or passed through a user's own `jit`/`vmap`/`grad`.
+One call encodes one observation of V >= 1 views; batch it with `jax.vmap`.
+
+Pipeline per observation: Ex on every view -> depth (stereo against the nearest other global
+view when there is one, else the mono net; hand views always use the hand mono net) -> per-pixel
+Gaussians from the regressor -> a fixed, stratified choice of `num_gaussians` of them ->
+KNN-graph refinement.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from gsrl_jax.encoder.backbone import FeatureExtractor
+from gsrl_jax.encoder.depth import MonoDepthNet, StereoDepthNet, depth_from_logit
+from gsrl_jax.encoder.refiner import GaussianRefiner
+from gsrl_jax.encoder.regressor import GaussianRegressor, pixel_gaussians
+from gsrl_jax.types import Camera, Gaussians
+
+DEPTH_MODULES = ("extractor", "stereo", "mono", "hand_mono")  # stage 1 trains these
+GAUSSIAN_MODULES = ("regressor", "refiner")  # stage 2 trains these, depth frozen
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    """Architecture switches and sizes. Depth range comes from the training data."""
+
+    height: int = 128  # the issue's observation size
+    width: int = 128
+    depth_min: float = 0.05  # metres; set from the dataset (eq. 6's unit)
+    depth_max: float = 5.0  # metres; D_max = ln(depth_max / depth_min), eq. 6
+    num_depth_candidates: int = 32  # plane-sweep planes (MVSNet-style; our choice)
+    feature_dim: int = 64
+    feat_inp: bool = True  # False: the "w/o feat_inp" ablation (Table IV)
+    refine: bool = True  # False: the "w/o refine" ablation (Table IV)
+    knn_k: int = 16  # paper: K = 16
+    knn_chunk: int = 1024  # queries per chunk: bounds KNN memory to chunk * N distances
+    num_gaussians: int | None = 8192  # paper's RL setting (Table II); None keeps every pixel
+
+    def __post_init__(self):
+        if self.height % 16 or self.width % 16:
+            raise ValueError(f"image size must be divisible by 16, got {self.height}x{self.width}")
+        if not 0 < self.depth_min < self.depth_max:
+            raise ValueError(f"need 0 < depth_min < depth_max, got {self.depth_min}, {self.depth_max}")
+        if self.num_gaussians is not None and self.num_gaussians <= self.knn_k:
+            raise ValueError(f"num_gaussians={self.num_gaussians} must exceed knn_k={self.knn_k}")
+
+
+@struct.dataclass
+class EncoderParams:
+    """Network variables plus their (static) configuration."""
+
+    variables: dict
+    config: EncoderConfig = struct.field(pytree_node=False)
+
+
+class GaussianEncoderNet(nn.Module):
+    config: EncoderConfig
+
+    def setup(self):
+        c = self.config
+        self.extractor = FeatureExtractor(c.feature_dim)
+        self.stereo = StereoDepthNet(c.depth_min, c.depth_max, c.num_depth_candidates)
+        self.mono = MonoDepthNet(c.depth_min, c.depth_max)
+        self.hand_mono = MonoDepthNet(c.depth_min, c.depth_max)  # paper: a separate hand-camera net
+        self.regressor = GaussianRegressor(c.depth_min, c.depth_max, c.feat_inp)
+        self.refiner = GaussianRefiner(c.knn_k, c.knn_chunk)
+
+    def features(self, images):
+        return self.extractor(images)
+
+    def depth_logits(self, feats, images, cameras: Camera, is_hand: tuple[bool, ...]):
+        """(V, H, W) depth logits for every view (eq. 6 before the activation)."""
+        glob = [i for i, h in enumerate(is_hand) if not h]
+        hand = [i for i, h in enumerate(is_hand) if h]
+        out = [None] * len(is_hand)
+        if len(glob) >= 2:
+            g = np.asarray(glob)
+            cams = jax.tree.map(lambda a: a[g], cameras)
+            partner = nearest_other_view(cams)  # swapping s1/s2 gives both depth maps
+            pcams = jax.tree.map(lambda a: a[partner], cams)
+            logits = self.stereo(feats[g], feats[g][partner], cams, pcams, images[g])
+            for k, i in enumerate(glob):
+                out[i] = logits[k]
+        elif glob:
+            i = glob[0]
+            out[i] = self.mono(feats[i : i + 1], images[i : i + 1])[0]
+        if hand:
+            hd = np.asarray(hand)
+            logits = self.hand_mono(feats[hd], images[hd])
+            for k, i in enumerate(hand):
+                out[i] = logits[k]
+        return jnp.stack(out)
+
+    def gaussians(self, depth, feats, images, cameras: Camera):
+        """Per-view raw heads -> the selected, refined Gaussians and L_recon."""
+        c = self.config
+        v, h, w = depth.shape
+        raw = self.regressor(depth, feats, images)
+        total = v * h * w
+        n = total if c.num_gaussians is None else c.num_gaussians
+        spacing = float(np.sqrt(total / n))
+        per_view = jax.vmap(functools.partial(pixel_gaussians, spacing=spacing))(
+            raw, depth, images, cameras
+        )
+        flat = jax.tree.map(lambda a: a.reshape(total, a.shape[-1]), per_view)
+        if n < total:
+            flat = jax.tree.map(lambda a: a[stratified_indices(total, n)], flat)
+        if not c.refine:
+            return flat, jnp.zeros((), flat.means.dtype)
+        return self.refiner(flat)
+
+    def __call__(self, images, cameras: Camera, is_hand: tuple[bool, ...], depths=None):
+        feats = self.features(images)
+        pred = depth_from_logit(
+            self.depth_logits(feats, images, cameras, is_hand), self.config.depth_min,
+            self.config.depth_max,
+        )
+        depth = pred if depths is None else depths
+        g, recon = self.gaussians(jax.lax.stop_gradient(depth) if depths is not None else depth,
+                                  feats, images, cameras)
+        return g, {"depth": pred, "recon": recon}
+
+    def init_all(self, images, cameras):
+        """Touch every submodule so `init` creates all parameters (stereo, both monos, refiner)."""
+        feats = self.features(images)
+        v = images.shape[0]
+        self.depth_logits(feats, images, cameras, (False,) * v)
+        self.depth_logits(feats[:1], images[:1], jax.tree.map(lambda a: a[:1], cameras), (False,))
+        self.depth_logits(feats[:1], images[:1], jax.tree.map(lambda a: a[:1], cameras), (True,))
+        depth = jnp.full(images.shape[:-1], 0.5 * (self.config.depth_min + self.config.depth_max))
+        raw = self.regressor(depth, feats, images)
+        g = jax.vmap(pixel_gaussians)(raw, depth, images, cameras)
+        g = jax.tree.map(lambda a: a.reshape(-1, a.shape[-1]), g)
+        self.refiner(g)
+
+
+def nearest_other_view(cameras: Camera) -> jax.Array:
+    """(V,) index of each camera's nearest other camera: centre distance plus viewing-angle term.
+
+    The angle term (1 - cos of the optical axes, in metres via the mean centre distance) breaks
+    ties between equidistant cameras in favour of similar viewing directions.
+    """
+    pos = cameras.position
+    axis = cameras.world_to_cam[:, 2, :3]  # optical axis (camera z) in world coordinates
+    dist = jnp.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    angle = 1.0 - axis @ axis.T
+    cost = dist + jnp.mean(dist) * angle
+    cost = jnp.where(jnp.eye(pos.shape[0], dtype=bool), jnp.inf, cost)
+    return jnp.argmin(cost, axis=1)
+
+
+@functools.lru_cache(maxsize=64)
+def stratified_indices(total: int, n: int) -> np.ndarray:
+    """n of range(total): one random index in each of n equal strata (fixed seed).
+
+    Strata are contiguous runs of the row-major pixel order, so the kept Gaussians are spread
+    evenly over every view and every row (jittered sampling), yet the choice is a constant.
+    """
+    edges = np.floor(np.arange(n + 1) * (total / n)).astype(np.int64)
+    rng = np.random.default_rng(0)
+    return edges[:-1] + (rng.random(n) * (edges[1:] - edges[:-1])).astype(np.int64)
+
+
+def _as_float_images(images: jax.Array) -> jax.Array:
+    if images.dtype == jnp.uint8:
+        return images.astype(jnp.float32) / 255.0
+    return images
+
+
+def _check(images, cameras: Camera, config: EncoderConfig, is_hand):
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"images must be (V, H, W, 3), got shape {images.shape}")
+    v, h, w, _ = images.shape
+    if (h, w) != (cameras.height, cameras.width):
+        raise ValueError(f"images are {h}x{w} but cameras are {cameras.height}x{cameras.width}")
+    if h % 16 or w % 16:
+        raise ValueError(f"image size must be divisible by 16, got {h}x{w}")
+    if cameras.K.shape != (v, 3, 3):
+        raise ValueError(f"cameras must carry one K per view, shape ({v}, 3, 3); got {cameras.K.shape}")
+    is_hand = (False,) * v if is_hand is None else tuple(bool(b) for b in is_hand)
+    if len(is_hand) != v:
+        raise ValueError(f"is_hand has {len(is_hand)} entries for {v} views")
+    total = v * h * w
+    if config.num_gaussians is not None and config.num_gaussians > total:
+        raise ValueError(f"num_gaussians={config.num_gaussians} exceeds the {total} pixels given")
+    return is_hand
+
+
+def encode_with_aux(
+    params: EncoderParams, images: jax.Array, cameras: Camera,
+    is_hand: Sequence[bool] | None = None, depths: jax.Array | None = None,
+) -> tuple[Gaussians, dict]:
+    """`encode` plus {"depth": (V, H, W) predicted depth, "recon": L_recon}."""
+    is_hand = _check(images, cameras, params.config, is_hand)
+    net = GaussianEncoderNet(params.config)
+    return net.apply(params.variables, _as_float_images(images), cameras, is_hand, depths)
+
+
+def encode(
+    params: EncoderParams, images: jax.Array, cameras: Camera,
+    is_hand: Sequence[bool] | None = None, depths: jax.Array | None = None,
+) -> Gaussians:
+    """One observation -> its Gaussians (num_gaussians of them, or V*H*W if None).
+
+    images: (V, H, W, 3), uint8 or float in [0, 1]. cameras: a `Camera` with leading axis V.
+    is_hand: static per-view flags (hand cameras use the hand depth net); default all global.
+    depths: optional (V, H, W) real depth replacing the prediction (Table IV "real depth").
+    """
+    return encode_with_aux(params, images, cameras, is_hand, depths)[0]
+
+
+def init_params(key: jax.Array, config: EncoderConfig = EncoderConfig()) -> EncoderParams:
+    """Fresh parameters for every submodule, shapes from `config.height` x `config.width`."""
+    h, w = config.height, config.width
+    images = jnp.zeros((2, h, w, 3))
+    from gsrl_jax.camera import intrinsics_from_fovy, look_at
+
+    k = intrinsics_from_fovy(45.0, h, w)
+    cams = Camera(
+        K=jnp.stack([k, k]),
+        world_to_cam=jnp.stack([look_at(jnp.array([1.0, 0.0, 1.0]), jnp.zeros(3)),
+                                look_at(jnp.array([1.0, 0.3, 1.0]), jnp.zeros(3))]),
+        height=h, width=w,
+    )
+    # Threefry-keyed init compiles ~10x slower on the CPU than XLA's RngBitGenerator ("rbg"),
+    # so the user's key only seeds an rbg key for the initialisers.
+    seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
+    init = jax.jit(functools.partial(GaussianEncoderNet(config).init, method=GaussianEncoderNet.init_all))
+    variables = init(jax.random.key(seed, impl="rbg"), images, cams)
+    return EncoderParams(variables=variables, config=config)
+
+
+def subsample(gaussians: Gaussians, n: int, key: jax.Array) -> Gaussians:
+    """Exactly n Gaussians drawn uniformly (without replacement while n <= N, then repeating).
+
+    Works on (..., N, d) fields; the same indices are used along every leading axis, so vmap it
+    with split keys for independent draws per observation.
+    """
+    total = gaussians.num
+    if n <= 0:
+        raise ValueError(f"n must be positive, got {n}")
+    k1, k2 = jax.random.split(key)
+    idx = jax.random.permutation(k1, total)[: min(n, total)]
+    if n > total:
+        idx = jnp.concatenate([idx, jax.random.randint(k2, (n - total,), 0, total)])
+    return jax.tree.map(lambda a: jnp.take(a, idx, axis=-2), gaussians)
+
+
+class GaussianEncoder:
+    """Convenience holder: `GaussianEncoder(config).init(key)`, `.encode(params, images, cameras)`."""
+
+    def __init__(self, config: EncoderConfig = EncoderConfig()):
+        self.config = config
+
+    def init(self, key: jax.Array) -> EncoderParams:
+        return init_params(key, self.config)
+
+    encode = staticmethod(encode)
+    subsample = staticmethod(subsample)

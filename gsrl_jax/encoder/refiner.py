@@ -1,0 +1,115 @@
+"""Gaussian refinement: a KNN-graph autoencoder over the Gaussian centres (paper eq. 9).
+
+E_theta is FoldingNet-style (Yang et al. 2018): a per-point MLP on the point's properties and
+its local covariance, then two graph layers that max-pool edge features over the K = 16
+nearest neighbours, giving 128-d node features. D_theta is a 3-layer MLP back to (R, S, c, o).
+The decoder predicts a residual on the raw (pre-activation) properties, zero at
+initialisation, so refinement starts as the identity and L_recon (eq. 10) measures how far the
+smoothing moved each Gaussian.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from gsrl_jax.types import Gaussians
+
+_COLOR_EPS = 1e-3  # colours are carried as logits; keep pure black/white finite
+
+
+def knn_indices(points: jax.Array, k: int, chunk: int = 1024) -> jax.Array:
+    """(N, k) indices of each point's k nearest other points (squared Euclidean distance).
+
+    Queries are processed `chunk` at a time with `lax.map`, so peak memory is O(chunk * N)
+    instead of O(N^2); each chunk takes `lax.top_k` of the negated distances. A point is never
+    its own neighbour; ties go to the lower index (top_k's order).
+    """
+    n = points.shape[0]
+    if not 0 < k < n:
+        raise ValueError(f"knn needs 0 < k < number of points, got k={k}, N={n}")
+    chunk = min(chunk, n)
+    num_chunks = -(-n // chunk)
+    query_ids = jnp.minimum(jnp.arange(num_chunks * chunk), n - 1).reshape(num_chunks, chunk)
+
+    def one_chunk(ids):
+        diff = points[ids][:, None, :] - points[None, :, :]
+        d2 = jnp.sum(diff * diff, axis=-1)  # exact differences: no |a|^2 - 2ab + |b|^2 cancellation
+        d2 = jnp.where(ids[:, None] == jnp.arange(n)[None, :], jnp.inf, d2)
+        return jax.lax.top_k(-d2, k)[1]
+
+    idx = jax.lax.map(one_chunk, query_ids)
+    return idx.reshape(num_chunks * chunk, k)[:n]
+
+
+def raw_properties(g: Gaussians) -> jax.Array:
+    """(N, 11) unconstrained coordinates of (R, S, c, o): quat, log scale, colour and opacity logits."""
+    c = jnp.clip(g.colors, _COLOR_EPS, 1 - _COLOR_EPS)
+    o = jnp.clip(g.opacities, _COLOR_EPS, 1 - _COLOR_EPS)
+    return jnp.concatenate(
+        [g.quats, jnp.log(g.scales), jnp.log(c) - jnp.log1p(-c), jnp.log(o) - jnp.log1p(-o)], axis=-1
+    )
+
+
+def from_raw_properties(means: jax.Array, raw: jax.Array) -> Gaussians:
+    quats = raw[:, 0:4]
+    quats = quats * jax.lax.rsqrt(jnp.sum(quats * quats, axis=-1, keepdims=True) + 1e-12)
+    return Gaussians(
+        means=means,
+        quats=quats,
+        scales=jnp.exp(jnp.clip(raw[:, 4:7], -20.0, 5.0)),
+        colors=jax.nn.sigmoid(raw[:, 7:10]),
+        opacities=jax.nn.sigmoid(raw[:, 10:11]),
+    )
+
+
+class _EdgeLayer(nn.Module):
+    """h_i' = max_j MLP([h_i, h_j - h_i, x_j - x_i]) over the KNN graph."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, h: jax.Array, rel: jax.Array, nbrs: jax.Array) -> jax.Array:
+        h_j = h[nbrs]  # (N, K, C)
+        h_i = jnp.broadcast_to(h[:, None, :], h_j.shape)
+        e = jnp.concatenate([h_i, h_j - h_i, rel], axis=-1)
+        e = nn.gelu(nn.Dense(self.features)(e))
+        e = nn.Dense(self.features)(e)
+        return nn.gelu(jnp.max(e, axis=1))
+
+
+class GaussianRefiner(nn.Module):
+    """(Gaussians with N centres) -> (refined Gaussians, L_recon). Batch with jax.vmap."""
+
+    k: int = 16  # paper: K = 16
+    chunk: int = 1024
+    node_features: int = 128  # paper: 128-d node features
+
+    @nn.compact
+    def __call__(self, g: Gaussians) -> tuple[Gaussians, jax.Array]:
+        x = jax.lax.stop_gradient(g.means)  # the graph is built on fixed (frozen-depth) centres
+        nbrs = knn_indices(x, self.k, self.chunk)
+        offsets = x[nbrs] - x[:, None, :]  # (N, K, 3)
+        # Local length unit: mean neighbour distance, so the graph is scale-free.
+        unit = jnp.mean(jnp.sqrt(jnp.sum(offsets * offsets, -1) + 1e-12), axis=1) + 1e-9
+        rel = offsets / unit[:, None, None]
+        cov = jnp.einsum("nki,nkj->nij", rel, rel) / self.k  # FoldingNet's local covariance
+        raw = raw_properties(g)
+        # Scale enters relative to the neighbour spacing (scale-free); the rest as is.
+        inp = raw.at[:, 4:7].add(-jnp.log(unit)[:, None])
+        h = jnp.concatenate([inp, cov.reshape(-1, 9)], axis=-1)
+        h = nn.gelu(nn.Dense(64)(h))
+        h = _EdgeLayer(64)(h, rel, nbrs)
+        h = _EdgeLayer(self.node_features)(h, rel, nbrs)
+        # Decoder D_theta: three layers back to the 11 raw properties (as a residual).
+        y = nn.gelu(nn.Dense(128)(h))
+        y = nn.gelu(nn.Dense(64)(y))
+        delta = nn.Dense(raw.shape[-1], kernel_init=nn.initializers.zeros)(y)
+        refined_raw = raw + delta
+        refined = from_raw_properties(g.means, refined_raw)
+        # L_recon = ||D(E(G)) - G||^2 on the activated properties, target held fixed.
+        recon = jnp.mean(
+            jnp.sum((refined.features()[:, 3:] - jax.lax.stop_gradient(g.features()[:, 3:])) ** 2, -1)
+        )
+        return refined, recon
