@@ -1,0 +1,196 @@
+"""Encoder numeric kernels against float64 numpy references: plane-sweep warp, unprojection,
+KNN, head activations, view pairing and subsampling. No network is built here."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gsrl_jax.camera import intrinsics_from_fovy, look_at, project, unproject_depth
+from gsrl_jax.encoder.cost_volume import (
+    correlation_volume, depth_candidates, plane_sweep_warp, scale_camera,
+)
+from gsrl_jax.encoder.model import nearest_other_view, stratified_indices, subsample
+from gsrl_jax.encoder.refiner import from_raw_properties, knn_indices
+from gsrl_jax.encoder.regressor import opacity_activation, quats_activation, scales_activation
+from gsrl_jax.types import Camera, Gaussians
+
+
+def _camera(eye, target, h=24, w=32, fovy=50.0):
+    return Camera(K=intrinsics_from_fovy(fovy, h, w), world_to_cam=look_at(jnp.array(eye), jnp.array(target)),
+                  height=h, width=w)
+
+
+def _affine_texture(points):
+    """Colour affine in world coordinates: bilinear interpolation reproduces it exactly
+    wherever the image of a plane is itself affine in (u, v)."""
+    a = np.array([[0.7, -0.3, 0.2], [0.1, 0.5, -0.4], [-0.2, 0.3, 0.6]])
+    return points @ a.T + np.array([0.1, 0.2, 0.3])
+
+
+def _np_plane_image(cam: Camera, plane_depth_ref: float, cam_ref: Camera):
+    """float64 image of the plane z_ref = d (fronto-parallel to cam_ref) seen by `cam`."""
+    K = np.asarray(cam.K, np.float64)
+    w2c = np.asarray(cam.world_to_cam, np.float64)
+    c2w = np.linalg.inv(w2c)
+    ref_w2c = np.asarray(cam_ref.world_to_cam, np.float64)
+    j, i = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    rays = np.stack([j, i, np.ones_like(j)], -1) @ np.linalg.inv(K).T @ c2w[:3, :3].T
+    o = c2w[:3, 3]
+    n, c = ref_w2c[2, :3], ref_w2c[2, 3]  # plane: n . X + c = d
+    t = (plane_depth_ref - c - n @ o) / (rays @ n)
+    return _affine_texture(o + t[..., None] * rays)
+
+
+def test_plane_sweep_warp_exact_for_fronto_parallel_plane():
+    # Rectified pair: same orientation, baseline along the camera x axis, so the plane is
+    # fronto-parallel in both views and the source image is affine in (u, v).
+    ref = _camera([0.0, 0.0, 2.0], [0.0, 0.001, 0.0])
+    shift = np.asarray(ref.cam_to_world)[:3, 0] * 0.15  # camera-x direction in world
+    src = Camera(K=ref.K, world_to_cam=ref.world_to_cam.at[:3, 3].add(-ref.world_to_cam[:3, :3] @ jnp.asarray(shift)),
+                 height=ref.height, width=ref.width)
+    d_true = 1.7
+    ref_img = _np_plane_image(ref, d_true, ref)
+    src_img = jnp.asarray(_np_plane_image(src, d_true, ref), jnp.float32)
+    depths = jnp.array([1.2, d_true, 2.4], jnp.float32)
+    warped, valid = plane_sweep_warp(src_img, ref, src, depths)
+    valid = np.asarray(valid[1])
+    assert valid.mean() > 0.5
+    np.testing.assert_allclose(np.asarray(warped[1])[valid], ref_img[valid], atol=2e-5)
+    # The wrong planes must not match: the test can fail.
+    for k in (0, 2):
+        vk = np.asarray(valid & np.asarray(plane_sweep_warp(src_img, ref, src, depths)[1][k]))
+        assert np.abs(np.asarray(warped[k])[vk] - ref_img[vk]).max() > 1e-2
+
+
+def _np_warp(src_img, cam_ref, cam_src, depths):
+    K_r, K_s = (np.asarray(c.K, np.float64) for c in (cam_ref, cam_src))
+    rel = np.asarray(cam_src.world_to_cam, np.float64) @ np.linalg.inv(np.asarray(cam_ref.world_to_cam, np.float64))
+    j, i = np.meshgrid(np.arange(cam_ref.width) + 0.5, np.arange(cam_ref.height) + 0.5)
+    rays = np.stack([j, i, np.ones_like(j)], -1) @ np.linalg.inv(K_r).T
+    out = []
+    h, w = src_img.shape[:2]
+    for d in depths:
+        p = d * rays @ rel[:3, :3].T + rel[:3, 3]
+        uv = (p @ K_s.T)[..., :2] / p[..., 2:3]
+        x, y = uv[..., 0] - 0.5, uv[..., 1] - 0.5
+        ok = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1) & (p[..., 2] > 0)
+        x0 = np.clip(np.floor(x), 0, w - 2).astype(int)
+        y0 = np.clip(np.floor(y), 0, h - 2).astype(int)
+        fx, fy = (np.clip(x, 0, w - 1) - x0)[..., None], (np.clip(y, 0, h - 1) - y0)[..., None]
+        val = ((src_img[y0, x0] * (1 - fx) + src_img[y0, x0 + 1] * fx) * (1 - fy)
+               + (src_img[y0 + 1, x0] * (1 - fx) + src_img[y0 + 1, x0 + 1] * fx) * fy)
+        out.append(np.where(ok[..., None], val, 0.0))
+    return np.stack(out)
+
+
+def test_plane_sweep_warp_matches_float64_reference_general_pose():
+    ref = _camera([1.0, 0.2, 0.9], [0.0, 0.0, 0.0])
+    src = _camera([0.8, -0.4, 1.1], [0.05, 0.0, 0.0])
+    rng = np.random.default_rng(0)
+    src_img = rng.uniform(size=(src.height, src.width, 5))
+    depths = np.asarray(depth_candidates(0.5, 3.0, 7), np.float64)
+    got, _ = plane_sweep_warp(jnp.asarray(src_img, jnp.float32), ref, src, jnp.asarray(depths, jnp.float32))
+    want = _np_warp(src_img, ref, src, depths)
+    assert (np.abs(want).sum(-1) > 0).mean() > 0.3
+    # float32 coordinates: a uv error of ~1e-5 px moves a bilinear value by at most ~1e-4.
+    np.testing.assert_allclose(np.asarray(got), want, atol=2e-3)
+    assert np.mean(np.abs(np.asarray(got) - want)) < 1e-4
+
+
+def test_correlation_peaks_at_true_plane_and_scale_camera():
+    ref = _camera([0.0, 0.0, 2.0], [0.0, 0.001, 0.0], h=32, w=32)
+    shift = np.asarray(ref.cam_to_world)[:3, 0] * 0.3
+    src = Camera(K=ref.K, world_to_cam=ref.world_to_cam.at[:3, 3].add(-ref.world_to_cam[:3, :3] @ jnp.asarray(shift)),
+                 height=32, width=32)
+    feat_fn = lambda img: np.concatenate([img, np.sin(17 * img), np.cos(11 * img)], -1)  # noqa: E731
+    d_true = 1.5
+    depths = depth_candidates(0.8, 3.0, 16)
+    k_true = int(np.argmin(np.abs(np.asarray(depths) - d_true)))
+    depths = depths.at[k_true].set(d_true)
+    f_ref = jnp.asarray(feat_fn(_np_plane_image(ref, d_true, ref) * 5), jnp.float32)
+    f_src = jnp.asarray(feat_fn(_np_plane_image(src, d_true, ref) * 5), jnp.float32)
+    cost = correlation_volume(f_ref, f_src, ref, src, depths)
+    centre = np.asarray(cost)[8:24, 12:28]  # columns that stay in view of the source camera
+    assert (np.argmax(centre, axis=-1) == k_true).mean() > 0.95
+    small = scale_camera(ref, 8, 8)
+    # A world point lands at 1/4 of its full-resolution image coordinates.
+    x = jnp.array([[0.1, -0.2, 0.0]])
+    np.testing.assert_allclose(project(x, small)[0], project(x, ref)[0] / 4, rtol=1e-6)
+
+
+def test_unprojection_inverts_projection():
+    cam = _camera([0.9, -0.5, 1.2], [0.0, 0.1, 0.0], h=12, w=20)
+    rng = np.random.default_rng(2)
+    depth = jnp.asarray(rng.uniform(0.3, 3.0, (12, 20)), jnp.float32)
+    pts = unproject_depth(depth, cam)
+    uv, z = project(pts, cam)
+    j, i = np.meshgrid(np.arange(20) + 0.5, np.arange(12) + 0.5)
+    np.testing.assert_allclose(uv, np.stack([j, i], -1), atol=2e-4)
+    np.testing.assert_allclose(z, depth, rtol=1e-5)
+    # float64 reference of eq. 7: X = P D K^-1 u.
+    K = np.asarray(cam.K, np.float64)
+    c2w = np.linalg.inv(np.asarray(cam.world_to_cam, np.float64))
+    p_cam = np.stack([j, i, np.ones_like(j)], -1) @ np.linalg.inv(K).T * np.asarray(depth, np.float64)[..., None]
+    np.testing.assert_allclose(pts, p_cam @ c2w[:3, :3].T + c2w[:3, 3], atol=1e-5)
+
+
+@pytest.mark.parametrize("n,k,chunk", [(300, 16, 64), (50, 5, 1024), (17, 16, 4)])
+def test_knn_equals_brute_force(n, k, chunk):
+    rng = np.random.default_rng(n)
+    pts = rng.normal(size=(n, 3))
+    got = np.asarray(knn_indices(jnp.asarray(pts, jnp.float32), k, chunk))
+    d2 = ((pts[:, None] - pts[None]) ** 2).sum(-1)
+    np.fill_diagonal(d2, np.inf)
+    want = np.argsort(d2, axis=1)[:, :k]
+    assert got.shape == (n, k)
+    np.testing.assert_array_equal(np.sort(got, 1), np.sort(want, 1))
+    assert not np.any(got == np.arange(n)[:, None])
+
+
+def test_knn_rejects_bad_k():
+    with pytest.raises(ValueError, match="k=16"):
+        knn_indices(jnp.zeros((10, 3)), 16)
+
+
+def test_head_activations_keep_quats_unit_scales_positive():
+    rng = np.random.default_rng(3)
+    raw = jnp.asarray(rng.normal(size=(64, 4)) * np.array([1e-3, 1.0, 1e3, 10.0]), jnp.float32)
+    q = quats_activation(raw)
+    np.testing.assert_allclose(jnp.linalg.norm(q, axis=-1), 1.0, rtol=1e-5)
+    log_s = jnp.asarray(rng.normal(size=(64, 3)) * 100, jnp.float32)  # extreme raw outputs
+    s = scales_activation(log_s, jnp.full((64,), 0.01))
+    assert bool(jnp.all(s > 0)) and bool(jnp.all(jnp.isfinite(s)))
+    o = opacity_activation(jnp.asarray(rng.normal(size=(64, 1)) * 5, jnp.float32))
+    assert bool(jnp.all((o >= 0) & (o <= 1)))
+    # The refiner's decoder activations too.
+    g = from_raw_properties(jnp.zeros((64, 3)), jnp.asarray(rng.normal(size=(64, 11)) * 50, jnp.float32))
+    np.testing.assert_allclose(jnp.linalg.norm(g.quats, axis=-1), 1.0, rtol=1e-5)
+    assert bool(jnp.all(g.scales > 0)) and bool(jnp.all((g.colors >= 0) & (g.colors <= 1)))
+
+
+def test_nearest_other_view():
+    eyes = [[1.0, 0.0, 1.0], [1.0, 0.2, 1.0], [1.0, 0.5, 1.0], [-1.0, 0.0, 1.0]]
+    w2c = jnp.stack([look_at(jnp.array(e), jnp.zeros(3)) for e in eyes])
+    cams = Camera(K=jnp.stack([intrinsics_from_fovy(45.0, 8, 8)] * 4), world_to_cam=w2c, height=8, width=8)
+    np.testing.assert_array_equal(nearest_other_view(cams), [1, 0, 1, 0])
+
+
+def test_stratified_indices_and_subsample_exact_n():
+    idx = stratified_indices(1000, 256)
+    assert idx.shape == (256,) and len(np.unique(idx)) == 256 and idx.min() >= 0 and idx.max() < 1000
+    n = 40
+    g = Gaussians(means=jnp.arange(n * 3.0).reshape(n, 3), quats=jnp.ones((n, 4)) / 2,
+                  scales=jnp.ones((n, 3)), colors=jnp.ones((n, 3)) / 2, opacities=jnp.ones((n, 1)))
+    key = jax.random.PRNGKey(0)
+    for m in (1, 25, 40, 100):
+        out = subsample(g, m, key)
+        assert out.means.shape == (m, 3) and out.opacities.shape == (m, 1)
+        rows = np.asarray(out.means[:, 0] / 3).astype(int)
+        np.testing.assert_array_equal(np.asarray(out.means), np.asarray(g.means)[rows])
+        if m <= n:
+            assert len(np.unique(rows)) == m
+    batched = jax.vmap(lambda k: subsample(g, 8, k))(jax.random.split(key, 3))
+    assert batched.means.shape == (3, 8, 3)
+    with pytest.raises(ValueError):
+        subsample(g, 0, key)
