@@ -11,8 +11,9 @@ import pytest
 from gsrl_jax.sim import build
 from gsrl_jax.sim.env import make_env
 
-PORTED = [t for t in build.TASKS if t in build.TASK_SPECS]
+PORTED = ["lift", "can", "square", "transport"]
 OBS_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "robot0_joint_pos", "object"]
+TWO_ARM_KEYS = ["robot1_eef_pos", "robot1_eef_quat", "robot1_gripper_qpos", "robot1_joint_pos"]
 
 
 @pytest.fixture(scope="module", params=PORTED)
@@ -25,21 +26,55 @@ def task_pair(request):
     rs.close()
 
 
-def _perturbed_states(task, rs, rng, n):
-    """robosuite states around its reset, with objects moved so that some states succeed."""
+# The moved object's joint, and where it must go for success (robosuite world frame).
+def _goal(task, sim):
+    if task == "lift":
+        adr = sim.model.get_joint_qpos_addr("cube_joint0")[0]
+        return adr, sim.data.qpos[adr : adr + 3] + [0.0, 0.0, 0.2]
+    if task == "can":
+        adr = sim.model.get_joint_qpos_addr("Can_joint0")[0]
+        return adr, np.array([0.1 + 0.0975, 0.28 + 0.1225, 0.85])  # quarter 3 of bin2
+    if task == "square":
+        adr = sim.model.get_joint_qpos_addr("SquareNut_joint0")[0]
+        peg = sim.data.body_xpos[sim.model.body_name2id("peg1")]
+        return adr, np.array([peg[0], peg[1], 0.83])
+    raise AssertionError(task)
+
+
+def _transport_states(rs, rng, n):
+    """Payload on the target bin's floor and trash on the trash bin's floor, or not."""
     sim = rs.sim
     base = sim.get_state().flatten()
     states = []
     for i in range(n):
         flat = base.copy()
-        nq = sim.model.nq
-        qpos = flat[1 : 1 + nq]
+        qpos = flat[1 : 1 + sim.model.nq]
         qpos[:7] += rng.normal(0.0, 0.2, 7)
-        if task == "lift":
-            adr = sim.model.get_joint_qpos_addr("cube_joint0")[0]
-            qpos[adr : adr + 3] += [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), [0.0, 0.2][i % 2] * rng.uniform()]
-            quat = rng.normal(size=4)
-            qpos[adr + 3 : adr + 7] = quat / np.linalg.norm(quat)
+        for obj, bin_geom, lift in (("payload", "transport_target_bin_base", 0.012), ("trash", "transport_trash_bin_base", 0.02)):
+            adr = sim.model.get_joint_qpos_addr(f"{obj}_joint0")[0]
+            if i % 3:  # two thirds of the states put this object on its bin floor
+                floor = sim.data.geom_xpos[sim.model.geom_name2id(bin_geom)]
+                qpos[adr : adr + 3] = floor + [rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), lift]
+        states.append(flat)
+    return states
+
+
+def _perturbed_states(task, rs, rng, n):
+    """robosuite states around its reset; every other one has the object at its goal."""
+    if task == "transport":
+        return _transport_states(rs, rng, n)
+    sim = rs.sim
+    base = sim.get_state().flatten()
+    adr, goal = _goal(task, sim)
+    states = []
+    for i in range(n):
+        flat = base.copy()
+        qpos = flat[1 : 1 + sim.model.nq]
+        qpos[:7] += rng.normal(0.0, 0.2, 7)
+        start = qpos[adr : adr + 3].copy()
+        qpos[adr : adr + 3] = (goal if i % 2 else start) + rng.uniform(-0.01, 0.01, 3)
+        quat = rng.normal(size=4)
+        qpos[adr + 3 : adr + 7] = quat / np.linalg.norm(quat)
         states.append(flat)
     return states
 
@@ -51,6 +86,8 @@ def test_success_reward_observations_match_robosuite(task_pair):
     for flat in _perturbed_states(task, rs, rng, 24):
         rs.sim.set_state_from_flattened(flat)
         rs.sim.forward()
+        # twice: robosuite's relative-pose observables read the previous update's object pose
+        rs._get_observations(force_update=True)
         expected_obs = rs._get_observations(force_update=True)
         expected_obs["object"] = expected_obs["object-state"]
         state = from_flat(jnp.asarray(flat, jnp.float32))
@@ -58,7 +95,7 @@ def test_success_reward_observations_match_robosuite(task_pair):
         n_success += success
         assert bool(state.success) == success
         assert float(state.reward) == pytest.approx(rs.reward(None), abs=1e-6)
-        for key in OBS_KEYS:
+        for key in OBS_KEYS + (TWO_ARM_KEYS if task == "transport" else []):
             np.testing.assert_allclose(np.asarray(state.obs[key]), expected_obs[key], atol=2e-5, err_msg=key)
         np.testing.assert_allclose(np.asarray(env.flat_state(state)), flat, atol=1e-6)
     assert 0 < n_success < 24  # both outcomes were checked
@@ -75,12 +112,52 @@ def test_reset_distribution_matches_robosuite_samplers(task_pair):
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 256))
     qpos = np.asarray(states.data.qpos)
     meta = env.meta
-    init = np.array(meta["init_qpos"][0])
-    noise = qpos[:, :7] - init
-    assert 0.015 < noise.std() < 0.025  # robosuite "default" initialization noise, 0.02 rad
-    np.testing.assert_allclose(qpos[:, 7:9], np.broadcast_to(meta["gripper_init_qpos"][0], (256, 2)), atol=1e-6)
+    for i, robot in enumerate(env.robots):
+        noise = qpos[:, robot.arm_qpos] - np.array(meta["init_qpos"][i])
+        assert 0.015 < noise.std() < 0.025  # robosuite "default" initialization noise, 0.02 rad
+        grip = np.broadcast_to(meta["gripper_init_qpos"][i], (256, 2))
+        np.testing.assert_allclose(qpos[:, robot.gripper_qpos], grip, atol=1e-6)
     assert not np.asarray(states.success).any()
     assert (np.asarray(states.info["step"]) == 0).all()
+    if task == "can":
+        adr = rs.sim.model.get_joint_qpos_addr("Can_joint0")[0]
+        can = qpos[:, adr : adr + 7]
+        r = meta["objects"]["Can"]["horizontal_radius"]
+        lo = np.array([0.1 - 0.145 + r, -0.25 - 0.195 + r])
+        assert (can[:, :2] >= lo - 1e-6).all() and (can[:, :2] <= lo + 2 * np.array([0.145 - r, 0.195 - r]) + 1e-6).all()
+        assert can[:, 0].std() > 0.03 and can[:, 1].std() > 0.05
+        for other in ("Milk", "Bread", "Cereal"):
+            adr = rs.sim.model.get_joint_qpos_addr(f"{other}_joint0")[0]
+            np.testing.assert_allclose(qpos[:, adr : adr + 3], 10.0)  # parked as clear_objects does
+    if task == "square":
+        adr = rs.sim.model.get_joint_qpos_addr("SquareNut_joint0")[0]
+        nut = qpos[:, adr : adr + 3]
+        assert (nut[:, 0] >= -0.115 - 1e-6).all() and (nut[:, 0] <= -0.11 + 1e-6).all()
+        assert (nut[:, 1] >= 0.11 - 1e-6).all() and (nut[:, 1] <= 0.225 + 1e-6).all()
+    if task == "transport":
+        # lid on the start bin, payload in it, trash in the target bin (robosuite _reset_internal)
+        adr = {k: rs.sim.model.get_joint_qpos_addr(j)[0] for k, j in [
+            ("start", "transport_start_bin_joint0"), ("lid", "transport_start_bin_lid_joint0"),
+            ("payload", "payload_joint0"), ("target", "transport_target_bin_joint0"), ("trash", "trash_joint0")]}
+        xy = lambda k: qpos[:, adr[k] : adr[k] + 2]
+        np.testing.assert_allclose(xy("lid"), xy("start"), atol=1e-6)
+        np.testing.assert_allclose(xy("payload"), xy("start"), atol=1e-6)
+        np.testing.assert_allclose(xy("trash"), xy("target"), atol=1e-6)
+        assert np.abs(xy("start") - [0.2, -0.45]).max() <= 0.005 + 1e-6
+        assert np.abs(xy("target") - [0.0, 0.45]).max() <= 0.005 + 1e-6
+        # payload orientation: robosuite's draws lie on our sampler's one-parameter family
+        from gsrl_jax.sim.tasks import common
+
+        init = jnp.asarray(meta["transport"]["objects"]["payload"]["init_quat"])
+        grid = np.linspace(np.pi / 3, 2 * np.pi / 3, 2001)
+        family = np.stack([np.asarray(common.robosuite_quat_multiply(common.z_rotation_quat(a, "y"), init)) for a in grid[::40]])
+        ours = qpos[:, adr["payload"] + 3 : adr["payload"] + 7]
+        assert np.abs(ours[:, None, :] - family[None]).sum(-1).min(axis=1).max() < 0.05
+        for seed in range(3):
+            np.random.seed(seed)
+            rs.reset()
+            q = rs.sim.data.qpos[adr["payload"] + 3 : adr["payload"] + 7]
+            assert np.abs(family - q).sum(-1).min() < 0.05
     if task == "lift":
         adr = rs.sim.model.get_joint_qpos_addr("cube_joint0")[0]
         cube = qpos[:, adr : adr + 7]

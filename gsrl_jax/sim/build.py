@@ -38,25 +38,41 @@ from gsrl_jax.io_utils import atomic_path, atomic_write_text, cache_dir
 TASKS = ("lift", "can", "square", "transport")
 
 # Bump when any patch below changes, so stale cached models are rebuilt.
-BUILD_VERSION = 1
+BUILD_VERSION = 4
 
 # Solver iterations for MJX (robosuite: 100 / 50). 10 measured sufficient in ../shared/DESIGN.md.
 SOLVER_ITERATIONS = 10
 LS_ITERATIONS = 10
 
-# Category bits. Pairs that collide: object-{object, static, ground, gripper}, gripper-static.
-_STATIC, _OBJECT, _GRIPPER, _GROUND = 1, 2, 4, 8
-_BITS = {
-    # category: (contype, conaffinity)
-    "static": (_STATIC, 0),
-    "ground": (_GROUND, 0),
-    "object": (_OBJECT, _STATIC | _OBJECT | _GRIPPER | _GROUND),
-    "gripper": (_GRIPPER, _STATIC),
+# Which collision categories touch (symmetric); anything not in a category is out of collision
+# (arm links, mount, pedestal). Bin walls touch only objects and the lid, so the gripper
+# passes through bin walls (robosuite: it collides); that keeps MJX's static pair list short.
+PARTNERS = {
+    "ground": {"object"},
+    "static": {"object", "gripper", "lid", "container"},  # tables, bin floors, pegs
+    "wall": {"object", "lid"},  # bin walls
+    "container": {"static", "object", "gripper", "lid"},  # floors of Transport's free bins
+    "object": {"ground", "static", "wall", "container", "object", "gripper", "lid"},
+    "gripper": {"static", "container", "object", "lid"},
+    "lid": {"static", "wall", "container", "object", "gripper"},
 }
+_BIT = {name: 1 << i for i, name in enumerate(PARTNERS)}
+
+
+def category_bits(category: str) -> tuple[int, int]:
+    """(contype, conaffinity): own bit, and the bits of every partner category."""
+    affinity = 0
+    for partner in PARTNERS[category]:
+        affinity |= _BIT[partner]
+    return _BIT[category], affinity
+
+
+# Colliding object meshes get at most this many convex-hull vertices (MJX collision cost
+# grows with hull size; MuJoCo's default is unlimited). Visual meshes are untouched.
+OBJECT_MAX_HULL_VERT = 64
 
 # Gripper collision geoms robosuite's Panda gripper defines (finger meshes, fingertip pads, hand).
 _GRIPPER_GEOMS = [r"gripper\d_right_(hand|finger1|finger2|finger1_pad|finger2_pad)_collision"]
-
 
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
@@ -66,7 +82,10 @@ class TaskSpec:
     num_robots: int
     camera_names: tuple[str, ...]  # robomimic's cameras for the task
     horizon: int  # robomimic evaluation horizon
-    collision: dict[str, list[str]]  # category -> regexes over geom names (full match)
+    collision: dict[str, list[str]]  # category -> regexes over geom names, or "@" + body name regex
+    # bodies robosuite parks out of the scene (single-object modes): out of collision and
+    # gravity-compensated, so that they stay parked instead of falling forever
+    parked_bodies: tuple[str, ...] = ()
     extra_kwargs: dict = dataclasses.field(default_factory=dict)
 
 
@@ -84,9 +103,58 @@ TASK_SPECS: dict[str, TaskSpec] = {
             "gripper": _GRIPPER_GEOMS,
         },
     ),
+    "can": TaskSpec(
+        env_name="PickPlaceCan",
+        num_robots=1,
+        camera_names=("agentview", "robot0_eye_in_hand"),
+        horizon=400,
+        collision={
+            "ground": ["floor"],
+            "static": ["@bin1[0]", "@bin2[0]"],  # bin floors (unnamed; first colliding geom)
+            "wall": ["@bin1", "@bin2"],
+            "object": ["Can_g0"],
+            "gripper": _GRIPPER_GEOMS,
+        },
+        # single_object_mode=2 parks the milk, bread and cereal at (10, 10, 10)
+        parked_bodies=("Milk_main", "Bread_main", "Cereal_main"),
+    ),
+    "square": TaskSpec(
+        env_name="NutAssemblySquare",
+        num_robots=1,
+        camera_names=("agentview", "robot0_eye_in_hand"),
+        horizon=400,
+        collision={
+            "ground": ["floor"],
+            "static": ["table_collision", "@peg1", "@peg2"],
+            "object": [r"SquareNut_g\d"],
+            "gripper": _GRIPPER_GEOMS,
+        },
+        parked_bodies=("RoundNut_main",),  # single_object_mode=2 parks the round nut
+    ),
+    "transport": TaskSpec(
+        env_name="TwoArmTransport",
+        num_robots=2,
+        camera_names=("shouldercamera0", "shouldercamera1", "robot0_eye_in_hand", "robot1_eye_in_hand"),
+        horizon=700,
+        collision={
+            "ground": ["floor"],
+            "static": ["table0_collision", "table1_collision"],
+            "object": [r"payload_(handle|head|neck|face|claw)", "trash_g0"],
+            "container": [r"transport_(start|target|trash)_bin_base"],
+            "wall": [r"transport_(start|target|trash)_bin_wall\d"],
+            "lid": [r"transport_start_bin_lid_(top|handle)"],
+            "gripper": _GRIPPER_GEOMS,
+        },
+    ),
 }
 
-CYLINDERS_TO_BOXES: dict[str, list[str]] = {"lift": []}
+# MJX has no cylinder-box or cylinder-mesh collision: these become boxes of the same extent.
+CYLINDERS_TO_BOXES: dict[str, list[str]] = {
+    "lift": [],
+    "can": [],
+    "square": ["@peg2[0]"],  # the round peg (unnamed geom: "@" + its body)
+    "transport": ["payload_neck", "payload_face"],
+}
 
 
 def check_task(task: str) -> None:
@@ -155,42 +223,65 @@ def _cache_paths(task: str) -> tuple[Path, Path, Path]:
     return root / f"{key}.mjb", root / f"{key}.robosuite.xml", root / f"{key}.json"
 
 
-def _category(name: str, collision: dict[str, list[str]]) -> str | None:
+def _category(label: str, body_name: str, index: int, collision: dict[str, list[str]]) -> str | None:
+    """A geom's category: patterns match its name, or "@body" / "@body[i]" (i-th colliding geom)."""
     for category, patterns in collision.items():
-        if any(re.fullmatch(p, name) for p in patterns):
-            return category
+        for p in patterns:
+            if p.startswith("@"):
+                m = re.fullmatch(r"@(.+?)(?:\[(\d+)\])?", p)
+                if re.fullmatch(m.group(1), body_name) and (m.group(2) is None or int(m.group(2)) == index):
+                    return category
+            elif re.fullmatch(p, label):
+                return category
     return None
 
 
 def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
     """Apply the MJX changes to robosuite's MjSpec in place; return a record of them."""
-    collision = TASK_SPECS[task].collision
-    kept, removed = {}, []
+    task_spec = TASK_SPECS[task]
+    kept, removed, hulls, matched = {}, [], {}, set()
     cyl_to_box = set(CYLINDERS_TO_BOXES.get(task, []))
-    for geom in spec.geoms:
-        if geom.contype == 0 and geom.conaffinity == 0:
-            continue  # visual geom: untouched
-        category = _category(geom.name, collision)
-        if category is None:
-            geom.contype, geom.conaffinity = 0, 0
-            removed.append(geom.name)
-            continue
-        geom.contype, geom.conaffinity = _BITS[category]
-        kept[geom.name] = category
-        if geom.name in cyl_to_box:
-            if geom.type != mujoco.mjtGeom.mjGEOM_CYLINDER:
-                raise ValueError(f"{task}: geom {geom.name!r} listed as cylinder but is {geom.type}")
-            radius, half_height = geom.size[0], geom.size[1]
-            geom.type = mujoco.mjtGeom.mjGEOM_BOX
-            geom.size = [radius, radius, half_height]
-    missing = [
-        p for patterns in collision.values() for p in patterns if not any(re.fullmatch(p, n) for n in kept)
-    ]
-    if missing:
-        raise ValueError(f"{task}: collision patterns matched no geom: {missing}")
+    meshes = {mesh.name: mesh for mesh in spec.meshes}
+    for body in spec.bodies:
+        colliding = [g for g in body.geoms if g.contype != 0 or g.conaffinity != 0]  # others: visual
+        for index, geom in enumerate(colliding):
+            label = geom.name or f"@{body.name}[{index}]"
+            category = _category(geom.name, body.name, index, task_spec.collision)
+            if category is None:
+                geom.contype, geom.conaffinity = 0, 0
+                removed.append(label)
+                continue
+            geom.contype, geom.conaffinity = category_bits(category)
+            kept[label] = category
+            if label in cyl_to_box:
+                if geom.type != mujoco.mjtGeom.mjGEOM_CYLINDER:
+                    raise ValueError(f"{task}: geom {label!r} listed as cylinder but is {geom.type}")
+                radius, half_height = geom.size[0], geom.size[1]
+                geom.type = mujoco.mjtGeom.mjGEOM_BOX
+                geom.size = [radius, radius, half_height]
+                matched.add(label)
+            if category == "object" and geom.type == mujoco.mjtGeom.mjGEOM_MESH:
+                mesh = meshes[geom.meshname]
+                if mesh.maxhullvert < 0 or mesh.maxhullvert > OBJECT_MAX_HULL_VERT:
+                    mesh.maxhullvert = OBJECT_MAX_HULL_VERT
+                    hulls[geom.meshname] = OBJECT_MAX_HULL_VERT
+    if cyl_to_box - matched:
+        raise ValueError(f"{task}: cylinders to convert not found: {sorted(cyl_to_box - matched)}")
+    for name in task_spec.parked_bodies:
+        body = spec.body(name)
+        if body is None:
+            raise ValueError(f"{task}: parked body {name!r} not in model")
+        body.gravcomp = 1.0
     spec.option.iterations = SOLVER_ITERATIONS
     spec.option.ls_iterations = LS_ITERATIONS
-    return {"kept": kept, "removed": removed, "cylinders_to_boxes": sorted(cyl_to_box)}
+    return {
+        "kept": kept,
+        "removed": removed,
+        "cylinders_to_boxes": sorted(cyl_to_box),
+        "max_hull_vert": hulls,
+        "parked_gravcomp": list(task_spec.parked_bodies),
+        "iterations": [SOLVER_ITERATIONS, LS_ITERATIONS],
+    }
 
 
 def _robot_names(env, robot) -> dict:
@@ -210,6 +301,35 @@ def _robot_names(env, robot) -> dict:
     }
 
 
+def _object_meta(obj) -> dict:
+    return {
+        "joint": obj.joints[0] if obj.joints else None,
+        "root_body": obj.root_body,
+        "bottom_offset": [float(x) for x in obj.bottom_offset],
+        "top_offset": [float(x) for x in obj.top_offset],
+        "horizontal_radius": float(obj.horizontal_radius),
+        # only some objects define init_quat (the hammer); the sampler multiplies by it if present
+        "init_quat": [float(x) for x in obj.init_quat] if hasattr(obj, "init_quat") else None,
+    }
+
+
+def _transport_meta(env) -> dict:
+    """TwoArmTransport's placement constants and the geoms its success check looks at."""
+    group = env.transport
+    return {
+        "objects": {key: _object_meta(obj) for key, obj in group.objects.items()},
+        "table_offsets": [[float(x) for x in o] for o in env.table_offsets],
+        "table_full_size": [float(x) for x in env.table_full_size],
+        "bin_size": [float(x) for x in group.bin_size],
+        "wall_thickness": {k: float(group.objects[k].wall_thickness) for k in ("start_bin", "target_bin")},
+        "payload_geoms": list(group.payload.contact_geoms),
+        "trash_geoms": list(group.trash.contact_geoms),
+        "target_bin_base_geoms": list(group.target_bin.base_geoms),
+        "trash_bin_base_geoms": list(group.trash_bin.base_geoms),
+        "lid_handle_geoms": list(group.lid.handle_geoms),
+    }
+
+
 def _build(task: str) -> tuple[mujoco.MjModel, str, dict]:
     env = make_robosuite_env(task)
     xml = env.model.get_xml()
@@ -219,23 +339,24 @@ def _build(task: str) -> tuple[mujoco.MjModel, str, dict]:
         "init_noise": [float(r.initialization_noise["magnitude"]) for r in env.robots],
         "gripper_init_qpos": [list(map(float, r.gripper["right"].init_qpos)) for r in env.robots],
         "robots": [_robot_names(env, r) for r in env.robots],
-        "objects": {
-            obj.name: {
-                "joint": obj.joints[0] if obj.joints else None,
-                "root_body": obj.root_body,
-                "bottom_offset": [float(x) for x in obj.bottom_offset],
-                "top_offset": [float(x) for x in obj.top_offset],
-                "horizontal_radius": float(obj.horizontal_radius),
-                "init_quat": [float(x) for x in getattr(obj, "init_quat", (1.0, 0.0, 0.0, 0.0))],
-            }
-            for obj in env.model.mujoco_objects
-        },
+        "objects": {obj.name: _object_meta(obj) for obj in env.model.mujoco_objects},
         "table_offset": [float(x) for x in env.table_offset] if hasattr(env, "table_offset") else None,
     }
-    env.close()
+    if task == "transport":
+        meta["transport"] = _transport_meta(env)
+    live = env.sim.model._model
     spec = mujoco.MjSpec.from_string(xml)
     meta["patches"] = patch_spec(spec, task)
-    return spec.compile(), xml, meta
+    model = spec.compile()
+    # robosuite's reset moves some bodies in the compiled model (PickPlace's bins and visual
+    # target objects); take those poses from its live model.
+    names = lambda mm: [mujoco.mj_id2name(mm, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(mm.nbody)]
+    if names(model) != names(live):
+        raise RuntimeError(f"{task}: patched model's bodies differ from robosuite's")
+    model.body_pos[:] = live.body_pos
+    model.body_quat[:] = live.body_quat
+    env.close()
+    return model, xml, meta
 
 
 def load_model(task: str, rebuild: bool = False) -> tuple[mujoco.MjModel, dict]:

@@ -87,14 +87,18 @@ class Env:
             "initial_joint": jnp.stack([d.qpos[r.arm_qpos] for r in self.robots]),
         }
 
+    def _eef(self, d: mjx.Data) -> tuple[list[jax.Array], list[jax.Array]]:
+        """Each robot's grip-site position and eef-body quaternion (robosuite's eef frame)."""
+        return [d.site_xpos[r.grip_site] for r in self.robots], [d.xquat[r.eef_body] for r in self.robots]
+
     def _state(self, d: mjx.Data, info: dict) -> State:
-        success = self.task_logic.success(d)
+        eef_pos, _ = self._eef(d)
         return State(
             data=d,
             obs=self.observations(d),
-            reward=self.task_logic.reward(d).astype(d.qpos.dtype),
+            reward=self.task_logic.reward(d, eef_pos).astype(d.qpos.dtype),
             done=(info["step"] >= self.horizon) | info["unstable"],
-            success=success,
+            success=self.task_logic.success(d, eef_pos),
             info=info,
         )
 
@@ -103,6 +107,8 @@ class Env:
         # robosuite calls sim.forward() after setting a state; observations and success only
         # need the kinematics, and step() recomputes everything else at its first substep.
         d = mjx.kinematics(self.mjx_model, d)
+        if getattr(self.task_logic, "needs_contacts", False):  # Transport's success reads contacts
+            d = mjx.collision(self.mjx_model, d)
         return self._state(d, self._initial_info(d, step))
 
     def state_from_flat(self, flat_state: jax.Array) -> State:
@@ -131,10 +137,9 @@ class Env:
         """robosuite's reset: arm at init_qpos + gaussian noise, gripper open, objects placed."""
         qpos = jnp.asarray(self.mj_model.qpos0, self._data0.qpos.dtype)
         keys = jax.random.split(key, len(self.robots) + 1)
-        for r, names, noise, k in zip(self.robots, self.meta["robots"], self.init_noise, keys[:-1]):
-            init = jnp.asarray(self.meta["init_qpos"][self.robots.index(r)], qpos.dtype)
+        for i, (r, noise, k) in enumerate(zip(self.robots, self.init_noise, keys[:-1])):
+            init = jnp.asarray(self.meta["init_qpos"][i], qpos.dtype)
             qpos = qpos.at[r.arm_qpos].set(init + noise * jax.random.normal(k, (r.arm_qpos.size,), qpos.dtype))
-        for i, r in enumerate(self.robots):
             qpos = qpos.at[r.gripper_qpos].set(jnp.asarray(self.meta["gripper_init_qpos"][i], qpos.dtype))
         qpos = self.task_logic.place(keys[-1], qpos)
         return self._from_qpos_qvel(qpos, jnp.zeros_like(self._data0.qvel), jnp.zeros((), qpos.dtype))
@@ -158,20 +163,18 @@ class Env:
     # ---------------------------------------------------------------- observations
     def observations(self, d: mjx.Data) -> dict[str, jax.Array]:
         obs = {}
-        eef_pos = []
-        for r, pf in zip(self.robots, self.prefixes):
+        eef_pos, eef_quat = self._eef(d)
+        for r, pf, pos, quat in zip(self.robots, self.prefixes, eef_pos, eef_quat):
             q, qd = d.qpos[r.arm_qpos], d.qvel[r.arm_dof]
-            pos = d.site_xpos[r.grip_site]
-            eef_pos.append(pos)
             obs[f"{pf}joint_pos"] = q
             obs[f"{pf}joint_pos_cos"] = jnp.cos(q)
             obs[f"{pf}joint_pos_sin"] = jnp.sin(q)
             obs[f"{pf}joint_vel"] = qd
             obs[f"{pf}eef_pos"] = pos
-            obs[f"{pf}eef_quat"] = common.wxyz_to_xyzw(d.xquat[r.eef_body])
+            obs[f"{pf}eef_quat"] = common.wxyz_to_xyzw(quat)
             obs[f"{pf}gripper_qpos"] = d.qpos[r.gripper_qpos]
             obs[f"{pf}gripper_qvel"] = d.qvel[r.gripper_dof]
-        obs.update(self.task_logic.observations(d, eef_pos))
+        obs.update(self.task_logic.observations(d, eef_pos, eef_quat))
         return obs
 
 

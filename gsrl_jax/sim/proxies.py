@@ -13,7 +13,9 @@ Approximations (chosen so that depth stays within millimetres at robomimic's 84x
   hull's vertices (an inner approximation whose error shrinks as `max_planes` grows);
 - a geom whose polytope lies inside another polytope of the same body (within
   `contain_tolerance`) can never be seen in front of it and is dropped;
-- materials give one colour per geom: rgba times the mean of its RGB texture, no texture maps.
+- materials give one colour per geom: rgba times the mean of its RGB texture, no texture maps;
+- geoms with alpha < 1 are blended over the nearest opaque hit (one layer), as in robosuite they
+  are absent from depth but present in segmentation.
 
 Polytopes are grouped by plane count (boxes 6, prisms `cylinder_sides + 2`, hulls padded to
 `max_planes`) so that padded work stays small.
@@ -64,6 +66,10 @@ class PolytopeGroup:
     body: jax.Array  # (G,) int32 body id, the segmentation label
     rgb: jax.Array  # (G, 3) float32 base colour in [0, 1]
     radius: jax.Array  # (G,) float32 bounding-sphere radius about the geom origin
+    alpha: jax.Array  # (G,) float32 opacity, geom rgba[3]
+    # MuJoCo's OpenGL renderer leaves geoms with alpha < 1 out of the depth buffer (robosuite's
+    # depth sees through TwoArmTransport's bin walls and lid) but draws them in segmentation.
+    transparent: bool = struct.field(pytree_node=False)
 
 
 @struct.dataclass
@@ -257,14 +263,15 @@ def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConf
         if not hidden:
             kept.append((g, b, planes, pts))
 
-    by_count: dict[int, list] = {}
+    by_count: dict[tuple[bool, int], list] = {}
     for g, b, planes, pts in kept:
         f = 6 if len(planes) <= 6 else (len(planes) if len(planes) == config.cylinder_sides + 2 else config.max_planes)
         f = max(f, len(planes))
-        by_count.setdefault(f, []).append((g, b, planes, pts))
+        transparent = float(m.geom_rgba[g, 3]) < 1.0
+        by_count.setdefault((transparent, f), []).append((g, b, planes, pts))
     groups = []
-    for f in sorted(by_count):
-        items = by_count[f]
+    for transparent, f in sorted(by_count):
+        items = by_count[(transparent, f)]
         padded = np.stack([np.concatenate([p, np.tile(_PAD_PLANE, (f - len(p), 1))]) for _, _, p, _ in items])
         groups.append(
             PolytopeGroup(
@@ -273,6 +280,8 @@ def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConf
                 body=jnp.asarray([b for _, b, *_ in items], jnp.int32),
                 rgb=jnp.asarray(np.stack([_material_rgb(m, g) for g, *_ in items]), jnp.float32),
                 radius=jnp.asarray([np.linalg.norm(pts, axis=1).max() for *_, pts in items], jnp.float32),
+                alpha=jnp.asarray([float(m.geom_rgba[g, 3]) for g, *_ in items], jnp.float32),
+                transparent=transparent,
             )
         )
     names = tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, c) or "" for c in range(m.ncam))

@@ -254,52 +254,70 @@ def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = 
         rgb_all.append(grp.rgb)
         body_all.append(grp.body)
 
-    def cast(rays_part):
+    offsets = np.cumsum([0] + [int(grp.geom.shape[0]) for grp in scene.groups])
+
+    def cast_set(rays_part, transparent):
         best = None
-        offset = 0
-        for (n_c, d_c, vis, _), grp in zip(n_all, scene.groups):
+        for i, ((n_c, d_c, vis, _), grp) in enumerate(zip(n_all, scene.groups)):
+            if grp.transparent != transparent:
+                continue
             t, g, f = _nearest_hits(n_c, d_c, vis, rays_part, scene.near_depth, config.geom_chunk)
-            g = jnp.where(g >= 0, g + offset, -1)
-            offset += n_c.shape[1]
+            g = jnp.where(g >= 0, g + int(offsets[i]), -1)
             if best is None:
                 best = (t, g, f)
             else:
                 closer = t < best[0]
                 best = tuple(jnp.where(closer, a, b) for a, b in zip((t, g, f), best))
+        if best is None:  # no polytope of this kind
+            shape = rays_part.shape[:2]
+            best = (jnp.full(shape, jnp.inf), jnp.full(shape, -1, jnp.int32), jnp.zeros(shape, jnp.int32))
         return best
+
+    def cast(rays_part):
+        return cast_set(rays_part, False) + cast_set(rays_part, True)
 
     P = rays.shape[1]
     chunk = config.pixel_chunk
     if chunk is None or chunk >= P:
-        t, g, f = cast(rays)
+        hits = cast(rays)
     else:
         pad = (-P) % chunk
         rays_p = jnp.concatenate([rays, jnp.zeros((C, pad, 2), rays.dtype)], 1)
         parts = jnp.moveaxis(rays_p.reshape(C, -1, chunk, 2), 1, 0)
-        t, g, f = jax.lax.map(cast, parts)
-        t, g, f = (jnp.moveaxis(a, 0, 1).reshape(C, -1)[:, :P] for a in (t, g, f))
+        hits = jax.lax.map(cast, parts)
+        hits = tuple(jnp.moveaxis(a, 0, 1).reshape(C, -1)[:, :P] for a in hits)
+    t, g, f, t_tr, g_tr, f_tr = hits
 
-    hit = g >= 0
-    gi = jnp.maximum(g, 0)
     normals_w = jnp.concatenate([n for *_, n in n_all], 0)  # (Gtot, Fmax, 3)
     rgb_tab = jnp.concatenate(rgb_all, 0)
     body_tab = jnp.concatenate(body_all, 0)
-    normal = normals_w[gi, f]  # (C, P, 3) world-frame outward normal of the entry face
+    alpha_tab = jnp.concatenate([grp.alpha for grp in scene.groups], 0)
     light = jnp.asarray(config.light_dir, jnp.float32)
     light = light / jnp.linalg.norm(light)
     view_w = jnp.einsum("cji,cpj->cpi", rot, jnp.concatenate([rays, jnp.ones_like(rays[..., :1])], -1))
     view_w = view_w / jnp.linalg.norm(view_w, axis=-1, keepdims=True)
-    shade = (
-        config.ambient
-        + config.diffuse * jnp.maximum(normal @ light, 0.0)
-        + config.headlight * jnp.abs(jnp.sum(normal * view_w, -1))
-    )
-    color = jnp.clip(rgb_tab[gi] * shade[..., None], 0.0, 1.0)
+
+    def shaded(g, f):
+        gi = jnp.maximum(g, 0)
+        normal = normals_w[gi, f]  # (C, P, 3) world-frame outward normal of the entry face
+        shade = (
+            config.ambient
+            + config.diffuse * jnp.maximum(normal @ light, 0.0)
+            + config.headlight * jnp.abs(jnp.sum(normal * view_w, -1))
+        )
+        return jnp.clip(rgb_tab[gi] * shade[..., None], 0.0, 1.0)
+
+    hit = g >= 0
     background = jnp.asarray(config.background_rgb, jnp.float32) / 255.0
-    color = jnp.where(hit[..., None], color, background)
+    color = jnp.where(hit[..., None], shaded(g, f), background)
+    # One transparent layer in front of the opaque hit: alpha-blend it, and label it.
+    front = (g_tr >= 0) & (t_tr < t)
+    a = jnp.where(front, alpha_tab[jnp.maximum(g_tr, 0)], 0.0)[..., None]
+    color = a * shaded(g_tr, f_tr) + (1.0 - a) * color
     rgb = jnp.round(color * 255.0).astype(jnp.uint8).reshape(C, H, W, 3)
     depth = jnp.where(hit, t, scene.background_depth).astype(jnp.float32).reshape(C, H, W)
-    seg = jnp.where(hit, body_tab[gi], -1).astype(jnp.int32).reshape(C, H, W)
+    label = jnp.where(front, g_tr, g)
+    seg = jnp.where(label >= 0, body_tab[jnp.maximum(label, 0)], -1).astype(jnp.int32).reshape(C, H, W)
     if config.opengl_rows:
         rgb, depth, seg = rgb[:, ::-1], depth[:, ::-1], seg[:, ::-1]
     return rgb, depth, seg

@@ -25,7 +25,6 @@ class Lift:
     cube_body: int
     cube_qpos: int
     cube_bottom: float
-    cube_init_quat: np.ndarray
     table_offset: np.ndarray
 
     def place(self, key: jax.Array, qpos: jax.Array) -> jax.Array:
@@ -33,11 +32,11 @@ class Lift:
         xy = common.uniform_xy(k_xy, X_RANGE, Y_RANGE, 0.0, in_range=False) + self.table_offset[:2]
         z = self.table_offset[2] + Z_OFFSET - self.cube_bottom
         angle = jax.random.uniform(k_rot, (), minval=0.0, maxval=2 * np.pi)
-        quat = common.quat_mul(common.z_rotation_quat(angle), jnp.asarray(self.cube_init_quat))
+        quat = common.z_rotation_quat(angle)  # BoxObject has no init_quat
         pose = jnp.concatenate([xy, jnp.array([z]), quat]).astype(qpos.dtype)
         return qpos.at[self.cube_qpos : self.cube_qpos + 7].set(pose)
 
-    def observations(self, d, eef_pos: list[jax.Array]) -> dict:
+    def observations(self, d, eef_pos: list[jax.Array], eef_quat: list[jax.Array]) -> dict:
         cube_pos = d.xpos[self.cube_body]
         cube_quat = common.wxyz_to_xyzw(d.xquat[self.cube_body])
         rel = cube_pos - eef_pos[0]
@@ -49,12 +48,12 @@ class Lift:
             "object": jnp.concatenate([cube_pos, cube_quat, rel]),
         }
 
-    def success(self, d) -> jax.Array:
+    def success(self, d, eef_pos: list[jax.Array]) -> jax.Array:
         return d.xpos[self.cube_body, 2] > self.table_offset[2] + LIFT_HEIGHT
 
-    def reward(self, d) -> jax.Array:
+    def reward(self, d, eef_pos: list[jax.Array]) -> jax.Array:
         # sparse reward 2.25 on success, scaled by reward_scale (1.0) / 2.25
-        return jnp.where(self.success(d), 1.0, 0.0)
+        return jnp.where(self.success(d, eef_pos), 1.0, 0.0)
 
 
 def make(m, meta: dict) -> Lift:
@@ -63,6 +62,5 @@ def make(m, meta: dict) -> Lift:
         cube_body=common.body_id(m, cube["root_body"]),
         cube_qpos=common.joint_qposadr(m, cube["joint"]),
         cube_bottom=float(cube["bottom_offset"][2]),
-        cube_init_quat=np.array(cube["init_quat"]),
         table_offset=np.array(meta["table_offset"]),
     )

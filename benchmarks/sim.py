@@ -1,0 +1,255 @@
+"""Benchmark and cross-check gsrl_jax.sim (the MJX robosuite tasks) against robosuite.
+
+Speed (default mode), per task:
+  * env-steps/s of jit(vmap(env.step)) scanned over --steps control steps, B in --batch-sizes
+    (one env-step = one 20 Hz control step = 25 physics substeps incl. OSC), and compile time;
+  * physics only: the same substeps with mjx.step and a fixed ctrl (no controller, no obs);
+  * robosuite single-env steps/s on the CPU (same control step), when robosuite is importable.
+
+Cross-check (--crosscheck), per task: robosuite runs a closed-loop scripted reach-grasp-lift
+from its own reset; the port replays the same actions from the same flat state. Reported per
+control step: eef and object position divergence (m) and success agreement.
+
+    python benchmarks/sim.py --quick --out /tmp/sim_quick.json              # CPU smoke test
+    python benchmarks/sim.py --out results/bench_sim.json                   # GPU speed
+    python benchmarks/sim.py --crosscheck --out results/crosscheck_sim.json # divergence
+
+The models come from the cache (gsrl_jax.io_utils.cache_dir("models"), $GSRL_JAX_CACHE);
+building them needs robosuite once. Results are rewritten after every measurement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import gsrl_jax  # noqa: E402,F401  (sets XLA flags before jax starts a backend)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+from gsrl_jax.io_utils import atomic_write_text  # noqa: E402
+from gsrl_jax.sim import build  # noqa: E402
+from gsrl_jax.sim.env import make_env  # noqa: E402
+
+# The object whose divergence is reported, per task (robosuite observation key).
+OBJECT_KEY = {"lift": "cube_pos", "can": "Can_pos", "square": "SquareNut_pos", "transport": "payload_pos"}
+
+
+def _write(out, results):
+    if out:
+        atomic_write_text(out, json.dumps(results, indent=1))
+
+
+def _timed(fn, *args):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - t0
+
+
+# ----------------------------------------------------------------------------- speed
+def bench_env(env, batch: int, steps: int, seed: int = 0) -> dict:
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    states = jax.jit(jax.vmap(env.reset))(keys)
+    actions = jax.random.uniform(jax.random.PRNGKey(seed + 1), (steps, batch, env.action_dim), minval=-1, maxval=1)
+
+    @jax.jit
+    def rollout(states, actions):
+        def body(s, a):
+            s = jax.vmap(env.step)(s, a)
+            return s, s.success
+        return jax.lax.scan(body, states, actions)
+
+    lowered = rollout.lower(states, actions)
+    t0 = time.perf_counter()
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - t0
+    (final, _), _ = _timed(compiled, states, actions)  # warm-up run
+    (final, _), run_s = _timed(compiled, states, actions)
+    return {
+        "batch": batch,
+        "steps": steps,
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "env_steps_per_s": batch * steps / run_s,
+        "unstable_fraction": float(np.asarray(final.info["unstable"]).mean()),
+    }
+
+
+def bench_physics(env, batch: int, steps: int) -> dict:
+    """mjx.step only, fixed ctrl, n_substeps per env-step: the physics' share of the cost."""
+    m = env.mjx_model
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
+    data = states.data
+
+    @jax.jit
+    def rollout(d):
+        def body(d, _):
+            return jax.vmap(lambda x: mjx.step(m, x))(d), None
+        return jax.lax.scan(body, d, None, length=steps * env.n_substeps)[0]
+
+    t0 = time.perf_counter()
+    compiled = rollout.lower(data).compile()
+    compile_s = time.perf_counter() - t0
+    _timed(compiled, data)
+    _, run_s = _timed(compiled, data)
+    return {"batch": batch, "steps": steps, "compile_s": compile_s, "run_s": run_s, "env_steps_per_s": batch * steps / run_s}
+
+
+def bench_robosuite(task: str, steps: int) -> dict:
+    try:
+        rs = build.make_robosuite_env(task)
+    except ImportError as e:  # robosuite not installed on this machine
+        return {"skipped": f"robosuite unavailable: {e}"}
+    rs.reset()
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (steps, rs.action_dim))
+    rs.step(actions[0])
+    t0 = time.perf_counter()
+    for a in actions:
+        rs.step(a)
+    run_s = time.perf_counter() - t0
+    rs.close()
+    return {"steps": steps, "run_s": run_s, "env_steps_per_s": steps / run_s, "cpu": platform.processor() or platform.machine()}
+
+
+# ----------------------------------------------------------------------------- cross-check
+def scripted_action(task: str, obs: dict, t: int, steps: int) -> np.ndarray:
+    """Reach the object with the gripper open, close, lift (robosuite observations)."""
+
+    def arm(eef, target, grip, t_close):
+        a = np.zeros(7)
+        phase_lift = t >= t_close + 8
+        goal = target + (np.array([0.0, 0.0, 0.15]) if phase_lift else 0.0)
+        a[:3] = np.clip(10.0 * (goal - eef), -1.0, 1.0)
+        a[6] = -1.0 if t < t_close else 1.0
+        return a
+
+    t_close = int(0.4 * steps)
+    if task == "transport":
+        a0 = arm(obs["robot0_eef_pos"], obs["lid_handle_pos"], None, t_close)
+        a1 = arm(obs["robot1_eef_pos"], obs["trash_pos"], None, t_close)
+        return np.concatenate([a0, a1])
+    return arm(obs["robot0_eef_pos"], obs[OBJECT_KEY[task]], None, t_close)
+
+
+def _base_frame_actions(rs, a: np.ndarray) -> np.ndarray:
+    """World-frame position deltas -> each robot's base frame (OSC input_ref_frame="base")."""
+    out = a.copy()
+    for i, robot in enumerate(rs.robots):
+        base = rs.sim.data.get_site_xmat(f"{robot.robot_model.naming_prefix}right_center").reshape(3, 3)
+        out[7 * i : 7 * i + 3] = base.T @ a[7 * i : 7 * i + 3]
+    return out
+
+
+def crosscheck(task: str, steps: int, episodes: int, seed: int = 0) -> dict:
+    rs = build.make_robosuite_env(task)
+    env = make_env(task)
+    step = jax.jit(env.step)
+    from_flat = jax.jit(env.state_from_flat)
+    per_episode = []
+    for ep in range(episodes):
+        np.random.seed(seed + ep)
+        obs = rs.reset()
+        state = from_flat(jnp.asarray(rs.sim.get_state().flatten(), jnp.float32))
+        eef_err, obj_err, agree, rs_success, port_success = [], [], [], [], []
+        for t in range(steps):
+            a = _base_frame_actions(rs, scripted_action(task, obs, t, steps))
+            obs, _, _, _ = rs.step(a)
+            state = step(state, jnp.asarray(a, jnp.float32))
+            s_rs, s_port = bool(rs._check_success()), bool(state.success)
+            errs = [np.linalg.norm(obs[f"robot{i}_eef_pos"] - np.asarray(state.obs[f"robot{i}_eef_pos"])) for i in range(len(rs.robots))]
+            eef_err.append(float(max(errs)))
+            obj_err.append(float(np.linalg.norm(obs[OBJECT_KEY[task]] - np.asarray(state.obs[OBJECT_KEY[task]]))))
+            agree.append(s_rs == s_port)
+            rs_success.append(s_rs)
+            port_success.append(s_port)
+        per_episode.append(
+            {
+                "eef_err_m": eef_err,
+                "object_err_m": obj_err,
+                "success_agreement": float(np.mean(agree)),
+                "robosuite_success_any": bool(any(rs_success)),
+                "port_success_any": bool(any(port_success)),
+                "unstable": bool(state.info["unstable"]),
+            }
+        )
+        print(f"  {task} ep{ep}: max eef err {max(eef_err):.2e} m, max object err {max(obj_err):.2e} m, "
+              f"object err @50 {obj_err[min(49, steps - 1)]:.2e} m, success agreement {np.mean(agree):.2f}", flush=True)
+    rs.close()
+    obj = np.array([e["object_err_m"] for e in per_episode])
+    eef = np.array([e["eef_err_m"] for e in per_episode])
+    return {
+        "steps": steps,
+        "episodes": per_episode,
+        "object_err_mean_per_step": obj.mean(0).tolist(),
+        "eef_err_mean_per_step": eef.mean(0).tolist(),
+        "object_err_max_first50": float(obj[:, :50].max()),
+        "success_agreement_mean": float(np.mean([e["success_agreement"] for e in per_episode])),
+    }
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", default=",".join(build.TASKS))
+    p.add_argument("--batch-sizes", default="1,256,1024,4096")
+    p.add_argument("--steps", type=int, default=20, help="control steps per timed rollout")
+    p.add_argument("--robosuite-steps", type=int, default=200)
+    p.add_argument("--crosscheck", action="store_true", help="trajectory divergence instead of speed")
+    p.add_argument("--crosscheck-steps", type=int, default=100)
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--no-physics", action="store_true", help="skip the physics-only timing")
+    p.add_argument("--quick", action="store_true", help="tiny CPU run: lift, B=1,2, 2 steps")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    tasks = args.tasks.split(",")
+    batches = [int(b) for b in args.batch_sizes.split(",")]
+    if args.quick:
+        tasks, batches = ["lift"], [1, 2]
+        args.steps, args.robosuite_steps, args.crosscheck_steps, args.episodes = 2, 20, 10, 1
+    results = {
+        "device": str(jax.devices()[0]),
+        "device_kind": jax.devices()[0].device_kind,
+        "jax": jax.__version__,
+        "versions": build.versions(),
+        "solver_iterations": [build.SOLVER_ITERATIONS, build.LS_ITERATIONS],
+        "mode": "crosscheck" if args.crosscheck else "speed",
+        "tasks": {},
+    }
+    for task in tasks:
+        print(f"== {task}", flush=True)
+        entry = results["tasks"].setdefault(task, {})
+        if args.crosscheck:
+            entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes)
+            _write(args.out, results)
+            continue
+        env = make_env(task)
+        entry["horizon"] = env.horizon
+        entry["model"] = {"nq": env.mj_model.nq, "nv": env.mj_model.nv, "ngeom": env.mj_model.ngeom,
+                          "ncon": int(env._data0._impl.contact.dist.shape[0]), "nefc": int(env._data0._impl.efc_J.shape[0])}
+        entry["robosuite_cpu"] = bench_robosuite(task, args.robosuite_steps)
+        print(f"  robosuite: {entry['robosuite_cpu']}", flush=True)
+        _write(args.out, results)
+        for b in batches:
+            r = bench_env(env, b, args.steps)
+            entry.setdefault("env", []).append(r)
+            print(f"  env B={b}: {r['env_steps_per_s']:.1f} env-steps/s (compile {r['compile_s']:.1f} s)", flush=True)
+            _write(args.out, results)
+            if not args.no_physics:
+                r = bench_physics(env, b, args.steps)
+                entry.setdefault("physics", []).append(r)
+                print(f"  physics B={b}: {r['env_steps_per_s']:.1f} env-steps/s (compile {r['compile_s']:.1f} s)", flush=True)
+                _write(args.out, results)
+    _write(args.out, results)
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,89 @@
+"""Lift trajectories in the port against robosuite: reach, grasp and lift from the same states.
+
+robosuite runs a closed-loop scripted grasp; its actions are replayed open loop in the port,
+batched (vmap over two episodes) and scanned over time: one compile of the physics step.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gsrl_jax.sim import build
+from gsrl_jax.sim.env import make_env
+
+STEPS = 50
+
+
+def scripted_grasp(obs, t):
+    """Move to the cube with the gripper open, close, then lift (robosuite observations)."""
+    a = np.zeros(7)
+    if t < 18:
+        target, a[6] = obs["cube_pos"], -1.0
+    elif t < 26:
+        target, a[6] = obs["cube_pos"], 1.0
+    else:
+        target, a[6] = obs["cube_pos"] + np.array([0.0, 0.0, 0.2]), 1.0
+    a[:3] = np.clip(10.0 * (target - obs["robot0_eef_pos"]), -1.0, 1.0)
+    return a
+
+
+def robosuite_episode(rs, seed):
+    np.random.seed(seed)
+    obs = rs.reset()
+    flat0 = rs.sim.get_state().flatten()
+    actions, eef, cube, success = [], [], [], []
+    for t in range(STEPS):
+        a = scripted_grasp(obs, t)
+        obs, _, _, _ = rs.step(a)
+        actions.append(a)
+        eef.append(obs["robot0_eef_pos"])
+        cube.append(obs["cube_pos"])
+        success.append(rs._check_success())
+    return flat0, np.array(actions), np.array(eef), np.array(cube), np.array(success)
+
+
+@pytest.fixture(scope="module")
+def lift_rollouts():
+    rs = build.make_robosuite_env("lift")
+    episodes = [robosuite_episode(rs, seed) for seed in (1, 2)]
+    rs.close()
+    env = make_env("lift")
+
+    def rollout(flat0, actions):
+        def body(state, a):
+            state = env.step(state, a)
+            return state, (state.obs["robot0_eef_pos"], state.obs["cube_pos"], state.success, state.info["unstable"])
+
+        return jax.lax.scan(body, env.state_from_flat(flat0), actions)
+
+    flat0 = jnp.asarray(np.stack([e[0] for e in episodes]), jnp.float32)
+    actions = jnp.asarray(np.stack([e[1] for e in episodes]), jnp.float32)
+    final, (eef, cube, success, unstable) = jax.jit(jax.vmap(rollout))(flat0, actions)
+    return env, episodes, final, np.asarray(eef), np.asarray(cube), np.asarray(success), np.asarray(unstable)
+
+
+def test_lift_trajectory_follows_robosuite(lift_rollouts):
+    _, episodes, _, eef, cube, success, unstable = lift_rollouts
+    for i, (_, _, rs_eef, rs_cube, rs_success) in enumerate(episodes):
+        assert rs_success[-1], "the scripted grasp must lift the cube in robosuite"
+        eef_err = np.linalg.norm(eef[i] - rs_eef, axis=-1)
+        cube_err = np.linalg.norm(cube[i] - rs_cube, axis=-1)
+        assert cube_err.max() < 0.01, cube_err  # issue goal: <= 1 cm object divergence over 50 steps
+        assert eef_err.max() < 0.01, eef_err
+        assert cube[i][-1, 2] - cube[i][0, 2] > 0.04  # the port lifted it too
+        assert (success[i] == rs_success).mean() >= 0.95
+        assert success[i][-1]
+        assert not unstable[i].any()
+
+
+def test_rollout_state_bookkeeping(lift_rollouts):
+    env, episodes, final, *_ = lift_rollouts
+    np.testing.assert_array_equal(np.asarray(final.info["step"]), [STEPS, STEPS])
+    assert not np.asarray(final.done).any()  # horizon 400 not reached, nothing blew up
+    np.testing.assert_allclose(np.asarray(final.data.time), STEPS * 0.05, rtol=1e-5)
+    # gripper closed: command saturated at (-1, 1) after 5 closing steps
+    np.testing.assert_allclose(np.asarray(final.info["gripper_command"]), [[[-1.0, 1.0]]] * 2)
+    flat = np.asarray(jax.vmap(env.flat_state)(final))
+    assert flat.shape == (2, 1 + env.mj_model.nq + env.mj_model.nv)
+    assert np.isfinite(flat).all()
