@@ -223,12 +223,10 @@ def encode(
     return encode_with_aux(params, images, cameras, is_hand, depths)[0]
 
 
-def init_params(key: jax.Array, config: EncoderConfig = EncoderConfig()) -> EncoderParams:
-    """Fresh parameters for every submodule, shapes from `config.height` x `config.width`."""
-    h, w = config.height, config.width
-    images = jnp.zeros((2, h, w, 3))
+def _dummy_inputs(config: EncoderConfig):
     from gsrl_jax.camera import intrinsics_from_fovy, look_at
 
+    h, w = config.height, config.width
     k = intrinsics_from_fovy(45.0, h, w)
     cams = Camera(
         K=jnp.stack([k, k]),
@@ -236,6 +234,21 @@ def init_params(key: jax.Array, config: EncoderConfig = EncoderConfig()) -> Enco
                                 look_at(jnp.array([1.0, 0.3, 1.0]), jnp.zeros(3))]),
         height=h, width=w,
     )
+    return jnp.zeros((2, h, w, 3)), cams
+
+
+def variables_shape(config: EncoderConfig):
+    """The parameter tree's shapes and dtypes (no compute): a restore template."""
+    images, cams = _dummy_inputs(config)
+    net = GaussianEncoderNet(config)
+    return jax.eval_shape(
+        lambda: net.init(jax.random.key(0, impl="rbg"), images, cams, method=GaussianEncoderNet.init_all)
+    )
+
+
+def init_params(key: jax.Array, config: EncoderConfig = EncoderConfig()) -> EncoderParams:
+    """Fresh parameters for every submodule, shapes from `config.height` x `config.width`."""
+    images, cams = _dummy_inputs(config)
     # Threefry-keyed init compiles ~10x slower on the CPU than XLA's RngBitGenerator ("rbg"),
     # so the user's key only seeds an rbg key for the initialisers.
     seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
