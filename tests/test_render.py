@@ -75,6 +75,12 @@ def _reference(env, cameras, size):
     m = env.sim.model._model
     ctx = env.sim._render_context_offscreen
     ctx.vopt.sitegroup[:] = 0  # sites are not geoms; robosuite shrinks them for segmentation too
+    # robosuite renders with 4x MSAA (vis.quality.offsamples = 4), and the depth it reads back is
+    # that of one sample, 0.375 px off the pixel centre (measured: 1/depth on the table is the
+    # pixel-centre value 0.375 rows lower). Single-sample rendering puts depth at pixel centres.
+    m.vis.quality.offsamples = 0
+    ctx.con.free()
+    ctx._set_mujoco_context_and_buffers()
     ext = m.stat.extent
     near, far = m.vis.map.znear * ext, m.vis.map.zfar * ext
     out = []
@@ -205,8 +211,8 @@ def _reference_cast_f64(scene, poses, camera):
     K = np.asarray(camera.K, np.float64)
     w2c = np.asarray(camera.world_to_cam, np.float64)
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
-    best = np.full(len(rays), np.inf)
-    body = np.full(len(rays), -1)
+    best = {False: np.full(len(rays), np.inf), True: np.full(len(rays), np.inf)}
+    label = {False: np.full(len(rays), -1), True: np.full(len(rays), -1)}
     for grp in scene.groups:
         for k, g in enumerate(np.asarray(grp.geom)):
             planes = np.asarray(grp.planes, np.float64)[k]
@@ -223,10 +229,13 @@ def _reference_cast_f64(scene, poses, camera):
             t_out = np.where(den > 0, t, np.inf).min(1)
             blocked = ((den == 0) & (d_c < 0)).any(1)
             hit = (t_in <= t_out) & (t_in > scene.near_depth) & ~blocked
-            closer = hit & (t_in < best)
-            best = np.where(closer, t_in, best)
-            body = np.where(closer, int(np.asarray(grp.body)[k]), body)
-    return best.reshape(H, W), body.reshape(H, W)
+            tr = grp.transparent
+            closer = hit & (t_in < best[tr])
+            best[tr] = np.where(closer, t_in, best[tr])
+            label[tr] = np.where(closer, int(np.asarray(grp.body)[k]), label[tr])
+    # Transparent geoms are labelled where in front but never enter depth.
+    body = np.where(best[True] < best[False], label[True], label[False])
+    return best[False].reshape(H, W), body.reshape(H, W)
 
 
 def test_kernel_matches_float64_reference():
@@ -234,7 +243,7 @@ def test_kernel_matches_float64_reference():
     m, _, scene, poses, _, _ = _case("Lift")
     cams = [camera_params(m, poses, c, 24, 32) for c in TASKS["Lift"][1]]
     batch = jax.tree.map(lambda *a: jnp.stack(a), *cams)
-    for cfg in (RenderConfig(geom_chunk=3, pixel_chunk=100),):
+    for cfg in (RenderConfig(planes_per_step=60, pixel_chunk=100),):
         _, depth, seg = jax.jit(lambda p: render_views(scene, p, batch, cfg))(poses)
         for c, cam in enumerate(cams):
             ref_depth, ref_body = _reference_cast_f64(scene, poses, cam)

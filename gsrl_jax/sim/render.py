@@ -9,7 +9,7 @@ near clip. The nearest hit over polytopes gives depth, the body id and the colou
 of the entry plane gives Lambert shading. A camera inside a polytope sees out of it, as
 MuJoCo's back-face-culled OpenGL renderer does.
 
-Memory is bounded: a `lax.scan` over chunks of `geom_chunk` polytopes keeps only the running
+Memory is bounded: a `lax.scan` over chunks of polytopes (`planes_per_step`) keeps only the running
 nearest hit per pixel, and XLA fuses the per-plane arithmetic into the per-polytope reduction,
 so no [envs x pixels x polytopes] array exists; `pixel_chunk` additionally splits the pixels.
 Polytopes whose bounding sphere lies wholly behind the camera or outside its view are masked.
@@ -52,7 +52,7 @@ class RenderConfig:
     diffuse: float = 0.5  # times max(0, n . light)
     headlight: float = 0.25  # times |n . view|: faces turned from the light still read
     background_rgb: tuple[int, int, int] = (0, 0, 0)
-    geom_chunk: int = 4  # polytopes per scan step
+    planes_per_step: int = 192  # planes unrolled into one fused scan step (polytopes = this // planes each)
     pixel_chunk: int | None = None  # pixels per map step (None: all pixels at once)
     opengl_rows: bool = False  # True: rows bottom-to-top, as robosuite's raw "opengl" images
 
@@ -151,14 +151,20 @@ def _world_planes(scene: RenderScene, data):
     return out
 
 
-def _nearest_hits(n_c, d_c, visible, rays, near, geom_chunk):
+def _nearest_hits(n_c, d_c, visible, rays, near, planes_per_step):
     """Scan polytopes, keep the nearest hit per pixel.
 
     n_c (C, G, F, 3), d_c (C, G, F) camera-frame planes; visible (C, G) bound-culling mask;
     rays (C, P, 2). Returns depth (C, P) (inf where nothing is hit), polytope index (C, P)
     and entry-face index (C, P).
+
+    A scan step takes `planes_per_step // F` polytopes; within it the per-plane arithmetic feeds
+    reductions over the plane axis, which XLA fuses on GPU (the pixel x plane values stay in
+    registers). An explicitly unrolled per-plane loop was tried: 5-20x slower to compile on CPU
+    and no faster there.
     """
     C, G, F, _ = n_c.shape
+    geom_chunk = max(1, min(G, planes_per_step // F))
     pad = (-G) % geom_chunk
     if pad:
         n_c = jnp.concatenate([n_c, jnp.zeros((C, pad, F, 3), n_c.dtype)], axis=1)
@@ -261,7 +267,7 @@ def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = 
         for i, ((n_c, d_c, vis, _), grp) in enumerate(zip(n_all, scene.groups)):
             if grp.transparent != transparent:
                 continue
-            t, g, f = _nearest_hits(n_c, d_c, vis, rays_part, scene.near_depth, config.geom_chunk)
+            t, g, f = _nearest_hits(n_c, d_c, vis, rays_part, scene.near_depth, config.planes_per_step)
             g = jnp.where(g >= 0, g + int(offsets[i]), -1)
             if best is None:
                 best = (t, g, f)
