@@ -128,8 +128,9 @@ def rel_err(a, b):
 VARIANTS = [
     RasterConfig(compositor="cumsum"),
     RasterConfig(compositor="scan"),
-    RasterConfig(compositor="custom_vjp", selection="sort"),
-    RasterConfig(compositor="custom_vjp", selection="top_k"),
+    RasterConfig(compositor="custom_vjp"),
+    RasterConfig(compositor="chunked", chunk=8, selection="sort"),  # several chunks
+    RasterConfig(compositor="chunked", chunk=8, selection="top_k"),
 ]
 
 
@@ -138,7 +139,9 @@ def scene64():
     return random_scene(np.random.default_rng(0), 64), camera_params()
 
 
-@pytest.mark.parametrize("cfg", VARIANTS, ids=lambda c: f"{c.compositor}-{c.selection}")
+@pytest.mark.parametrize(
+    "cfg", VARIANTS, ids=lambda c: f"{c.compositor}-{c.chunk}-{c.selection}"
+)
 def test_matches_dense_reference_float64(scene64, cfg):
     scene, cam = scene64
     ref = reference_render(scene, cam, BG)
@@ -220,10 +223,10 @@ def fd_problem():
     return weights, args, directions, fds
 
 
-@pytest.mark.parametrize("compositor", ["cumsum", "scan", "custom_vjp"])
+@pytest.mark.parametrize("compositor", ["cumsum", "scan", "custom_vjp", "chunked"])
 def test_gradients_match_central_differences(fd_problem, compositor):
     weights, args, directions, fds = fd_problem
-    cfg = RasterConfig(compositor=compositor, capacity=64)
+    cfg = RasterConfig(compositor=compositor, capacity=64, chunk=8)
     with jax.enable_x64(True):
         grads = jax.jit(jax.grad(_loss_fn(cfg, weights), argnums=(0, 1, 2)))(*args)
     g_gauss, g_w2c, g_bg = (jax.tree.map(np.asarray, x) for x in grads)

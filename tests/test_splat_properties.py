@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -125,8 +126,11 @@ def batch():
     return scenes, cams, stack(scenes), stack(cams)
 
 
+MULTI_CHUNK = RasterConfig(compositor="chunked", chunk=4)  # batched early-exit loops
+
+
 def _batch_loss(g, c):
-    out = render(g, c, BG)
+    out = render(g, c, BG, MULTI_CHUNK)
     return jnp.sum(out.rgb**2) + jnp.sum(out.depth), out
 
 
@@ -156,8 +160,9 @@ def test_vmap_over_scene_camera_pairs_equals_loop(batch):
 
 def test_vmap_over_scenes_with_one_camera_equals_loop(batch):
     scenes, cams, scene_b, _ = batch
-    out_b = jax.jit(jax.vmap(render, in_axes=(0, None, None)))(scene_b, cams[0], BG)
-    loop = [jax.jit(render)(s, cams[0], BG) for s in scenes]
+    one = functools.partial(render, config=MULTI_CHUNK)
+    out_b = jax.jit(jax.vmap(one, in_axes=(0, None, None)))(scene_b, cams[0], BG)
+    loop = [jax.jit(one)(s, cams[0], BG) for s in scenes]
     for name in ("rgb", "depth", "alpha"):
         np.testing.assert_allclose(
             getattr(out_b, name), np.stack([getattr(o, name) for o in loop]), rtol=1e-5,

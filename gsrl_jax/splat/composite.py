@@ -13,6 +13,9 @@ Three interchangeable implementations (`RasterConfig.compositor`):
 - "custom_vjp": the cumsum forward, and the analytic back-to-front backward of the Inria/gsplat
   kernels; it saves only the (T, K) inputs and recomputes alphas, so the backward never keeps
   (tiles x pixels x K) residuals alive between passes.
+- "chunked": the custom_vjp math over chunks of C slots in a while loop that exits once every
+  pixel has stopped or the filled slots run out (the Inria/gsplat early exit, at chunk
+  granularity); memory is O(tiles x pixels x C) and the work follows the scene, not K.
 """
 
 from __future__ import annotations
@@ -138,6 +141,120 @@ def _composite_vjp_bwd(pix_spec, cfg, res, cotangents):
 _composite_vjp.defvjp(_composite_vjp_fwd, _composite_vjp_bwd)
 
 
+# ---------------------------------------------------------------- chunked (early exit)
+
+
+def _chunk_geometry(k: int, chunk: int) -> tuple[int, int]:
+    c = max(1, min(chunk, k))
+    return c, max(1, -(-k // c))  # at least one (empty) chunk, so shapes exist for K = 0
+
+
+def _pad_slots(x, k_pad: int):
+    pad = [(0, 0)] * x.ndim
+    pad[1] = (0, k_pad - x.shape[1])
+    return jnp.pad(x, pad)
+
+
+def _chunk(x, i, c: int):
+    return jax.lax.dynamic_slice_in_dim(x, i * c, c, axis=1)
+
+
+def _chunked_forward(mean2d, conic, opacity, feat, background, pix_spec, cfg):
+    """Front-to-back over chunks of C slots in a while loop that stops when every pixel has
+    hit the transmittance stop or the filled slots run out (slots are filled front first).
+    Also returns, per chunk, log T at its start (drawn and all-slots), for the backward."""
+    pix = tile_pixel_centers(*pix_spec, mean2d.dtype)
+    num_tiles, num_pix = pix.shape[:2]
+    c, nc = _chunk_geometry(mean2d.shape[1], cfg.chunk)
+    mean2d, conic, opacity, feat = (_pad_slots(x, c * nc) for x in (mean2d, conic, opacity, feat))
+    filled = jnp.sum(opacity > 0, axis=1)  # per tile; valid slots come first
+    n_chunks = (jnp.max(filled, initial=0) + c - 1) // c
+    log_min_t = jnp.log(cfg.min_transmittance)
+    dtype = pix.dtype
+
+    def cond(state):
+        i, log_t_all = state[0], state[1]
+        return (i < n_chunks) & jnp.any(log_t_all >= log_min_t)
+
+    def body(state):
+        i, log_t_all, log_t, acc, starts_all, starts = state
+        starts_all = jax.lax.dynamic_update_index_in_dim(starts_all, log_t_all, i, 0)
+        starts = jax.lax.dynamic_update_index_in_dim(starts, log_t, i, 0)
+        alpha = _alpha(_chunk(mean2d, i, c), _chunk(conic, i, c), _chunk(opacity, i, c), pix, cfg)
+        log1m_all = _log1m(alpha, cfg)
+        drawn = log_t_all[..., None] + jnp.cumsum(log1m_all, axis=-1) >= log_min_t
+        a = jnp.where(drawn, alpha, 0.0)
+        log1m = _log1m(a, cfg)
+        t_before = jnp.exp(log_t[..., None] + jnp.cumsum(log1m, axis=-1) - log1m)
+        acc = acc + jnp.einsum("tpk,tkf->tpf", a * t_before, _chunk(feat, i, c),
+                               precision=jax.lax.Precision.HIGHEST)
+        return (i + 1, log_t_all + jnp.sum(log1m_all, -1), log_t + jnp.sum(log1m, -1), acc,
+                starts_all, starts)
+
+    zeros = jnp.zeros((num_tiles, num_pix), dtype)
+    init = (jnp.zeros((), jnp.int32), zeros, zeros,
+            jnp.zeros((num_tiles, num_pix, feat.shape[-1]), dtype),
+            jnp.zeros((nc, num_tiles, num_pix), dtype), jnp.zeros((nc, num_tiles, num_pix), dtype))
+    i, _, log_t, acc, starts_all, starts = jax.lax.while_loop(cond, body, init)
+    t_final = jnp.exp(log_t)
+    return _finish(acc, t_final, background), (i, t_final, starts_all, starts)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
+def _composite_chunked(mean2d, conic, opacity, feat, background, pix_spec, cfg):
+    return _chunked_forward(mean2d, conic, opacity, feat, background, pix_spec, cfg)[0]
+
+
+def _composite_chunked_fwd(mean2d, conic, opacity, feat, background, pix_spec, cfg):
+    out, res = _chunked_forward(mean2d, conic, opacity, feat, background, pix_spec, cfg)
+    return out, (mean2d, conic, opacity, feat, background) + res
+
+
+def _composite_chunked_bwd(pix_spec, cfg, res, cotangents):
+    """Back to front over the chunks the forward ran, carrying the sum over later slots."""
+    mean2d, conic, opacity, feat, background, n_run, t_final, starts_all, starts = res
+    g_rgb, g_depth, g_alpha = cotangents
+    k = mean2d.shape[1]
+    pix = tile_pixel_centers(*pix_spec, mean2d.dtype)
+    c, nc = _chunk_geometry(k, cfg.chunk)
+    padded = tuple(_pad_slots(x, c * nc) for x in (mean2d, conic, opacity, feat))
+    hi = jax.lax.Precision.HIGHEST
+    log_min_t = jnp.log(cfg.min_transmittance)
+    g_feat = jnp.concatenate([g_rgb, g_depth[..., None]], axis=-1)  # (T, P, F)
+    h_final = jnp.einsum("tpc,c->tp", g_rgb, background, precision=hi) - g_alpha
+
+    def body(j, state):
+        behind, grads = state
+        i = n_run - 1 - j
+        m, cn, o, f = (_chunk(x, i, c) for x in padded)
+        alpha, alpha_vjp = jax.vjp(lambda m, cn, o: _alpha(m, cn, o, pix, cfg), m, cn, o)
+        log_t_all = jax.lax.dynamic_index_in_dim(starts_all, i, 0, keepdims=False)
+        log_t = jax.lax.dynamic_index_in_dim(starts, i, 0, keepdims=False)
+        drawn = log_t_all[..., None] + jnp.cumsum(_log1m(alpha, cfg), axis=-1) >= log_min_t
+        a = jnp.where(drawn, alpha, 0.0)
+        log1m = _log1m(a, cfg)
+        t_before = jnp.exp(log_t[..., None] + jnp.cumsum(log1m, axis=-1) - log1m)
+        w = a * t_before
+        h = jnp.einsum("tpf,tkf->tpk", g_feat, f, precision=hi)
+        wh = w * h
+        later = jax.lax.cumsum(wh, axis=2, reverse=True) - wh + behind[..., None]
+        one_minus = jnp.maximum(1.0 - a, cfg.min_one_minus_alpha)
+        g_a = jnp.where(drawn, t_before * h - later / one_minus, 0.0)
+        d_chunk = alpha_vjp(g_a) + (jnp.einsum("tpk,tpf->tkf", w, g_feat, precision=hi),)
+        grads = tuple(
+            jax.lax.dynamic_update_slice_in_dim(g, d, i * c, axis=1) for g, d in zip(grads, d_chunk)
+        )
+        return behind + jnp.sum(wh, axis=-1), grads
+
+    grads0 = tuple(jnp.zeros_like(x) for x in padded)
+    _, grads = jax.lax.fori_loop(0, n_run, body, (t_final * h_final, grads0))
+    d_background = jnp.einsum("tp,tpc->c", t_final, g_rgb, precision=hi)
+    return tuple(g[:, :k] for g in grads) + (d_background,)
+
+
+_composite_chunked.defvjp(_composite_chunked_fwd, _composite_chunked_bwd)
+
+
 def composite_tiles(mean2d, conic, opacity, color, depth, background, tiles_x: int,
                     cfg: RasterConfig):
     """Composite (T, K) gathered slots. Returns (T, P, 3) rgb, (T, P) depth sum, (T, P) alpha.
@@ -149,6 +266,8 @@ def composite_tiles(mean2d, conic, opacity, color, depth, background, tiles_x: i
     pix_spec = (mean2d.shape[0], tiles_x, cfg.tile_size)
     if cfg.compositor == "custom_vjp":
         return _composite_vjp(mean2d, conic, opacity, feat, background, pix_spec, cfg)
+    if cfg.compositor == "chunked":
+        return _composite_chunked(mean2d, conic, opacity, feat, background, pix_spec, cfg)
     pix = tile_pixel_centers(*pix_spec, mean2d.dtype)
     if cfg.compositor == "scan":
         return _composite_scan(mean2d, conic, opacity, feat, background, pix, cfg)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
-COMPOSITORS = ("cumsum", "scan", "custom_vjp")
+COMPOSITORS = ("cumsum", "scan", "custom_vjp", "chunked")
 SELECTIONS = ("sort", "top_k")
 
 
@@ -39,8 +39,11 @@ class RasterConfig:
     min_one_minus_alpha: float = 1e-6
     # Compositing implementation: "cumsum" (vectorised log-space cumulative sum, autodiff),
     # "scan" (front-to-back lax.scan over the K slots, autodiff), or "custom_vjp"
-    # (analytic back-to-front backward that recomputes alphas instead of storing them).
-    compositor: str = "custom_vjp"
+    # (analytic back-to-front backward that recomputes alphas instead of storing them), or
+    # "chunked" (the custom_vjp math over chunks of `chunk` slots with an early exit; the
+    # default: same numbers, memory O(pixels x chunk), work bounded by the scene not K).
+    compositor: str = "chunked"
+    chunk: int = 32
     # Per-tile selection of the K nearest: "sort" (one global depth argsort, then the first K
     # hits per tile) or "top_k" (`lax.top_k` per tile). Same result; speed differs by backend.
     selection: str = "sort"
@@ -50,9 +53,10 @@ class RasterConfig:
             raise ValueError(f"compositor={self.compositor!r}; expected one of {COMPOSITORS}")
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection={self.selection!r}; expected one of {SELECTIONS}")
-        if self.tile_size < 1 or self.capacity < 1:
+        if self.tile_size < 1 or self.capacity < 1 or self.chunk < 1:
             raise ValueError(
-                f"tile_size={self.tile_size}, capacity={self.capacity}; both must be >= 1"
+                f"tile_size={self.tile_size}, capacity={self.capacity}, chunk={self.chunk}; "
+                "all must be >= 1"
             )
         if not 0.0 < self.near < self.far:
             raise ValueError(f"near={self.near}, far={self.far}; expected 0 < near < far")

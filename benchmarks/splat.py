@@ -1,0 +1,329 @@
+"""Benchmark gsrl_jax.splat (every compositor) against gsplat on the same scenes and cameras.
+
+For each (B scenes, N Gaussians, HxW) it times the forward and forward+backward passes
+(median over --repeats after --warmup runs), records memory (XLA's compiled estimate and the
+device's peak), the time ratio ours/gsplat and the max abs image difference against gsplat.
+
+    python benchmarks/splat.py --quick --out /tmp/splat_quick.json          # CPU smoke test
+    python benchmarks/splat.py --out results/bench_splat.json               # GPU, full grid
+
+gsplat (PyPI `gsplat`, CUDA via torch; it JIT-compiles its kernels on first use) is imported
+lazily; without it (or without CUDA) the gsplat columns are skipped with a message.
+Results are rewritten after every configuration, so a timed-out run keeps what it finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+# Leave GPU memory to torch/gsplat too, and make peak_bytes_in_use mean what we allocate.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import gsrl_jax  # noqa: E402,F401  (sets XLA flags before jax starts a backend)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from gsrl_jax.camera import intrinsics_from_fovy, look_at  # noqa: E402
+from gsrl_jax.io_utils import atomic_path  # noqa: E402
+from gsrl_jax.splat import RasterConfig, render  # noqa: E402
+from gsrl_jax.splat.config import COMPOSITORS  # noqa: E402
+from gsrl_jax.splat.tiles import tile_grid  # noqa: E402
+from gsrl_jax.types import Camera, Gaussians  # noqa: E402
+
+BACKGROUND = np.array([0.1, 0.2, 0.3], np.float32)
+
+
+# ------------------------------------------------------------------ scenes
+
+
+def make_batch(b: int, n: int, size: int, seed: int = 0):
+    """B scenes of N Gaussians filling a 2 m cube at the origin, each seen by its own camera
+    on a 3.5 m sphere (60 deg fovy). Screen footprints of ~1-3 px std, like pixel-aligned
+    Gaussians of an image encoder."""
+    rng = np.random.default_rng(seed)
+    means = rng.uniform(-1.0, 1.0, size=(b, n, 3))
+    quats = rng.normal(size=(b, n, 4))
+    quats /= np.linalg.norm(quats, axis=-1, keepdims=True)
+    # World std such that the projected std is ~2 px at this resolution (f ~ 0.87 size, z ~ 3.5).
+    px = 3.5 / (0.87 * size)
+    scales = px * np.exp(rng.normal(size=(b, n, 3)) * 0.4 + np.log(2.0))
+    colors = rng.uniform(size=(b, n, 3))
+    opacities = rng.uniform(0.1, 0.95, size=(b, n, 1))
+    k = np.asarray(intrinsics_from_fovy(60.0, size, size), np.float64)
+    w2c = []
+    for _ in range(b):
+        d = rng.normal(size=3)
+        d[2] = abs(d[2]) + 0.3
+        d /= np.linalg.norm(d)
+        w2c.append(np.asarray(look_at(jnp.asarray(3.5 * d), jnp.zeros(3)), np.float64))
+    f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
+    return dict(
+        means=f32(means), quats=f32(quats), scales=f32(scales), colors=f32(colors),
+        opacities=f32(opacities), K=f32(np.broadcast_to(k, (b, 3, 3))), world_to_cam=f32(w2c),
+    )
+
+
+# ------------------------------------------------------------------ timing helpers
+
+
+def _median_ms(fn, warmup: int, repeats: int) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def _jax_peak_bytes() -> int | None:
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+    except Exception:  # CPU backends may not implement it
+        return None
+    return stats.get("peak_bytes_in_use")
+
+
+def _compiled_bytes(compiled) -> int | None:
+    try:
+        m = compiled.memory_analysis()
+        return int(m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes)
+    except Exception:
+        return None
+
+
+# ------------------------------------------------------------------ ours
+
+
+def bench_ours(batch, size: int, cfg: RasterConfig, warmup: int, repeats: int):
+    g = Gaussians(*(jnp.asarray(batch[k]) for k in ("means", "quats", "scales", "colors",
+                                                    "opacities")))
+    cam = Camera(K=jnp.asarray(batch["K"]), world_to_cam=jnp.asarray(batch["world_to_cam"]),
+                 height=size, width=size)
+    bg = jnp.asarray(BACKGROUND)
+    batched = jax.vmap(lambda g, c: render(g, c, bg, cfg))
+
+    def loss(g, w2c):
+        out = batched(g, dataclasses.replace(cam, world_to_cam=w2c))
+        return jnp.sum(out.rgb) + jnp.sum(out.depth) + jnp.sum(out.alpha), out
+
+    fwd = jax.jit(batched).lower(g, cam).compile()
+    fwd_bwd = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))
+    fwd_bwd = fwd_bwd.lower(g, cam.world_to_cam).compile()
+    out = jax.block_until_ready(fwd(g, cam))
+    res = {
+        "fwd_ms": _median_ms(lambda: jax.block_until_ready(fwd(g, cam)), warmup, repeats),
+        "fwd_bwd_ms": _median_ms(
+            lambda: jax.block_until_ready(fwd_bwd(g, cam.world_to_cam)), warmup, repeats
+        ),
+        "fwd_compiled_bytes": _compiled_bytes(fwd),
+        "fwd_bwd_compiled_bytes": _compiled_bytes(fwd_bwd),
+        "device_peak_bytes_so_far": _jax_peak_bytes(),
+        "num_overflow_tiles_mean": float(jnp.mean(out.num_overflow_tiles)),
+        "num_tiles": int(np.prod(tile_grid(size, size, cfg.tile_size))),
+    }
+    return res, np.asarray(out.rgb), np.asarray(out.alpha)
+
+
+# ------------------------------------------------------------------ gsplat
+
+
+def load_gsplat():
+    try:
+        import torch  # noqa: F401
+    except ImportError as e:
+        return None, f"torch not importable ({e})"
+    import torch
+
+    if not torch.cuda.is_available():
+        return None, "torch has no CUDA device"
+    try:
+        import gsplat
+    except ImportError as e:
+        return None, f"gsplat not importable ({e}); pip install gsplat"
+    return gsplat, f"gsplat {getattr(gsplat, '__version__', '?')}, torch {torch.__version__}"
+
+
+def bench_gsplat(gsplat, batch, size: int, cfg: RasterConfig, warmup: int, repeats: int):
+    import torch
+
+    dev = torch.device("cuda")
+    t = {k: torch.tensor(v, device=dev) for k, v in batch.items()}
+    b = t["means"].shape[0]
+    bg = torch.tensor(BACKGROUND, device=dev)
+    kwargs = dict(
+        width=size, height=size, near_plane=cfg.near, far_plane=cfg.far, eps2d=cfg.eps2d,
+        tile_size=cfg.tile_size, render_mode="RGB+ED", rasterize_mode="classic", packed=False,
+    )
+
+    def raster_batched(means, quats, scales, opac, colors, w2c):
+        # gsplat >= 1.5: leading batch dims on the Gaussians, cameras (..., C, 4, 4).
+        img, alpha, _ = gsplat.rasterization(
+            means, quats, scales, opac[..., 0], colors, w2c[:, None], t["K"][:, None], **kwargs
+        )
+        return img[:, 0], alpha[:, 0]
+
+    def raster_loop(means, quats, scales, opac, colors, w2c):
+        outs = [
+            gsplat.rasterization(
+                means[i], quats[i], scales[i], opac[i, :, 0], colors[i], w2c[i : i + 1],
+                t["K"][i : i + 1], **kwargs,
+            )
+            for i in range(b)
+        ]
+        return torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs])
+
+    args = [t[k] for k in ("means", "quats", "scales", "opacities", "colors", "world_to_cam")]
+    mode = "batched"
+    try:
+        raster_batched(*args)
+        raster = raster_batched
+    except Exception as e:  # older gsplat: one scene per call
+        mode = f"loop ({type(e).__name__})"
+        raster = raster_loop
+
+    def fwd():
+        with torch.no_grad():
+            raster(*args)
+        torch.cuda.synchronize()
+
+    leaves = [a.clone().requires_grad_(True) for a in args]
+
+    def fwd_bwd():
+        img, alpha = raster(*leaves)
+        (img[..., :3].sum() + img[..., 3].sum() + alpha.sum()).backward()
+        torch.cuda.synchronize()
+
+    torch.cuda.synchronize()
+    torch.cuda.reset_peak_memory_stats()
+    fwd_ms = _median_ms(fwd, warmup, repeats)
+    fwd_peak = torch.cuda.max_memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    fwd_bwd_ms = _median_ms(fwd_bwd, warmup, repeats)
+    bwd_peak = torch.cuda.max_memory_allocated()
+    with torch.no_grad():
+        img, alpha = raster(*args)
+        rgb = img[..., :3] + (1.0 - alpha) * bg  # same background compositing as ours
+    res = {"mode": mode, "fwd_ms": fwd_ms, "fwd_bwd_ms": fwd_bwd_ms,
+           "fwd_peak_bytes": int(fwd_peak), "fwd_bwd_peak_bytes": int(bwd_peak)}
+    return res, rgb.cpu().numpy(), alpha[..., 0].cpu().numpy()
+
+
+# ------------------------------------------------------------------ driver
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
+    p.add_argument("--out", default=None, help="write results JSON here")
+    p.add_argument("--batch", type=int, nargs="*", default=None)
+    p.add_argument("--num", type=int, nargs="*", default=None, help="Gaussians per scene")
+    p.add_argument("--size", type=int, nargs="*", default=None, help="square image sizes")
+    p.add_argument("--compositors", nargs="*", default=list(COMPOSITORS))
+    p.add_argument("--all-compositors-only-at", default="64,8192,128",
+                   help="B,N,size where every compositor runs; elsewhere only the first one "
+                        "(empty string: every compositor everywhere)")
+    p.add_argument("--capacity", type=int, default=RasterConfig().capacity)
+    p.add_argument("--tile-size", type=int, default=RasterConfig().tile_size)
+    p.add_argument("--selection", default=RasterConfig().selection)
+    p.add_argument("--warmup", type=int, default=None)
+    p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--no-gsplat", action="store_true")
+    p.add_argument("--time-budget-s", type=float, default=540.0,
+                   help="stop starting new configurations after this many seconds")
+    a = p.parse_args(argv)
+
+    if a.quick:
+        batches, nums, sizes = a.batch or [1, 2], a.num or [128], a.size or [32]
+        warmup, repeats = a.warmup or 1, a.repeats or 3
+        all_at = (2, 128, 32)
+    else:
+        batches, nums, sizes = a.batch or [1, 16, 64], a.num or [2048, 8192, 16384], a.size or [
+            84, 128]
+        warmup, repeats = a.warmup or 3, a.repeats or 20
+        all_at = tuple(int(x) for x in a.all_compositors_only_at.split(",")) if (
+            a.all_compositors_only_at) else None
+
+    gsplat, gsplat_msg = (None, "disabled by --no-gsplat") if a.no_gsplat else load_gsplat()
+    if gsplat is None:
+        print(f"[splat bench] gsplat skipped: {gsplat_msg}", flush=True)
+    dev = jax.devices()[0]
+    report = {
+        "device": f"{dev.platform}: {getattr(dev, 'device_kind', '?')}",
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "gsplat": gsplat_msg,
+        "warmup": warmup,
+        "repeats": repeats,
+        "config": dataclasses.asdict(RasterConfig(capacity=a.capacity, tile_size=a.tile_size,
+                                                  selection=a.selection)),
+        "results": [],
+    }
+    t_start = time.perf_counter()
+
+    def save():
+        if a.out:
+            os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+            with atomic_path(a.out) as tmp:
+                with open(tmp, "w") as f:
+                    json.dump(report, f, indent=1)
+
+    for size in sizes:
+        for n in nums:
+            for b in batches:
+                if time.perf_counter() - t_start > a.time_budget_s:
+                    print(f"[splat bench] time budget reached; skipping B={b} N={n} {size}px")
+                    report.setdefault("skipped", []).append([b, n, size])
+                    continue
+                batch = make_batch(b, n, size)
+                comps = a.compositors if (all_at is None or (b, n, size) == all_at) else (
+                    a.compositors[:1])
+                row = {"B": b, "N": n, "H": size, "W": size, "ours": {}}
+                ref = None
+                for comp in comps:
+                    cfg = RasterConfig(compositor=comp, capacity=a.capacity,
+                                       tile_size=a.tile_size, selection=a.selection)
+                    try:
+                        res, rgb, alpha = bench_ours(batch, size, cfg, warmup, repeats)
+                    except Exception as e:  # e.g. out of memory: record and go on
+                        res, rgb = {"error": f"{type(e).__name__}: {str(e)[:300]}"}, None
+                    if rgb is not None and ref is None:
+                        ref = (rgb, alpha)
+                    row["ours"][comp] = res
+                    print(f"[splat bench] B={b} N={n} {size}px ours/{comp}: {res}", flush=True)
+                if gsplat is not None:
+                    try:
+                        gres, grgb, galpha = bench_gsplat(gsplat, batch, size, RasterConfig(
+                            tile_size=a.tile_size), warmup, repeats)
+                        if ref is not None:
+                            gres["max_abs_rgb_diff"] = float(np.max(np.abs(ref[0] - grgb)))
+                            gres["mean_abs_rgb_diff"] = float(np.mean(np.abs(ref[0] - grgb)))
+                            gres["max_abs_alpha_diff"] = float(np.max(np.abs(ref[1] - galpha)))
+                        for comp, res in row["ours"].items():
+                            if "fwd_ms" in res:
+                                res["ratio_fwd"] = res["fwd_ms"] / gres["fwd_ms"]
+                                res["ratio_fwd_bwd"] = res["fwd_bwd_ms"] / gres["fwd_bwd_ms"]
+                    except Exception as e:
+                        gres = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
+                    row["gsplat"] = gres
+                    print(f"[splat bench] B={b} N={n} {size}px gsplat: {gres}", flush=True)
+                report["results"].append(row)
+                save()
+    report["total_s"] = time.perf_counter() - t_start
+    save()
+    print(json.dumps(report["results"][-1], indent=1))
+    return report
+
+
+if __name__ == "__main__":
+    main()
