@@ -11,6 +11,7 @@ from its own reset; the port replays the same actions from the same flat state. 
 control step: eef and object position divergence (m) and success agreement.
 
     python benchmarks/sim.py --quick --out /tmp/sim_quick.json              # CPU smoke test
+    python benchmarks/sim.py --quick --crosscheck --out /tmp/sim_cc.json    # CPU, 10 steps
     python benchmarks/sim.py --out results/bench_sim.json                   # GPU speed
     python benchmarks/sim.py --crosscheck --out results/crosscheck_sim.json # divergence
 
@@ -205,14 +206,14 @@ def main(argv=None):
     p.add_argument("--crosscheck", action="store_true", help="trajectory divergence instead of speed")
     p.add_argument("--crosscheck-steps", type=int, default=100)
     p.add_argument("--episodes", type=int, default=3)
-    p.add_argument("--no-physics", action="store_true", help="skip the physics-only timing")
+    p.add_argument("--physics-batch-sizes", default="4096", help="physics-only timing at these B ('' = none)")
     p.add_argument("--quick", action="store_true", help="tiny CPU run: lift, B=1,2, 2 steps")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     tasks = args.tasks.split(",")
     batches = [int(b) for b in args.batch_sizes.split(",")]
     if args.quick:
-        tasks, batches = ["lift"], [1, 2]
+        tasks, batches, args.physics_batch_sizes = ["lift"], [2], "2"
         args.steps, args.robosuite_steps, args.crosscheck_steps, args.episodes = 2, 20, 10, 1
     results = {
         "device": str(jax.devices()[0]),
@@ -242,7 +243,7 @@ def main(argv=None):
             entry.setdefault("env", []).append(r)
             print(f"  env B={b}: {r['env_steps_per_s']:.1f} env-steps/s (compile {r['compile_s']:.1f} s)", flush=True)
             _write(args.out, results)
-            if not args.no_physics:
+            if str(b) in args.physics_batch_sizes.split(","):
                 r = bench_physics(env, b, args.steps)
                 entry.setdefault("physics", []).append(r)
                 print(f"  physics B={b}: {r['env_steps_per_s']:.1f} env-steps/s (compile {r['compile_s']:.1f} s)", flush=True)

@@ -144,16 +144,22 @@ def test_reset_distribution_matches_robosuite_samplers(task_pair):
         np.testing.assert_allclose(xy("payload"), xy("start"), atol=1e-6)
         np.testing.assert_allclose(xy("trash"), xy("target"), atol=1e-6)
         assert np.abs(xy("start") - [0.2, -0.45]).max() <= 0.005 + 1e-6
-        assert np.abs(xy("target") - [0.0, 0.45]).max() <= 0.005 + 1e-6
+        assert np.abs(xy("target") - [-0.2, 0.45]).max() <= 0.005 + 1e-6
+        adr_tb = rs.sim.model.get_joint_qpos_addr("transport_trash_bin_joint0")[0]
+        assert np.abs(qpos[:, adr_tb : adr_tb + 2] - [0.2, 0.45]).max() <= 0.005 + 1e-6
         # payload orientation: robosuite's draws lie on our sampler's one-parameter family
         from gsrl_jax.sim.tasks import common
 
-        init = jnp.asarray(meta["transport"]["objects"]["payload"]["init_quat"])
-        grid = np.linspace(np.pi / 3, 2 * np.pi / 3, 2001)
-        family = np.stack([np.asarray(common.robosuite_quat_multiply(common.z_rotation_quat(a, "y"), init)) for a in grid[::40]])
+        from gsrl_jax.sim.tasks.transport import HAMMER_INIT_QUATS
+
+        grid = np.linspace(np.pi / 3, 2 * np.pi / 3, 51)
+        family = np.stack([
+            np.asarray(common.robosuite_quat_multiply(common.z_rotation_quat(a, "y"), jnp.asarray(init)))
+            for init in HAMMER_INIT_QUATS for a in grid
+        ])
         ours = qpos[:, adr["payload"] + 3 : adr["payload"] + 7]
         assert np.abs(ours[:, None, :] - family[None]).sum(-1).min(axis=1).max() < 0.05
-        for seed in range(3):
+        for seed in range(6):
             np.random.seed(seed)
             rs.reset()
             q = rs.sim.data.qpos[adr["payload"] + 3 : adr["payload"] + 7]

@@ -102,12 +102,13 @@ class Env:
             info=info,
         )
 
-    def _from_qpos_qvel(self, qpos, qvel, time, step=0) -> State:
+    def _from_qpos_qvel(self, qpos, qvel, time, step=0, contacts=True) -> State:
         d = self._data0.replace(qpos=qpos, qvel=qvel, time=time)
         # robosuite calls sim.forward() after setting a state; observations and success only
-        # need the kinematics, and step() recomputes everything else at its first substep.
+        # need the kinematics (Transport's success also the contacts), and step() recomputes
+        # everything else at its first substep.
         d = mjx.kinematics(self.mjx_model, d)
-        if getattr(self.task_logic, "needs_contacts", False):  # Transport's success reads contacts
+        if contacts and getattr(self.task_logic, "needs_contacts", False):
             d = mjx.collision(self.mjx_model, d)
         return self._state(d, self._initial_info(d, step))
 
@@ -142,7 +143,10 @@ class Env:
             qpos = qpos.at[r.arm_qpos].set(init + noise * jax.random.normal(k, (r.arm_qpos.size,), qpos.dtype))
             qpos = qpos.at[r.gripper_qpos].set(jnp.asarray(self.meta["gripper_init_qpos"][i], qpos.dtype))
         qpos = self.task_logic.place(keys[-1], qpos)
-        return self._from_qpos_qvel(qpos, jnp.zeros_like(self._data0.qvel), jnp.zeros((), qpos.dtype))
+        # no contacts at reset: no placement puts an object on its goal (Transport: payload in
+        # the start bin, trash in the target bin), so contact-based success is False there
+        zero = jnp.zeros((), qpos.dtype)
+        return self._from_qpos_qvel(qpos, jnp.zeros_like(self._data0.qvel), zero, contacts=False)
 
     def step(self, state: State, action: jax.Array) -> State:
         if action.shape != (self.action_dim,):

@@ -11,6 +11,9 @@ Approximations (chosen so that depth stays within millimetres at robomimic's 84x
 - spheres, capsules, ellipsoids and meshes become the convex hull of surface points / mesh
   vertices, simplified to at most `max_planes` planes by keeping a farthest-point subset of the
   hull's vertices (an inner approximation whose error shrinks as `max_planes` grows);
+- a concave mesh (its hull bulges more than `concavity_tolerance` past the surface, e.g. the
+  robot pedestal) is cut, along the longest axis of the worst piece at its median, into at most
+  `max_pieces` pieces, each rendered as its own hull;
 - a geom whose polytope lies inside another polytope of the same body (within
   `contain_tolerance`) can never be seen in front of it and is dropped;
 - materials give one colour per geom: rgba times the mean of its RGB texture, no texture maps;
@@ -52,6 +55,8 @@ class ProxyConfig:
     cylinder_sides: int = 24  # tangent prism: corners stick out r (1/cos(pi/24) - 1) = 0.9% of r
     sphere_points: int = 162  # surface samples for sphere / capsule / ellipsoid hulls
     min_extent: float = 1.5e-3  # geoms smaller than this (metres) are below a pixel at 84x84: dropped
+    concavity_tolerance: float = 8e-3  # metres a mesh hull may bulge past the mesh before it is split
+    max_pieces: int = 6  # convex pieces per mesh at most
     contain_tolerance: float = 2e-3  # metres a geom may stick out of a same-body polytope and still be dropped
     plane_slab: float = 1e-3  # thickness (metres) of the slab standing in for a plane geom
     infinite_plane_half: float = 50.0  # half-size used for a plane geom with size 0 (infinite)
@@ -175,28 +180,76 @@ def _material_rgb(m: mujoco.MjModel, geom: int) -> np.ndarray:
     return rgb
 
 
-def _geom_planes(m: mujoco.MjModel, geom: int, cfg: ProxyConfig) -> tuple[np.ndarray, np.ndarray] | None:
-    """(planes (F, 4), points on the surface (N, 3)) in the geom frame, or None to skip."""
+def _surface_samples(verts: np.ndarray, faces: np.ndarray, n: int, rng) -> np.ndarray:
+    tri = verts[faces]  # (T, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if area.sum() <= 0:
+        return verts
+    pick = rng.choice(len(tri), size=n, p=area / area.sum())
+    a, b = rng.random((2, n, 1))
+    flip = (a + b) > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    t = tri[pick]
+    return np.concatenate([verts, t[:, 0] + a * (t[:, 1] - t[:, 0]) + b * (t[:, 2] - t[:, 0])])
+
+
+def _hull_bulge(verts: np.ndarray, faces: np.ndarray, tree) -> float:
+    """How far (m) the hull of these faces' vertices reaches from the mesh surface (sampled)."""
+    pts = verts[np.unique(faces)]
+    try:
+        hull = ConvexHull(pts)
+    except QhullError:
+        return 0.0
+    tri = pts[hull.simplices]  # points on the hull: face centroids and edge midpoints
+    probe = np.concatenate([tri.mean(1), 0.5 * (tri[:, 0] + tri[:, 1]), 0.5 * (tri[:, 1] + tri[:, 2])])
+    return float(tree.query(probe)[0].max())
+
+
+def convex_pieces(verts: np.ndarray, faces: np.ndarray, cfg: ProxyConfig) -> list[np.ndarray]:
+    """Split a mesh's faces into at most cfg.max_pieces groups whose hulls fit the surface."""
+    from scipy.spatial import cKDTree
+
+    if len(faces) == 0:
+        return [np.arange(len(verts))[:, None]]
+    tree = cKDTree(_surface_samples(verts, faces, 20000, np.random.default_rng(0)))
+    pieces = [(faces, _hull_bulge(verts, faces, tree))]
+    while len(pieces) < cfg.max_pieces:
+        worst = max(range(len(pieces)), key=lambda i: pieces[i][1])
+        piece, bulge = pieces[worst]
+        if bulge <= cfg.concavity_tolerance or len(piece) < 8:
+            break
+        centroid = verts[piece].mean(1)
+        axis = int(np.argmax(np.ptp(centroid, axis=0)))
+        below = centroid[:, axis] <= np.median(centroid[:, axis])
+        if below.all() or not below.any():
+            break
+        parts = [piece[below], piece[~below]]
+        pieces[worst : worst + 1] = [(p, _hull_bulge(verts, p, tree)) for p in parts]
+    return [p for p, _ in pieces]
+
+
+def _geom_planes(m: mujoco.MjModel, geom: int, cfg: ProxyConfig) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """Convex pieces [(planes (F, 4), points on the surface (N, 3))] in the geom frame, or None."""
     gtype = int(m.geom_type[geom])
     size = np.asarray(m.geom_size[geom], np.float64)
     if gtype == _BOX:
         planes = _box_planes(size)
         corners = np.array(np.meshgrid(*[[-1, 1]] * 3, indexing="ij")).reshape(3, -1).T * size
-        return planes, corners
+        return [(planes, corners)]
     if gtype == _PLANE:
         hx = size[0] if size[0] > 0 else cfg.infinite_plane_half
         hy = size[1] if size[1] > 0 else cfg.infinite_plane_half
         planes = _box_planes(np.array([hx, hy, 0.0]))
         planes[5, 3] = cfg.plane_slab  # the slab spans z in [-plane_slab, 0]: the surface is z = 0
         corners = np.array(np.meshgrid([-hx, hx], [-hy, hy], [-cfg.plane_slab, 0.0], indexing="ij")).reshape(3, -1).T
-        return planes, corners
+        return [(planes, corners)]
     if gtype == _CYLINDER:
         planes = _prism_planes(size[0], size[1], cfg.cylinder_sides)
         r = size[0] / np.cos(np.pi / cfg.cylinder_sides)
         theta = 2 * np.pi * (np.arange(cfg.cylinder_sides) + 0.5) / cfg.cylinder_sides
         ring = np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1)
         pts = np.concatenate([np.c_[ring, np.full(len(ring), z)] for z in (-size[1], size[1])])
-        return planes, pts
+        return [(planes, pts)]
     if gtype in (_SPHERE, _ELLIPSOID, _CAPSULE):
         unit = _sphere_points(cfg.sphere_points)
         if gtype == _SPHERE:
@@ -206,12 +259,14 @@ def _geom_planes(m: mujoco.MjModel, geom: int, cfg: ProxyConfig) -> tuple[np.nda
         else:  # capsule: hemispheres of radius size[0] at z = +-size[1]
             pts = unit * size[0] + np.sign(unit[:, 2:3] + 1e-12) * np.array([0.0, 0.0, size[1]])
             pts = np.concatenate([pts, unit * size[0] + [0, 0, size[1]], unit * size[0] - [0, 0, size[1]]])
-        return simplified_hull_planes(pts, cfg.max_planes)
+        return [simplified_hull_planes(pts, cfg.max_planes)]
     if gtype == _MESH:
         mesh = int(m.geom_dataid[geom])
         adr, num = int(m.mesh_vertadr[mesh]), int(m.mesh_vertnum[mesh])
         verts = np.asarray(m.mesh_vert[adr : adr + num], np.float64)  # already in the geom frame
-        return simplified_hull_planes(verts, cfg.max_planes)
+        fadr, fnum = int(m.mesh_faceadr[mesh]), int(m.mesh_facenum[mesh])
+        faces = np.asarray(m.mesh_face[fadr : fadr + fnum], np.int64)  # indices into this mesh's verts
+        return [simplified_hull_planes(verts[np.unique(f)], cfg.max_planes) for f in convex_pieces(verts, faces, cfg)]
     if gtype == _HFIELD:
         raise ValueError(f"geom {geom} is a height field, which the renderer does not support")
     return None
@@ -231,12 +286,9 @@ def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConf
         if int(m.geom_group[g]) not in config.geom_groups or float(m.geom_rgba[g, 3]) <= 0.0:
             continue
         out = _geom_planes(m, g, config)
-        if out is None:
-            continue
-        planes, pts = out
-        if np.ptp(pts, axis=0).max() < config.min_extent:
-            continue
-        candidates.append((g, int(m.geom_bodyid[g]), planes, pts))
+        for planes, pts in out or ():
+            if np.ptp(pts, axis=0).max() >= config.min_extent:
+                candidates.append((g, int(m.geom_bodyid[g]), planes, pts))
 
     # Geoms of one body share a rigid frame: drop those hidden inside a same-body polytope.
     def to_body(g, pts):

@@ -40,14 +40,15 @@ def z_rotation_quat(angle: jax.Array, axis: str = "z") -> jax.Array:
     }[axis]
 
 
-def robosuite_quat_multiply(q0: jax.Array, q1: jax.Array) -> jax.Array:
-    """transform_utils.quat_multiply exactly as UniformRandomSampler calls it.
+def robosuite_quat_multiply(first: jax.Array, second: jax.Array) -> jax.Array:
+    """transform_utils.quat_multiply(first, second) exactly as UniformRandomSampler calls it.
 
     That function reads its inputs as (x, y, z, w) while the sampler passes (w, x, y, z) arrays
     and uses the result as (w, x, y, z); we reproduce the same arithmetic on the raw arrays.
+    (Its parameters are named quaternion1, quaternion0: the first argument is "1".)
     """
-    x0, y0, z0, w0 = q0
-    x1, y1, z1, w1 = q1
+    x1, y1, z1, w1 = first
+    x0, y0, z0, w0 = second
     return jnp.stack(
         [
             x1 * w0 + y1 * z0 - z1 * y0 + w1 * x0,

@@ -11,20 +11,20 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from gsrl_jax.sim.tasks import common
 
-# _get_placement_initializer: one UniformRandomSampler per object. robosuite zips six object
-# names with five x centers, so the trash bin is never sampled and keeps its model pose.
-SAMPLED = ("start_bin", "lid", "payload", "target_bin", "trash")
-TABLE_NUM = (0, 0, 0, 1, 1)
-X_CENTER_FRACTION = (0.25, 0.0, 0.0, 0.0, 0.25)  # times table_full_size[0]
+# _get_placement_initializer: one UniformRandomSampler per object, no overlap checks.
+SAMPLED = ("start_bin", "lid", "payload", "target_bin", "trash", "trash_bin")
+TABLE_NUM = (0, 0, 0, 1, 1, 1)
+X_CENTER_FRACTION = (0.25, 0.0, 0.0, -0.25, 0.0, 0.25)  # times table_full_size[0]
 POS_TOL = 0.005
-ROT_CENTER = (0.0, 0.0, np.pi / 2, 0.0, 0.0)
-ROT_TOL = (0.0, 0.0, np.pi / 6, 0.0, 0.3 * np.pi)
-ROT_AXIS = ("z", "z", "y", "z", "z")
+ROT_CENTER = (0.0, 0.0, np.pi / 2, 0.0, 0.0, 0.0)
+ROT_TOL = (0.0, 0.0, np.pi / 6, 0.0, 0.3 * np.pi, 0.0)
+ROT_AXIS = ("z", "z", "y", "z", "z", "z")
+# HammerObject.init_quat: a fresh coin flip per placement between the two head directions
+HAMMER_INIT_QUATS = np.array([[0.5, -0.5, 0.5, -0.5], [-0.5, -0.5, -0.5, -0.5]])
 Z_OFFSET = 0.001
 
 
@@ -41,15 +41,15 @@ class TwoArmTransport:
     lid_handle_geom: int
     target_base_geom: int
     trash_base_geom: int
-    payload_in_target_slots: np.ndarray  # contact slots between payload and target-bin base
-    trash_in_bin_slots: np.ndarray
+    payload_geoms: np.ndarray
+    trash_geoms: np.ndarray
 
     needs_contacts = True
 
     def place(self, key: jax.Array, qpos: jax.Array) -> jax.Array:
         poses = {}
         for i, (name, key_i) in enumerate(zip(SAMPLED, jax.random.split(key, len(SAMPLED)))):
-            k_xy, k_rot = jax.random.split(key_i)
+            k_xy, k_rot, k_flip = jax.random.split(key_i, 3)
             obj = self.objects[name]
             x = X_CENTER_FRACTION[i] * self.table_length
             sampler = {
@@ -67,8 +67,9 @@ class TwoArmTransport:
                 k_rot, (), minval=ROT_CENTER[i] - ROT_TOL[i], maxval=ROT_CENTER[i] + ROT_TOL[i]
             )
             quat = common.z_rotation_quat(angle, ROT_AXIS[i])
-            if obj["init_quat"] is not None:
-                quat = common.robosuite_quat_multiply(quat, jnp.asarray(obj["init_quat"], quat.dtype))
+            if name == "payload":
+                init = jnp.asarray(HAMMER_INIT_QUATS, quat.dtype)[jax.random.bernoulli(k_flip).astype(jnp.int32)]
+                quat = common.robosuite_quat_multiply(quat, init)
             poses[name] = [xy[0], xy[1], jnp.asarray(z, xy.dtype), quat]
         # _reset_internal: lid on the start bin, payload in it, trash in the target bin
         sx, sy = poses["start_bin"][0], poses["start_bin"][1]
@@ -82,9 +83,16 @@ class TwoArmTransport:
         return qpos
 
     def _in_bins(self, d) -> tuple[jax.Array, jax.Array]:
+        """sim_utils.check_contact over the contacts MuJoCo would list (penetrating ones)."""
         contact = d._impl.contact
         touching = contact.dist < 0
-        return touching[self.payload_in_target_slots].any(), touching[self.trash_in_bin_slots].any()
+        g1, g2 = contact.geom[:, 0], contact.geom[:, 1]
+
+        def between(geoms, base):
+            hit = (jnp.isin(g1, geoms) & (g2 == base)) | (jnp.isin(g2, geoms) & (g1 == base))
+            return (touching & hit).any()
+
+        return between(self.payload_geoms, self.target_base_geom), between(self.trash_geoms, self.trash_base_geom)
 
     def observations(self, d, eef_pos: list[jax.Array], eef_quat: list[jax.Array]) -> dict:
         payload_pos, trash_pos = d.xpos[self.payload_body], d.xpos[self.trash_body]
@@ -118,19 +126,6 @@ class TwoArmTransport:
         return jnp.where(self.success(d, eef_pos), 1.0, 0.0)
 
 
-def _contact_slots(m, geoms_a: list[int], geoms_b: list[int]) -> np.ndarray:
-    """Indices into MJX's static contact list of the contacts between two geom sets."""
-    from mujoco import mjx
-
-    d = mjx.make_data(m)
-    pairs = np.asarray(d._impl.contact.geom)
-    a, b = set(geoms_a), set(geoms_b)
-    slots = [i for i, (g1, g2) in enumerate(pairs) if (g1 in a and g2 in b) or (g1 in b and g2 in a)]
-    if not slots:
-        raise ValueError("no MJX contact slots between the success geoms; check the collision categories")
-    return np.array(slots)
-
-
 def make(m, meta: dict) -> TwoArmTransport:
     t = meta["transport"]
     gid = lambda names: [common.geom_id(m, n) for n in names]
@@ -147,6 +142,6 @@ def make(m, meta: dict) -> TwoArmTransport:
         lid_handle_geom=common.geom_id(m, t["lid_handle_geoms"][0]),
         target_base_geom=common.geom_id(m, t["target_bin_base_geoms"][0]),
         trash_base_geom=common.geom_id(m, t["trash_bin_base_geoms"][0]),
-        payload_in_target_slots=_contact_slots(m, gid(t["payload_geoms"]), gid(t["target_bin_base_geoms"])),
-        trash_in_bin_slots=_contact_slots(m, gid(t["trash_geoms"]), gid(t["trash_bin_base_geoms"])),
+        payload_geoms=np.array(gid(t["payload_geoms"])),
+        trash_geoms=np.array(gid(t["trash_geoms"])),
     )
