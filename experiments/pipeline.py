@@ -1,0 +1,424 @@
+"""The stages behind `experiments/run.py`: dataset -> encoder -> learner (+ evaluations) -> report.
+
+Every stage caches its product on disk and resumes from it:
+  <out>/cache/datasets/   generated robomimic hdf5 files (shared by every run of a task)
+  <out>/cache/encoders/   multi-view data and trained Gaussian encoders (per task)
+  <out>/<task>_<algo>_<modality>_seed<S>_<preset>/
+      learner/ckpt        orbax checkpoints of the learner (params, optimizer, RNG)
+      progress.json       evaluations so far and the sampler's RNG, saved with each checkpoint
+      metrics.csv, tb/    training curves (CSV and TensorBoard events)
+      results.json        the run's record (what experiments/table.py reads)
+      learning_curve.png, rollouts.gif
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import functools
+import importlib
+import json
+import platform
+import time
+from importlib.metadata import version
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gsrl_jax import evaluate, parallel
+from gsrl_jax.data import modalities
+from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, camera_keys, require_obs
+from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
+from gsrl_jax.io_utils import atomic_path, atomic_write_text
+from gsrl_jax.rl import checkpoint
+from gsrl_jax.types import Batch
+
+from presets import PRESETS, Preset
+
+
+
+def task_cameras(task: str) -> tuple[str, ...]:
+    from gsrl_jax.sim.build import TASK_SPECS
+
+    return tuple(TASK_SPECS[task].camera_names)
+
+
+# ------------------------------------------------------------------------------------ helpers
+class Timer:
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    def stage(self, name: str):
+        timer = self
+
+        class _Stage:
+            def __enter__(self):
+                self.t0 = time.time()
+                print(f"[run] stage {name} ...", flush=True)
+
+            def __exit__(self, *exc):
+                timer.seconds[name] = timer.seconds.get(name, 0.0) + time.time() - self.t0
+
+        return _Stage()
+
+
+def versions() -> dict:
+    names = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "mujoco", "mujoco-mjx", "robosuite", "numpy")
+    out = {}
+    for n in names:
+        try:
+            out[n] = version(n)
+        except Exception:
+            out[n] = None
+    out["python"] = platform.python_version()
+    out["devices"] = [str(d) for d in jax.devices()]
+    return out
+
+
+def run_dir(args, preset: Preset) -> Path:
+    return args.out / f"{args.task}_{args.algo}_{args.modality}_seed{args.seed}_{preset.name}"
+
+
+def obs_image_size(modality: str, preset: Preset) -> int:
+    """The encoder's convolutions need sizes divisible by 16, so the Gaussians modality renders
+    its cameras at the encoder's training resolution; the others at robomimic's 84."""
+    return preset.encoder_image_size if modality == "gaussians" else preset.image_size
+
+
+# ------------------------------------------------------------------------------------ stage 1
+def ensure_dataset(args, preset: Preset, size: int) -> Path:
+    """A robomimic hdf5 with this run's cameras at `size` px: the user's, or generated once."""
+    if args.dataset is not None:
+        with RobomimicDataset(args.dataset) as ds:  # validates layout; DatasetError names the problem
+            require_obs(ds, [camera_keys(c)["image"] for c in task_cameras(args.task)], "obs")
+        return args.dataset
+    from gsrl_jax.data.generate import GenerateConfig, generate
+
+    path = args.out / "cache" / "datasets" / f"{args.task}_{preset.num_demos}demos_{size}px_seed{args.seed}.hdf5"
+    stats = generate(GenerateConfig(task=args.task, num_demos=preset.num_demos, image_size=size, seed=args.seed), path)
+    print(f"[run] dataset {path} ({json.dumps({k: v for k, v in stats.items() if k != 'path'})})", flush=True)
+    return path
+
+
+# ------------------------------------------------------------------------------------ stage 2
+def ensure_encoder(args, preset: Preset, dataset: Path, size: int):
+    """Train (or load) the task's Gaussian encoder on multi-view renders of the dataset's states."""
+    from gsrl_jax.data.multiview import MultiviewConfig, build_multiview
+    from gsrl_jax.encoder.model import EncoderConfig
+    from gsrl_jax.encoder.multiview import MultiViewData, load_multiview
+    from gsrl_jax.encoder.train import TrainConfig, train_encoder
+
+    root = args.out / "cache" / "encoders" / f"{args.task}_{size}px_seed{args.seed}_{preset.name}"
+    mv_path = root / "multiview.hdf5"
+    if not mv_path.exists():
+        build_multiview(dataset, mv_path, MultiviewConfig(
+            num_states=preset.multiview_states, num_arc_views=preset.multiview_arc_views,
+            image_size=size, seed=args.seed))
+    data = MultiViewData.from_dict(load_multiview(mv_path))
+    train_data, heldout = data.split(0.1)
+    lo, hi = data.depth_range()
+    config = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi,
+                           num_gaussians=preset.num_gaussians)
+    train = TrainConfig(stage1_steps=preset.encoder_depth_steps, stage2_steps=preset.encoder_render_steps,
+                        seed=args.seed, eval_every=max(preset.encoder_render_steps // 4, 1),
+                        ckpt_every=max(preset.encoder_render_steps // 4, 1))
+    params, curve = train_encoder(train_data, config, train, root, heldout)
+    return params, {"workdir": str(root), "steps": preset.encoder_depth_steps + preset.encoder_render_steps,
+                    "psnr": (curve[-1].get("psnr") if curve else None)}
+
+
+def encode_dataset(dataset: Path, out: Path, task: str, encode_fn, num_gaussians: int, seed: int,
+                   chunk: int = 16) -> Path:
+    """A copy of `dataset` whose observations are the frozen encoder's Gaussians (N, 14).
+
+    The encoder is frozen, so its output for a dataset step never changes: computing it once
+    here (rather than inside every gradient step) is exact and makes training as cheap as for
+    point clouds. Evaluation runs the encoder live, inside the rollout's jit.
+    """
+    if out.exists():
+        return out
+    cams = task_cameras(task)
+    mod = modalities.ModalityConfig(modality="gaussians", camera_names=cams,
+                                    proprio_keys=modalities.proprio_keys_for(task), num_points=num_gaussians,
+                                    workspace=modalities.WORKSPACES[task])
+    features = jax.jit(jax.vmap(lambda o, k: modalities.gaussian_features(o, k, mod, encode_fn)))
+    raw_keys = [k for k in modalities.required_obs_keys(mod) if k not in mod.proprio_keys]
+    key = jax.random.PRNGKey(seed)
+    from tqdm import tqdm
+
+    with RobomimicDataset(dataset) as src, DatasetWriter(out, src.env_args, attrs={"source": str(dataset), "encoded_with": "gsrl_jax.encoder (frozen)"}) as dst:
+        for i, name in enumerate(tqdm(src.demo_names(), desc="encode dataset", unit="demo")):
+            demo = src.read_demo(name)
+            steps = {k: np.concatenate([demo["obs"][k], demo["next_obs"][k][-1:]]) for k in raw_keys}
+            n = len(demo["actions"]) + 1
+            outs = []
+            for start in range(0, n, chunk):
+                part = {k: v[start:start + chunk] for k, v in steps.items()}
+                pad = chunk - len(next(iter(part.values())))
+                part = {k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) if pad else v for k, v in part.items()}
+                keys = jax.random.split(jax.random.fold_in(key, i * 100_000 + start), chunk)
+                outs.append(np.asarray(features(part, keys))[: chunk - pad])
+            g = np.concatenate(outs).astype(np.float32)
+            proprio = {k: demo["obs"][k] for k in mod.proprio_keys}
+            next_proprio = {k: demo["next_obs"][k] for k in mod.proprio_keys}
+            dst.add_demo({**{k: demo[k] for k in ("states", "actions", "rewards", "dones")},
+                          "obs": {**proprio, "gaussians": g[:-1]},
+                          "next_obs": {**next_proprio, "gaussians": g[1:]},
+                          "model_file": demo.get("model_file", "")})
+    return out
+
+
+def select_keys(keys: tuple[str, ...]):
+    """The training-side transform of a pre-encoded dataset: pass the policy's keys through."""
+    def transform(obs, key):
+        del key
+        return {k: jnp.asarray(obs[k], jnp.float32) for k in keys}
+
+    return transform
+
+
+# ------------------------------------------------------------------------------------ stage 3
+def learner_module(algo: str):
+    return importlib.import_module(f"gsrl_jax.rl.{algo}")
+
+
+def learner_config(algo: str, preset: Preset):
+    module = learner_module(algo)
+    config = module.Config()
+    if not preset.small_networks:
+        return config
+    small = config.encoder.small()
+    if algo == "bcq":
+        return dataclasses.replace(config, encoder=small, critic_dims=(64, 64), vae=dataclasses.replace(
+            config.vae, encoder_dims=(128, 128), decoder_dims=(128, 128)))
+    if algo == "iql":
+        return dataclasses.replace(config, encoder=small, critic_dims=(64, 64), actor_dims=(64, 64))
+    value = dataclasses.replace(config.value, encoder=small, critic_dims=(64, 64), vae=dataclasses.replace(
+        config.value.vae, encoder_dims=(128, 128), decoder_dims=(128, 128)))
+    return dataclasses.replace(config, encoder=small, value=value, rnn_hidden=64, actor_dims=(64, 64),
+                               planner_vae=dataclasses.replace(config.planner_vae, encoder_dims=(128, 128),
+                                                               decoder_dims=(128, 128)))
+
+
+def sequence_length(algo: str, config) -> int:
+    if algo == "iris":
+        return max(config.subgoal_horizon, config.rnn_horizon)
+    return 1
+
+
+def make_batch_transform(transform, seq: bool):
+    """Raw dataset batch -> policy observations (the modality transform, vmapped, in a jit)."""
+    per_obs = jax.vmap(jax.vmap(transform)) if seq else jax.vmap(transform)
+
+    def apply(batch: Batch, key) -> Batch:
+        lead = batch.actions.shape[:2] if seq else batch.actions.shape[:1]
+        k1, k2 = jax.random.split(key)
+        keys1 = jax.random.split(k1, int(np.prod(lead))).reshape(lead + (-1,))
+        keys2 = jax.random.split(k2, int(np.prod(lead))).reshape(lead + (-1,))
+        return batch.replace(obs=per_obs(batch.obs, keys1), next_obs=per_obs(batch.next_obs, keys2))
+
+    return apply
+
+
+def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn, workdir: Path, timer: Timer):
+    from gsrl_jax.data.observe import make_observer
+    from gsrl_jax.sim.env import EnvConfig, make_env
+
+    algo = learner_module(args.algo)
+    config = learner_config(args.algo, preset)
+    seq_len = sequence_length(args.algo, config)
+    env = make_env(args.task, EnvConfig(horizon=preset.horizon))
+    cams = tuple(env.camera_names)
+    mod_config = modalities.ModalityConfig(
+        modality=args.modality, camera_names=cams, proprio_keys=modalities.proprio_keys_for(args.task),
+        num_points=preset.num_points if args.modality == "points" else preset.num_gaussians,
+        workspace=modalities.WORKSPACES[args.task])
+    transform = modalities.make_transform(mod_config, encode_fn)
+    batch_size = preset.voxel_batch_size if args.modality == "voxels" else preset.batch_size
+    if args.modality == "gaussians":
+        train_keys = tuple(mod_config.proprio_keys) + ("gaussians",)
+        dataset = encode_dataset(dataset, workdir / "encoded_dataset.hdf5", args.task, encode_fn,
+                                 preset.num_gaussians, args.seed)
+        train_transform = select_keys(train_keys)
+    else:
+        train_keys, train_transform = modalities.required_obs_keys(mod_config), transform
+    sampler = OfflineSampler(dataset, train_keys,
+                             SamplerConfig(batch_size=batch_size, seq_length=seq_len, seed=args.seed))
+    prepare = jax.jit(make_batch_transform(train_transform, seq_len > 1))
+    mesh = parallel.make_mesh(args.devices) if args.devices > 1 else None
+    update = parallel.data_parallel_update(algo.update.__wrapped__ if hasattr(algo.update, "__wrapped__")
+                                           else algo.update, mesh)
+
+    # Observation spec from one transformed sample.
+    key = jax.random.PRNGKey(args.seed)
+    example = jax.tree.map(lambda x: x[0], prepare(sampler.sample(2), key).obs)
+    if seq_len > 1:
+        example = jax.tree.map(lambda x: x[0], example)
+    obs_spec = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in example.items()}
+    init_key, eval_key, data_key = jax.random.split(jax.random.fold_in(key, 1), 3)
+    state = algo.init(init_key, obs_spec, env.action_dim, config)
+
+    # Resume.
+    ckpt_dir = workdir / "learner" / "ckpt"
+    progress_path = workdir / "progress.json"
+    start, evaluations = 0, []
+    last = checkpoint.latest_step(ckpt_dir)
+    if last is not None and progress_path.exists():
+        progress = json.loads(progress_path.read_text())
+        if progress.get("step") == last:
+            state = checkpoint.restore(ckpt_dir, state, last)
+            sampler._rng.bit_generator.state = progress["sampler_rng"]
+            start, evaluations = last, progress["evaluations"]
+            print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
+
+    observer = make_observer(env, cams, size, size, depth=args.modality in ("points", "voxels"))
+
+    def observe(env_state, k):
+        return transform(observer(env.flat_state(env_state)), k)
+
+    def frame(env_state):
+        return observer(env.flat_state(env_state))[camera_keys(cams[0])["image"]]
+
+    video_envs = min(preset.video_envs, preset.num_rollouts) if mesh is None else 0
+    eval_config = evaluate.EvalConfig(num_rollouts=preset.num_rollouts, horizon=preset.horizon,
+                                      video_envs=video_envs)
+    rollout = evaluate.make_rollout(env, observe, algo.policy_step, algo.initial_policy_state, eval_config,
+                                    frame_fn=frame if video_envs else None, mesh=mesh)
+    last_frames = {}
+
+    def run_eval(step: int):
+        t0 = time.time()
+        result = rollout(state, jax.random.fold_in(eval_key, step))
+        record = {"step": step, **evaluate.summarize(result), "seconds": time.time() - t0}
+        record["env_steps_per_s"] = preset.num_rollouts * (preset.horizon or env.horizon) / record["seconds"]
+        evaluations.append(record)
+        if result.frames is not None:
+            last_frames["frames"] = np.asarray(result.frames)
+        print(f"[run] eval @ {step}: success {record['success_rate']:.2f} "
+              f"({record['num_rollouts']} rollouts, {record['seconds']:.1f}s)", flush=True)
+
+    from tensorboardX import SummaryWriter
+    from tqdm import tqdm
+
+    csv_path = workdir / "metrics.csv"
+    tb = SummaryWriter(str(workdir / "tb"))
+    csv_file = open(csv_path, "a", newline="")
+    writer = None
+    bar = tqdm(total=preset.learner_steps, initial=start, desc=f"{args.algo}/{args.modality}", unit="step")
+    t_train = time.time()
+    for step in range(start + 1, preset.learner_steps + 1):
+        raw = sampler.sample()
+        batch = prepare(raw, jax.random.fold_in(data_key, step))
+        state, metrics = update(state, batch)
+        if step % 50 == 0 or step == preset.learner_steps:
+            row = {"step": step, **{k: float(v) for k, v in metrics.items()}}
+            if writer is None:
+                writer = csv.DictWriter(csv_file, fieldnames=list(row))
+                if csv_file.tell() == 0:
+                    writer.writeheader()
+            writer.writerow({k: row.get(k) for k in writer.fieldnames})
+            csv_file.flush()
+            for k, v in row.items():
+                if k != "step":
+                    tb.add_scalar(k, v, step)
+        bar.update(1)
+        if step % preset.eval_every == 0 or step == preset.learner_steps:
+            with timer.stage("evaluate"):
+                run_eval(step)
+            tb.add_scalar("eval/success_rate", evaluations[-1]["success_rate"], step)
+        if step % preset.checkpoint_every == 0 or step == preset.learner_steps:
+            checkpoint.save(ckpt_dir, step, state)
+            atomic_write_text(progress_path, json.dumps({
+                "step": step, "sampler_rng": sampler._rng.bit_generator.state, "evaluations": evaluations}))
+    bar.close()
+    csv_file.close()
+    tb.close()
+    timer.seconds["learner_train"] = timer.seconds.get("learner_train", 0.0) + time.time() - t_train
+
+    video = None
+    if last_frames:
+        video = write_video(workdir / "rollouts.gif", last_frames["frames"])
+    return evaluations, {"obs_spec": {k: list(v.shape) for k, v in obs_spec.items()}, "batch_size": batch_size,
+                         "seq_length": seq_len, "learner_config": repr(config), "video": video}
+
+
+# ------------------------------------------------------------------------------------ stage 4
+def write_video(path: Path, frames: np.ndarray) -> str:
+    """Tile the envs' episodes side by side into one gif (frames (E, T, H, W, 3))."""
+    import imageio.v2 as imageio
+
+    tiled = np.concatenate(list(frames), axis=2)  # (T, H, E*W, 3)
+    with atomic_path(path) as tmp:
+        imageio.mimsave(tmp, list(tiled), format="GIF", duration=0.05)
+    return str(path)
+
+
+def plot_curve(path: Path, evaluations: list, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot([e["step"] for e in evaluations], [100 * e["success_rate"] for e in evaluations], "o-")
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-5, 105)
+    ax.set_title(title)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    preset = getattr(args, "preset_obj", None) or PRESETS[args.preset]
+    workdir = run_dir(args, preset)
+    workdir.mkdir(parents=True, exist_ok=True)
+    done = workdir / "results.json"
+    if done.exists():
+        previous = json.loads(done.read_text())
+        if previous.get("config", {}).get("preset") == dataclasses.asdict(preset):
+            print(f"[run] already complete: best success {100 * previous['best_success_rate']:.1f}% "
+                  f"-> {done} (delete it to rerun)", flush=True)
+            return 0
+    timer = Timer()
+    t0 = time.time()
+    size = obs_image_size(args.modality, preset)
+    with timer.stage("dataset"):
+        dataset = ensure_dataset(args, preset, size)
+    encode_fn, encoder_info = None, None
+    if args.modality == "gaussians":
+        with timer.stage("encoder"):
+            params, encoder_info = ensure_encoder(args, preset, dataset, size)
+        from gsrl_jax.encoder.model import encode
+
+        is_hand = tuple("eye_in_hand" in c for c in modalities.ModalityConfig().camera_names)
+        encode_fn = functools.partial(encode, params, is_hand=is_hand)
+    evaluations, info = train_and_evaluate(args, preset, dataset, size, encode_fn, workdir, timer)
+    best = max(evaluations, key=lambda e: e["success_rate"])
+    results = {
+        "task": args.task, "algo": args.algo, "modality": args.modality, "seed": args.seed,
+        "preset": preset.name, "dataset": str(dataset), "image_size": size,
+        "num_gaussians": preset.num_gaussians if args.modality == "gaussians" else None,
+        "encoder": encoder_info,
+        "evaluations": evaluations,
+        "best_success_rate": best["success_rate"], "best_step": best["step"],
+        "final_success_rate": evaluations[-1]["success_rate"],
+        "config": {"preset": dataclasses.asdict(preset), **{k: v for k, v in info.items() if k != "video"}},
+        "versions": versions(),
+        "timings_s": {**timer.seconds, "total": time.time() - t0},
+        "artifacts": {"video": info["video"], "curve": str(workdir / "learning_curve.png"),
+                      "metrics_csv": str(workdir / "metrics.csv"), "tensorboard": str(workdir / "tb")},
+    }
+    plot_curve(workdir / "learning_curve.png", evaluations, f"{args.task} {args.algo} {args.modality}")
+    atomic_write_text(workdir / "results.json", json.dumps(results, indent=2, default=str))
+    print(f"[run] {args.task}/{args.algo}/{args.modality} seed {args.seed}: best success "
+          f"{100 * best['success_rate']:.1f}% (step {best['step']}), final "
+          f"{100 * evaluations[-1]['success_rate']:.1f}%, {results['timings_s']['total'] / 60:.1f} min -> "
+          f"{workdir / 'results.json'}", flush=True)
+    return 0

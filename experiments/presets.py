@@ -1,0 +1,117 @@
+"""Run presets: `cpu` (a fresh 2-core machine, <= 20 min) and `gpu` (the paper's scale).
+
+Each field names its source. The cpu preset keeps every stage real but small: few demos,
+small images and networks, few steps and rollouts, a short horizon.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    name: str
+    num_demos: int  # kept successful demos (paper / robomimic PH: 200)
+    image_size: int  # policy camera resolution (robomimic image datasets: 84)
+    # encoder (paper Sec. IV): multi-view data and the two training stages
+    multiview_states: int  # demo states rendered from all views
+    multiview_arc_views: int  # extra cameras on an arc around the workspace
+    encoder_image_size: int  # encoder training resolution (issue 7: 128)
+    encoder_depth_steps: int  # stage 1 (depth L1)
+    encoder_render_steps: int  # stage 2 (L_r + 0.15 L_recon); paper Table III: 25k steps total
+    num_gaussians: int  # Gaussians fed to the policy (paper Table II: 2048 / 4096 / 8192)
+    num_points: int  # point-cloud modality size (same as the Gaussians)
+    # learner (robomimic image protocol: 600 epochs x 500 steps, batch 100; voxels 32)
+    learner_steps: int
+    eval_every: int
+    batch_size: int
+    voxel_batch_size: int
+    small_networks: bool  # EncoderConfig.small() and narrow heads (CPU only)
+    # evaluation (robomimic: 50 rollouts, the task's horizon)
+    num_rollouts: int
+    horizon: int | None  # None: the task's robomimic horizon
+    video_envs: int
+    checkpoint_every: int
+
+
+GPU = Preset(
+    name="gpu",
+    num_demos=200,  # paper Sec. V: 200 PH demos per task
+    image_size=84,  # robomimic image observations
+    multiview_states=400,
+    multiview_arc_views=6,
+    encoder_image_size=128,
+    encoder_depth_steps=10_000,
+    encoder_render_steps=15_000,  # 25k total, the paper's best row of Table III
+    num_gaussians=8192,  # paper Table II largest (Table I setting)
+    num_points=8192,
+    learner_steps=300_000,  # robomimic: 600 epochs x 500 gradient steps
+    eval_every=30_000,  # robomimic evaluates every 50 epochs (25k steps); ~10 evaluations
+    batch_size=100,  # paper Sec. V-A
+    voxel_batch_size=32,  # paper Sec. V-A
+    small_networks=False,
+    num_rollouts=50,  # robomimic
+    horizon=None,
+    video_envs=4,
+    checkpoint_every=10_000,
+)
+
+CPU = Preset(
+    name="cpu",
+    num_demos=10,
+    image_size=32,
+    multiview_states=24,
+    multiview_arc_views=2,
+    encoder_image_size=32,
+    encoder_depth_steps=150,
+    encoder_render_steps=150,
+    num_gaussians=512,
+    num_points=512,
+    learner_steps=1500,
+    eval_every=750,
+    batch_size=32,
+    voxel_batch_size=8,
+    small_networks=True,
+    num_rollouts=4,
+    horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
+    video_envs=1,
+    checkpoint_every=250,
+)
+
+# The test suite's smoke test: every stage runs, nothing is expected to learn.
+TINY = dataclasses.replace(
+    CPU, name="tiny", num_demos=2, image_size=16, multiview_states=4, multiview_arc_views=1,
+    encoder_image_size=16, encoder_depth_steps=2, encoder_render_steps=2, num_gaussians=64,
+    num_points=64, learner_steps=4, eval_every=2, batch_size=4, voxel_batch_size=2,
+    num_rollouts=2, horizon=3, video_envs=1, checkpoint_every=2,
+)
+
+PRESETS = {"cpu": CPU, "gpu": GPU, "tiny": TINY}
+
+
+def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:
+    """`FIELD=VALUE` strings -> a new preset; values are parsed as the field's type."""
+    fields = {f.name: f for f in dataclasses.fields(Preset)}
+    changes = {}
+    for item in overrides:
+        name, sep, text = item.partition("=")
+        if not sep or name not in fields or name == "name":
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of "
+                             f"{sorted(n for n in fields if n != 'name')}")
+        current = getattr(preset, name)
+        try:
+            if isinstance(current, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                value = text.lower() in ("true", "1")
+            elif current is None or isinstance(current, int):
+                value = None if text.lower() == "none" else int(text)
+            else:
+                value = type(current)(text)
+        except ValueError:
+            raise ValueError(f"--set {item!r}: {text!r} is not a valid {type(current).__name__}") from None
+        if isinstance(value, int) and not isinstance(value, bool) and value < 0:
+            raise ValueError(f"--set {item!r}: must be >= 0")
+        changes[name] = value
+    return dataclasses.replace(preset, **changes) if changes else preset
