@@ -23,9 +23,13 @@ import statistics
 import sys
 import time
 
+REPO = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 # Leave GPU memory to torch/gsplat too, and make peak_bytes_in_use mean what we allocate.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+# gsplat JIT-builds its CUDA extension into torch's extension dir: keep it in the repo's
+# ignored cache/ so a second call on the same (warm) machine reuses the build.
+os.environ.setdefault("TORCH_EXTENSIONS_DIR", os.path.join(REPO, "cache", "torch_extensions"))
+sys.path.insert(0, REPO)
 
 import gsrl_jax  # noqa: E402,F401  (sets XLA flags before jax starts a backend)
 import jax  # noqa: E402
@@ -147,6 +151,8 @@ def load_gsplat():
 
     if not torch.cuda.is_available():
         return None, "torch has no CUDA device"
+    # Build gsplat's kernels for this card only (a full arch list takes several times longer).
+    os.environ.setdefault("TORCH_CUDA_ARCH_LIST", "%d.%d" % torch.cuda.get_device_capability())
     try:
         import gsplat
     except ImportError as e:
@@ -229,7 +235,9 @@ def main(argv=None):
     p.add_argument("--batch", type=int, nargs="*", default=None)
     p.add_argument("--num", type=int, nargs="*", default=None, help="Gaussians per scene")
     p.add_argument("--size", type=int, nargs="*", default=None, help="square image sizes")
-    p.add_argument("--compositors", nargs="*", default=list(COMPOSITORS))
+    default_comp = RasterConfig().compositor
+    p.add_argument("--compositors", nargs="*",
+                   default=[default_comp] + [c for c in COMPOSITORS if c != default_comp])
     p.add_argument("--all-compositors-only-at", default="64,8192,128",
                    help="B,N,size where every compositor runs; elsewhere only the first one "
                         "(empty string: every compositor everywhere)")
@@ -239,6 +247,8 @@ def main(argv=None):
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--repeats", type=int, default=None)
     p.add_argument("--no-gsplat", action="store_true")
+    p.add_argument("--gsplat-build-only", action="store_true",
+                   help="only import gsplat (JIT-building its CUDA code) and render once")
     p.add_argument("--time-budget-s", type=float, default=540.0,
                    help="stop starting new configurations after this many seconds")
     a = p.parse_args(argv)
@@ -257,6 +267,12 @@ def main(argv=None):
     gsplat, gsplat_msg = (None, "disabled by --no-gsplat") if a.no_gsplat else load_gsplat()
     if gsplat is None:
         print(f"[splat bench] gsplat skipped: {gsplat_msg}", flush=True)
+    if a.gsplat_build_only:
+        if gsplat is not None:
+            t0 = time.perf_counter()
+            bench_gsplat(gsplat, make_batch(1, 64, 32), 32, RasterConfig(), 0, 1)
+            print(f"[splat bench] {gsplat_msg} ready in {time.perf_counter() - t0:.1f} s")
+        return None
     dev = jax.devices()[0]
     report = {
         "device": f"{dev.platform}: {getattr(dev, 'device_kind', '?')}",

@@ -27,20 +27,22 @@ def tile_grid(height: int, width: int, tile_size: int) -> tuple[int, int]:
     return -(-height // tile_size), -(-width // tile_size)
 
 
-def overlap_mask(proj: Projected, height: int, width: int, tile_size: int) -> jax.Array:
+def overlap_mask(
+    mean2d: jax.Array, radius: jax.Array, valid: jax.Array, height: int, width: int, tile_size: int
+) -> jax.Array:
     """(T, N) bool: the Gaussian's screen bounding box reaches a pixel centre of the tile."""
     tiles_y, tiles_x = tile_grid(height, width, tile_size)
-    dtype = proj.mean2d.dtype
+    dtype = mean2d.dtype
     # Pixel centres of tile t lie in [t*ts + 0.5, min((t+1)*ts, size) - 0.5].
     lo_x = jnp.arange(tiles_x, dtype=dtype) * tile_size + 0.5
     hi_x = jnp.minimum(lo_x - 0.5 + tile_size, width) - 0.5
     lo_y = jnp.arange(tiles_y, dtype=dtype) * tile_size + 0.5
     hi_y = jnp.minimum(lo_y - 0.5 + tile_size, height) - 0.5
-    mean = jax.lax.stop_gradient(proj.mean2d)
-    rx, ry = proj.radius[:, 0], proj.radius[:, 1]
+    mean = jax.lax.stop_gradient(mean2d)
+    rx, ry = radius[:, 0], radius[:, 1]
     in_x = (mean[None, :, 0] + rx >= lo_x[:, None]) & (mean[None, :, 0] - rx <= hi_x[:, None])
     in_y = (mean[None, :, 1] + ry >= lo_y[:, None]) & (mean[None, :, 1] - ry <= hi_y[:, None])
-    hit = in_y[:, None, :] & in_x[None, :, :] & proj.valid[None, None, :]
+    hit = in_y[:, None, :] & in_x[None, :, :] & valid[None, None, :]
     return hit.reshape(tiles_y * tiles_x, -1)
 
 
@@ -52,19 +54,23 @@ def bin_gaussians(
     method "sort": one argsort of all depths, then the first K hits of each tile in that order
     (cumulative count + binary search); "top_k": `lax.top_k` of -depth per tile.
     """
-    hit = overlap_mask(proj, height, width, tile_size)
-    n = hit.shape[-1]
+    n = proj.depth.shape[0]
     k = min(capacity, n)
-    count = jnp.sum(hit, axis=-1, dtype=jnp.int32)
     depth = jax.lax.stop_gradient(proj.depth)
     if method == "top_k":
+        hit = overlap_mask(proj.mean2d, proj.radius, proj.valid, height, width, tile_size)
+        count = jnp.sum(hit, axis=-1, dtype=jnp.int32)
         score = jnp.where(hit, -depth[None, :], -jnp.inf)
         vals, index = jax.lax.top_k(score, k)
         slot_valid = vals > -jnp.inf
     elif method == "sort":
         order = jnp.argsort(jnp.where(proj.valid, depth, jnp.inf))
-        hit_sorted = hit[:, order]
-        rank = jnp.cumsum(hit_sorted, axis=-1, dtype=jnp.int32)  # (T, N) hits so far
+        # Overlaps of the depth-sorted Gaussians: permute (N,) inputs, not the (T, N) mask.
+        hit = overlap_mask(
+            proj.mean2d[order], proj.radius[order], proj.valid[order], height, width, tile_size
+        )
+        count = jnp.sum(hit, axis=-1, dtype=jnp.int32)
+        rank = jnp.cumsum(hit, axis=-1, dtype=jnp.int32)  # (T, N) hits so far
         want = jnp.arange(1, k + 1, dtype=jnp.int32)
         pos = jax.vmap(lambda r: jnp.searchsorted(r, want, side="left"))(rank)  # k-th hit
         slot_valid = want[None, :] <= count[:, None]
