@@ -113,7 +113,8 @@ class DatasetWriter:
 
     def __init__(self, path: str | os.PathLike, env_args: Mapping[str, Any], *,
                  valid_fraction: float = 0.1, compression: str | None = None,
-                 attrs: Mapping[str, Any] | None = None):
+                 attrs: Mapping[str, Any] | None = None,
+                 masks: Mapping[str, Sequence[str]] | None = None):
         if "env_name" not in env_args:
             raise DatasetError(f"env_args needs 'env_name', got keys {sorted(env_args)}")
         if not 0.0 <= valid_fraction < 1.0:
@@ -123,6 +124,7 @@ class DatasetWriter:
         self.valid_fraction = valid_fraction
         self.compression = compression
         self.attrs = dict(attrs or {})
+        self.masks = None if masks is None else {k: list(v) for k, v in masks.items()}
         self._names: list[str] = []
         self._total = 0
 
@@ -133,8 +135,10 @@ class DatasetWriter:
         self._data = self._file.create_group("data")
         return self
 
-    def add_demo(self, demo: Mapping[str, Any]) -> str:
-        name = f"demo_{len(self._names)}"
+    def add_demo(self, demo: Mapping[str, Any], name: str | None = None) -> str:
+        name = name or f"demo_{len(self._names)}"
+        if name in self._names:
+            raise DatasetError(f"{self.path}: demo name {name!r} written twice")
         length = _check_demo(name, demo)
         grp = self._data.create_group(name)
         for key in PER_STEP_DATASETS:
@@ -163,12 +167,17 @@ class DatasetWriter:
                 self._data.attrs["env_args"] = json.dumps(self.env_args, indent=4)
                 for key, value in self.attrs.items():
                     self._data.attrs[key] = value
-                num_valid = int(round(self.valid_fraction * len(self._names)))
-                train = self._names[: len(self._names) - num_valid]
-                valid = self._names[len(self._names) - num_valid:]
-                # robomimic splits with a shuffled permutation; a fixed tail keeps resumed runs
-                # reproducible, and demos are i.i.d. anyway.
-                for key, names in (("train", train), ("valid", valid)):
+                masks = self.masks
+                if masks is None:
+                    num_valid = int(round(self.valid_fraction * len(self._names)))
+                    # robomimic splits with a shuffled permutation; a fixed tail keeps resumed
+                    # runs reproducible, and the demos are i.i.d. anyway.
+                    masks = {"train": self._names[: len(self._names) - num_valid],
+                             "valid": self._names[len(self._names) - num_valid:]}
+                for key, names in masks.items():
+                    unknown = [n for n in names if n not in self._names]
+                    if unknown:
+                        raise DatasetError(f"{self.path}: mask/{key} names unwritten demos {unknown[:5]}")
                     self._file.create_dataset(f"mask/{key}", data=np.array(names, dtype="S"))
         finally:
             self._file.close()

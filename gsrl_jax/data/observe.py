@@ -1,0 +1,137 @@
+"""Observations of MJX states in robomimic's keys, with images re-rendered from the states.
+
+robomimic's `dataset_states_to_obs` resets the simulator to each stored state and reads the
+observables; here `state_from_flat` plays that role and the batched ray-cast renderer
+(`gsrl_jax.sim.render`) gives each camera's rgb (uint8, row 0 at the top, as robomimic's
+flipped images) and depth (metres along the optical axis). Each camera's intrinsics and OpenCV
+world-to-camera extrinsics are stored per step, since the eye-in-hand camera moves.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gsrl_jax.data.robomimic_io import camera_keys
+
+
+def low_dim_obs(obs: dict) -> dict:
+    """The env's observation dict minus anything image-like (kept for the dataset)."""
+    return {k: v for k, v in obs.items() if jnp.ndim(v) <= 1}
+
+
+def make_observer(env, camera_names: Sequence[str] | None = None, height: int = 84,
+                  width: int = 84, depth: bool = True) -> Callable[[jax.Array], dict]:
+    """fn(flat_state) -> robomimic obs dict of one state; jit and vmap it over states."""
+    from gsrl_jax.sim.render import build_render_scene, camera_params, render_cameras
+
+    cams = tuple(camera_names or env.camera_names)
+    scene = build_render_scene(env.mj_model)
+
+    def observe(flat_state: jax.Array) -> dict:
+        state = env.state_from_flat(flat_state)
+        out = dict(low_dim_obs(state.obs))
+        if cams:
+            rgb, dep, _ = render_cameras(scene, state.data, cams, height, width)
+            for i, cam in enumerate(cams):
+                keys = camera_keys(cam)
+                params = camera_params(env.mj_model, state.data, cam, height, width)
+                out[keys["image"]] = rgb[i]
+                if depth:
+                    out[keys["depth"]] = dep[i]
+                out[keys["intrinsics"]] = params.K.astype(jnp.float32)
+                out[keys["extrinsics"]] = params.world_to_cam.astype(jnp.float32)
+        return out
+
+    return observe
+
+
+_JIT_CACHE: dict = {}
+
+
+def batched_observer(env, camera_names: Sequence[str] | None = None, height: int = 84,
+                     width: int = 84, depth: bool = True) -> Callable:
+    """jit(vmap(make_observer(...))), built once per (env, cameras, size) in this process."""
+    key = ("observe", id(env), tuple(camera_names or env.camera_names), height, width, depth)
+    if key not in _JIT_CACHE:
+        _JIT_CACHE[key] = (env, jax.jit(jax.vmap(make_observer(env, camera_names, height, width, depth))))
+    return _JIT_CACHE[key][1]
+
+
+def jitted_step(env) -> Callable:
+    """jit(env.step), one per env in this process (replays, final next_obs)."""
+    key = ("step", id(env))
+    if key not in _JIT_CACHE:
+        _JIT_CACHE[key] = (env, jax.jit(env.step))
+    return _JIT_CACHE[key][1]
+
+
+def replay(env, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Step the stored actions from the stored first state: (flat states (T+1, S), success (T,))."""
+    step = jitted_step(env)
+    state = env.state_from_flat(jnp.asarray(states[0]))
+    flats, success = [np.asarray(env.flat_state(state))], []
+    for action in actions:
+        state = step(state, jnp.asarray(action, jnp.float32))
+        flats.append(np.asarray(env.flat_state(state)))
+        success.append(bool(state.success))
+    return np.stack(flats), np.array(success)
+
+
+def states_to_obs(src, dst, camera_names: Sequence[str] | None = None, image_size: int = 84,
+                  depth: bool = True, env=None, chunk: int = 16, progress: bool = True) -> dict:
+    """robomimic's dataset_states_to_obs through the MJX port: re-render every demo's
+    observations from its `states` (obs[t] from states[t], next_obs[t] from states[t + 1], the
+    last by stepping the last action), keeping actions, rewards, dones, masks and any stored
+    observation keys the port does not produce."""
+    from tqdm import tqdm
+
+    from gsrl_jax.data.multiview import TASK_OF_ENV
+    from gsrl_jax.data.robomimic_io import DatasetError, DatasetWriter, RobomimicDataset
+
+    with RobomimicDataset(src) as ds:
+        task = TASK_OF_ENV.get(ds.env_name)
+        if task is None:
+            raise DatasetError(f"{src}: env_name {ds.env_name!r} is not one of {sorted(TASK_OF_ENV)}")
+        if env is None:
+            from gsrl_jax.sim.env import make_env
+            env = make_env(task)
+        cams = tuple(camera_names or env.camera_names)
+        observe = batched_observer(env, cams, image_size, image_size, depth)
+        step = jitted_step(env)
+        env_args = dict(ds.env_args)
+        env_args["env_kwargs"] = {**ds.env_kwargs, "camera_names": list(cams),
+                                  "camera_heights": image_size, "camera_widths": image_size}
+        with DatasetWriter(dst, env_args, masks=ds.masks or None,
+                           attrs={"renderer": "gsrl_jax.sim.render (ray-cast convex proxies)",
+                                  "source": str(src)}) as writer:
+            for name in tqdm(ds.demo_names(), desc="states -> obs", disable=not progress):
+                demo = ds.read_demo(name)
+                for key in ("states", "rewards", "dones"):
+                    if key not in demo:
+                        raise DatasetError(f"{src}: data/{name}: missing '{key}' (needed to re-render)")
+                states = np.asarray(demo["states"])
+                last = step(env.state_from_flat(jnp.asarray(states[-1])),
+                            jnp.asarray(demo["actions"][-1], jnp.float32))
+                all_states = np.concatenate([states, np.asarray(env.flat_state(last))[None]])
+                frames = observe_states(observe, all_states.astype(np.float32), chunk)
+                obs = {**demo["obs"], **{k: v[:-1] for k, v in frames.items()}}
+                next_obs = {**demo["next_obs"], **{k: v[1:] for k, v in frames.items()}}
+                writer.add_demo({**demo, "obs": obs, "next_obs": next_obs}, name=name)
+    return {"path": str(dst), "task": task, "cameras": cams}
+
+
+def observe_states(observe_batch: Callable, states: np.ndarray, chunk: int) -> dict:
+    """Apply a jitted vmapped observer to (T, S) states in fixed-size chunks (static shapes)."""
+    outs = []
+    for start in range(0, len(states), chunk):
+        part = states[start:start + chunk]
+        pad = chunk - len(part)
+        if pad:
+            part = np.concatenate([part, np.repeat(part[-1:], pad, axis=0)])
+        res = jax.device_get(observe_batch(jnp.asarray(part)))
+        outs.append({k: np.asarray(v)[: chunk - pad] for k, v in res.items()})
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}

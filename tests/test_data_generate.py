@@ -1,0 +1,157 @@
+"""Expert demos generated in the MJX port (Lift): layout, replay, rendered geometry, resume."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gsrl_jax.data.generate import GenerateConfig, _load_part, _save_part, generate, keep_length
+from gsrl_jax.data.modalities import WORKSPACES, fused_points
+from gsrl_jax.data.observe import replay
+from gsrl_jax.data.robomimic_io import RobomimicDataset
+
+SIZE = 16
+CONFIG = GenerateConfig(task="lift", num_demos=2, batch_size=2, image_size=SIZE, render_chunk=8)
+
+
+@pytest.fixture(scope="module")
+def lift_env():
+    from gsrl_jax.sim.env import make_env
+
+    return make_env("lift")
+
+
+@pytest.fixture(scope="module")
+def lift_dataset(tmp_path_factory, lift_env):
+    path = tmp_path_factory.mktemp("gen") / "lift.hdf5"
+    stats = generate(CONFIG, path, progress=False, env=lift_env)
+    return path, stats
+
+
+def test_generated_layout(lift_dataset, lift_env):
+    path, stats = lift_dataset
+    assert not path.with_name(path.name + ".parts").exists()  # assembled and cleaned up
+    assert stats["demos"] == 2 and 0 < stats["expert_success_rate"] <= 1
+    with RobomimicDataset(path) as ds:
+        assert ds.env_name == "Lift" and len(ds.demos) == 2
+        assert ds.env_kwargs["camera_heights"] == SIZE
+        assert sorted(ds.masks) == ["train", "valid"]
+        for name in ds.demo_names():
+            d = ds.read_demo(name)
+            T = len(d["actions"])
+            assert d["states"].shape == (T, 1 + lift_env.mj_model.nq + lift_env.mj_model.nv)
+            assert np.abs(d["actions"]).max() <= 1.0
+            assert d["dones"][-1] == 1 and d["rewards"][-1] == 1.0
+            # done_mode 2: every success step is done, and success is reached
+            np.testing.assert_array_equal(d["dones"][:-1], d["rewards"][:-1] > 0)
+            for cam in lift_env.camera_names:
+                assert d["obs"][f"{cam}_image"].shape == (T, SIZE, SIZE, 3)
+                assert d["obs"][f"{cam}_image"].dtype == np.uint8
+                assert d["obs"][f"{cam}_depth"].shape == (T, SIZE, SIZE)
+                assert d["obs"][f"{cam}_intrinsics"].shape == (T, 3, 3)
+                assert d["obs"][f"{cam}_extrinsics"].shape == (T, 4, 4)
+            for key in ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object",
+                        "agentview_image"):
+                np.testing.assert_array_equal(d["next_obs"][key][:-1], d["obs"][key][1:], err_msg=key)
+            assert len(ds.attrs(name)["model_file"]) > 1000  # robosuite's MJCF
+
+
+def test_replay_from_initial_state_reproduces_success(lift_dataset, lift_env):
+    path, _ = lift_dataset
+    with RobomimicDataset(path) as ds:
+        for name in ds.demo_names():
+            states = ds.read(name, "states")
+            actions = ds.read(name, "actions")
+            flats, success = replay(lift_env, states, actions)
+            assert success[-1], name
+            # the replay retraces the stored states (qpos) closely
+            nq = lift_env.mj_model.nq
+            np.testing.assert_allclose(flats[:-1, 1:1 + nq], states[:, 1:1 + nq], atol=2e-3)
+
+
+def test_rendered_depth_unprojects_onto_the_cube_and_table(lift_dataset, lift_env):
+    path, _ = lift_dataset
+    m = lift_env.mj_model
+    import mujoco
+
+    cube_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "cube_g0")
+    half = m.geom_size[cube_geom]
+    with RobomimicDataset(path) as ds:
+        d = ds.read_demo("demo_0")
+    obs = {k: v[0] for k, v in d["obs"].items()}
+    values, mask = fused_points(obs, ("agentview",), WORKSPACES["lift"])
+    xyz = np.asarray(values)[np.asarray(mask), :3].astype(np.float64)
+    assert len(xyz) > 20
+    # cube frame from the stored object obs: pos, quat (xyzw)
+    pos, quat = obs["cube_pos"].astype(np.float64), obs["cube_quat"].astype(np.float64)
+    x, y, z, w = quat / np.linalg.norm(quat)
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    local = (xyz - pos) @ R
+    near_cube = np.all(np.abs(local) < half + 0.004, axis=1)
+    assert near_cube.sum() >= 2
+    # a point on the cube lies on one of its faces: its largest |coordinate / half| is 1
+    ratio = np.max(np.abs(local[near_cube]) / half, axis=1)
+    assert np.all(np.abs(ratio - 1.0) < 0.15), ratio
+    # every other point within the table's footprint lies on the table top (z = 0.8) or above
+    assert np.all(xyz[:, 2] > 0.8 - 2e-3)
+    assert np.mean(np.abs(xyz[:, 2] - 0.8) < 2e-3) > 0.3
+
+
+def test_second_run_reuses_the_file(lift_dataset, lift_env):
+    path, _ = lift_dataset
+    before = path.stat().st_mtime_ns
+    assert generate(CONFIG, path, progress=False, env=lift_env)["reused"]
+    assert path.stat().st_mtime_ns == before
+
+
+def test_keep_length_and_parts_round_trip(tmp_path):
+    success = np.array([0, 0, 1, 1, 1, 1, 1, 1], bool)
+    assert keep_length(success, False, 3) == 6
+    assert keep_length(success, False, 30) == 8
+    assert keep_length(success, True, 3) == 0
+    assert keep_length(np.zeros(8, bool), False, 3) == 0
+    rng = np.random.default_rng(0)
+    demo = {"states": rng.normal(size=(4, 5)), "actions": rng.uniform(-1, 1, (4, 7)),
+            "rewards": np.zeros(4), "dones": np.array([0, 0, 0, 1]),
+            "obs": {"agentview_image": rng.integers(0, 255, (4, 2, 2, 3), dtype=np.uint8)},
+            "next_obs": {"agentview_image": rng.integers(0, 255, (4, 2, 2, 3), dtype=np.uint8)}}
+    _save_part(tmp_path / "batch_00000.npz", [demo, demo], {"kept": 2, "attempts": 2})
+    back, meta = _load_part(tmp_path / "batch_00000.npz")
+    assert meta["kept"] == 2 and len(back) == 2
+    for key in ("states", "actions", "rewards", "dones"):
+        np.testing.assert_array_equal(back[1][key], demo[key])
+    np.testing.assert_array_equal(back[0]["next_obs"]["agentview_image"], demo["next_obs"]["agentview_image"])
+
+
+def test_resume_refuses_parts_from_other_settings(tmp_path):
+    out = tmp_path / "lift.hdf5"
+    parts = tmp_path / "lift.hdf5.parts"
+    parts.mkdir()
+    (parts / "config.json").write_text(json.dumps({"task": "lift", "image_size": 32}))
+    with pytest.raises(ValueError, match="other settings"):
+        generate(CONFIG, out, progress=False)
+
+
+def test_resume_assembles_finished_parts_without_new_rollouts(tmp_path, lift_env):
+    from gsrl_jax.data.generate import _config_record
+
+    out = tmp_path / "resumed.hdf5"
+    parts = tmp_path / "resumed.hdf5.parts"
+    parts.mkdir()
+    (parts / "config.json").write_text(json.dumps(_config_record(CONFIG)))
+    rng = np.random.default_rng(1)
+    demos = [{"states": rng.normal(size=(3, 5)), "actions": rng.uniform(-1, 1, (3, 7)),
+              "rewards": np.array([0.0, 1, 1]), "dones": np.array([0, 1, 1]),
+              "obs": {"robot0_eef_pos": rng.normal(size=(3, 3)).astype(np.float32)},
+              "next_obs": {"robot0_eef_pos": rng.normal(size=(3, 3)).astype(np.float32)}}
+             for _ in range(2)]
+    _save_part(parts / "batch_00000.npz", demos[:1], {"batch": 0, "kept": 1, "attempts": 2})
+    _save_part(parts / "batch_00001.npz", demos[1:], {"batch": 1, "kept": 1, "attempts": 2})
+    stats = generate(CONFIG, out, progress=False, env=lift_env)
+    assert stats["episodes"] == 4 and not parts.exists()
+    with RobomimicDataset(out) as ds:
+        np.testing.assert_array_equal(ds.read("demo_1", "actions"), demos[1]["actions"])

@@ -1,0 +1,50 @@
+"""Multi-view file layout and the nearest-source-view rule (no rendering)."""
+
+import numpy as np
+import pytest
+
+from gsrl_jax.camera import look_at
+from gsrl_jax.data.multiview import load_multiview, nearest_source_views, save_multiview
+
+
+def ring_extrinsics(angles_deg, radius=1.0):
+    out = []
+    for a in np.deg2rad(angles_deg):
+        eye = np.array([radius * np.cos(a), radius * np.sin(a), 0.5])
+        out.append(np.asarray(look_at(eye, np.zeros(3))))
+    return np.stack(out).astype(np.float32)
+
+
+def test_nearest_source_views_by_camera_centre():
+    w2c = ring_extrinsics([0, 10, 50, -15, 120])
+    np.testing.assert_array_equal(nearest_source_views(w2c, 0), [1, 3])
+    np.testing.assert_array_equal(nearest_source_views(w2c, 2), [1, 0])
+    allowed = np.array([True, False, True, True, True])
+    np.testing.assert_array_equal(nearest_source_views(w2c, 0, candidates=allowed), [3, 2])
+    with pytest.raises(ValueError, match="only 1 candidate"):
+        nearest_source_views(w2c, 0, candidates=np.array([True, True, False, False, False]))
+
+
+def test_save_load_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    S, V, H = 3, 4, 6
+    arrays = {
+        "rgb": rng.integers(0, 256, (S, V, H, H, 3), dtype=np.uint8),
+        "depth": rng.uniform(0.1, 3, (S, V, H, H)).astype(np.float32),
+        "K": np.tile(np.eye(3, dtype=np.float32), (S, V, 1, 1)),
+        "world_to_cam": np.tile(ring_extrinsics([0, 30, 60, 90])[None], (S, 1, 1, 1)),
+        "is_hand": np.array([False, True, False, False]),
+        "camera_names": np.array(["agentview", "robot0_eye_in_hand", "arc0", "arc1"]),
+    }
+    path = tmp_path / "mv.hdf5"
+    save_multiview(path, arrays, task="lift")
+    back = load_multiview(path)
+    for key, value in arrays.items():
+        np.testing.assert_array_equal(back[key], value, err_msg=key)
+    assert back["task"] == "lift"
+    bad = dict(arrays, depth=arrays["depth"][:2])
+    save_multiview(tmp_path / "bad.hdf5", bad)
+    with pytest.raises(ValueError, match="'depth' has leading shape"):
+        load_multiview(tmp_path / "bad.hdf5")
+    with pytest.raises(ValueError, match="missing"):
+        save_multiview(tmp_path / "x.hdf5", {"rgb": arrays["rgb"]})
