@@ -10,6 +10,7 @@ Ensembles (twin Q nets) stack their params along a leading axis and run under `j
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, Mapping
 
 import flax.linen as nn
@@ -56,7 +57,10 @@ class ObsInfo:
         return tuple(x.shape[: x.ndim - len(shape)])
 
 
+@functools.lru_cache(maxsize=None)
 def adam(learning_rate: float) -> optax.GradientTransformation:
+    # Cached: one optimizer object per rate keeps States from separate `init`s (or a restore)
+    # structurally equal, so a jitted `update` is not recompiled for them.
     # robomimic: torch.optim.Adam with L2 regularisation 0 and no LR decay in these configs.
     return optax.adam(learning_rate)
 
