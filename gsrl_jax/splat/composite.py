@@ -3,12 +3,14 @@
 For pixel p and slot k (nearest first), with sigma = 1/2 d^T Sigma'^-1 d and d = mean - pixel:
     alpha_k = min(0.99, o_k exp(-sigma)), dropped if < 1/255 or sigma < 0,
     T_k = prod_{j<k} (1 - alpha_j),   w_k = alpha_k T_k,
-and slot k is drawn only while T_k (1 - alpha_k) >= 1e-4 (the Inria / gsplat early stop; since
-T is non-increasing this is a prefix of the slots). Outputs per pixel: sum_k w_k c_k + T_K bg,
-the accumulated depth sum_k w_k z_k, and alpha = 1 - T_K.
+and slot k is drawn only while T_k (1 - alpha_k) >= 1e-4 (the Inria / gsplat early stop). T is
+non-increasing, so the drawn slots are a prefix and, for them, T_k is the plain product over
+all earlier slots: one cumulative sum of log(1 - alpha) gives both the stop and the weights.
+Outputs per pixel: sum_k w_k c_k + T_final bg, the accumulated depth sum_k w_k z_k, and
+alpha = 1 - T_final, with T_final the product over the drawn slots.
 
-Three interchangeable implementations (`RasterConfig.compositor`):
-- "cumsum": vectorised over K, transmittance from a cumulative sum of log(1 - alpha); autodiff.
+Interchangeable implementations (`RasterConfig.compositor`):
+- "cumsum": vectorised over K; autodiff.
 - "scan": `lax.scan` over the K slots carrying T; autodiff.
 - "custom_vjp": the cumsum forward, and the analytic back-to-front backward of the Inria/gsplat
   kernels; it saves only the (T, K) inputs and recomputes alphas, so the backward never keeps
@@ -53,20 +55,21 @@ def _log1m(alpha, cfg: RasterConfig) -> jax.Array:
     return jnp.log(jnp.maximum(1.0 - alpha, cfg.min_one_minus_alpha))
 
 
-def _drawn(alpha, cfg: RasterConfig) -> jax.Array:
-    """(T, P, K) bool: slot is composited (before the early stop). No gradient."""
-    alpha = jax.lax.stop_gradient(alpha)
-    return jnp.cumsum(_log1m(alpha, cfg), axis=-1) >= jnp.log(cfg.min_transmittance)
+def _transmittance(alpha, log_t0, cfg: RasterConfig):
+    """For (T, P, C) alphas after a log-transmittance `log_t0` (T, P) over all earlier slots:
+    drawn mask (no gradient), T before each slot, log T over all slots at the end, and the
+    sum of log(1 - alpha) over the drawn slots."""
+    log1m = _log1m(alpha, cfg)
+    incl = log_t0[..., None] + jnp.cumsum(log1m, axis=-1)
+    drawn = jax.lax.stop_gradient(incl) >= jnp.log(cfg.min_transmittance)
+    t_before = jnp.exp(incl - log1m)
+    drawn_log1m = jnp.sum(jnp.where(drawn, log1m, 0.0), axis=-1)
+    return drawn, t_before, incl[..., -1], drawn_log1m
 
 
-def _weights(alpha, cfg: RasterConfig):
-    """Drawn alphas, transmittance before each slot, weights and the final transmittance."""
-    a = jnp.where(_drawn(alpha, cfg), alpha, 0.0)
-    log1m = _log1m(a, cfg)
-    log_t = jnp.cumsum(log1m, axis=-1) - log1m
-    t_before = jnp.exp(log_t)
-    t_final = jnp.exp(jnp.sum(log1m, axis=-1))
-    return a, t_before, a * t_before, t_final
+def _weighted_sum(w, feat):
+    """(T, P, C) weights x (T, C, F) features -> (T, P, F); multiply-reduce, which XLA fuses."""
+    return jnp.sum(w[..., None] * feat[:, None, :, :], axis=2)
 
 
 def _finish(acc, t_final, background):
@@ -76,16 +79,17 @@ def _finish(acc, t_final, background):
 
 def _composite_cumsum(mean2d, conic, opacity, feat, background, pix, cfg):
     alpha = _alpha(mean2d, conic, opacity, pix, cfg)
-    _, _, w, t_final = _weights(alpha, cfg)
-    acc = jnp.einsum("tpk,tkf->tpf", w, feat, precision=jax.lax.Precision.HIGHEST)
-    return _finish(acc, t_final, background)
+    zeros = jnp.zeros(pix.shape[:2], pix.dtype)
+    drawn, t_before, _, drawn_log1m = _transmittance(alpha, zeros, cfg)
+    acc = _weighted_sum(jnp.where(drawn, alpha * t_before, 0.0), feat)
+    return _finish(acc, jnp.exp(drawn_log1m), background)
 
 
 def _composite_scan(mean2d, conic, opacity, feat, background, pix, cfg):
     log_min_t = jnp.log(cfg.min_transmittance)
 
     def step(carry, slot):
-        log_t_all, log_t, acc = carry  # log T over all slots (for the stop), log T drawn, sums
+        log_t_all, log_t, acc = carry  # log T over all slots (for the stop), over drawn, sums
         m, cn, o, f = slot
         alpha = _alpha(m[:, None], cn[:, None], o[:, None], pix, cfg)[..., 0]  # (T, P)
         log1m = _log1m(alpha, cfg)
@@ -100,6 +104,29 @@ def _composite_scan(mean2d, conic, opacity, feat, background, pix, cfg):
     slots = tuple(jnp.moveaxis(x, 1, 0) for x in (mean2d, conic, opacity, feat))
     (_, log_t, acc), _ = jax.lax.scan(step, init, slots)
     return _finish(acc, jnp.exp(log_t), background)
+
+
+def _slot_backward(alpha, alpha_vjp, log_t0, behind, feat, g_feat, cfg):
+    """Analytic backward of one block of slots (Inria `renderCUDABackward`, vectorised).
+
+    With h_k = dL/dw_k and S_k = sum_{j>k} w_j h_j + T_final dL/dT_final (`behind` carries
+    the part after this block), dL/dalpha_k = T_k h_k - S_k / (1 - alpha_k) on drawn slots.
+    Returns the cotangents of (mean2d, conic, opacity, feat) and the new `behind`.
+    """
+    drawn, t_before, _, _ = _transmittance(alpha, log_t0, cfg)
+    w = jnp.where(drawn, alpha * t_before, 0.0)
+    h = jnp.sum(g_feat[:, :, None, :] * feat[:, None, :, :], axis=-1)  # (T, P, C)
+    wh = w * h
+    later = jax.lax.cumsum(wh, axis=2, reverse=True) - wh + behind[..., None]
+    one_minus = jnp.maximum(1.0 - alpha, cfg.min_one_minus_alpha)
+    g_alpha = jnp.where(drawn, t_before * h - later / one_minus, 0.0)
+    d_feat = jnp.sum(w[..., None] * g_feat[:, :, None, :], axis=1)  # (T, C, F)
+    return alpha_vjp(g_alpha) + (d_feat,), behind + jnp.sum(wh, axis=-1)
+
+
+def _final_cotangent(g_rgb, g_alpha, background):
+    """dL/dT_final: T_final weights the background in rgb and enters alpha as 1 - T_final."""
+    return jnp.sum(g_rgb * background, axis=-1) - g_alpha
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
@@ -120,22 +147,12 @@ def _composite_vjp_bwd(pix_spec, cfg, res, cotangents):
     alpha, alpha_vjp = jax.vjp(
         lambda m, cn, o: _alpha(m, cn, o, pix, cfg), mean2d, conic, opacity
     )
-    drawn = _drawn(alpha, cfg)
-    a, t_before, w, _ = _weights(alpha, cfg)
     g_feat = jnp.concatenate([g_rgb, g_depth[..., None]], axis=-1)  # (T, P, 4)
-    hi = jax.lax.Precision.HIGHEST
-    h = jnp.einsum("tpf,tkf->tpk", g_feat, feat, precision=hi)  # dL/d(w_k)
-    # The final transmittance multiplies the background in rgb and enters alpha as 1 - T.
-    h_final = jnp.einsum("tpc,c->tp", g_rgb, background, precision=hi) - g_alpha
-    wh = w * h
-    behind = jax.lax.cumsum(wh, axis=2, reverse=True) - wh  # sum over later slots
-    behind = behind + (t_final * h_final)[..., None]
-    one_minus = jnp.maximum(1.0 - a, cfg.min_one_minus_alpha)
-    g_a = jnp.where(drawn, t_before * h - behind / one_minus, 0.0)
-    d_mean2d, d_conic, d_opacity = alpha_vjp(g_a)
-    d_feat = jnp.einsum("tpk,tpf->tkf", w, g_feat, precision=hi)
-    d_background = jnp.einsum("tp,tpc->c", t_final, g_rgb, precision=hi)
-    return d_mean2d, d_conic, d_opacity, d_feat, d_background
+    behind = t_final * _final_cotangent(g_rgb, g_alpha, background)
+    grads, _ = _slot_backward(
+        alpha, alpha_vjp, jnp.zeros_like(t_final), behind, feat, g_feat, cfg
+    )
+    return grads + (jnp.sum(t_final[..., None] * g_rgb, axis=(0, 1)),)
 
 
 _composite_vjp.defvjp(_composite_vjp_fwd, _composite_vjp_bwd)
@@ -160,9 +177,9 @@ def _chunk(x, i, c: int):
 
 
 def _chunked_forward(mean2d, conic, opacity, feat, background, pix_spec, cfg):
-    """Front-to-back over chunks of C slots in a while loop that stops when every pixel has
+    """Front to back over chunks of C slots in a while loop that stops when every pixel has
     hit the transmittance stop or the filled slots run out (slots are filled front first).
-    Also returns, per chunk, log T at its start (drawn and all-slots), for the backward."""
+    Also returns log T over all slots at the start of each chunk, for the backward."""
     pix = tile_pixel_centers(*pix_spec, mean2d.dtype)
     num_tiles, num_pix = pix.shape[:2]
     c, nc = _chunk_geometry(mean2d.shape[1], cfg.chunk)
@@ -177,27 +194,20 @@ def _chunked_forward(mean2d, conic, opacity, feat, background, pix_spec, cfg):
         return (i < n_chunks) & jnp.any(log_t_all >= log_min_t)
 
     def body(state):
-        i, log_t_all, log_t, acc, starts_all, starts = state
-        starts_all = jax.lax.dynamic_update_index_in_dim(starts_all, log_t_all, i, 0)
-        starts = jax.lax.dynamic_update_index_in_dim(starts, log_t, i, 0)
+        i, log_t_all, log_t, acc, starts = state
+        starts = jax.lax.dynamic_update_index_in_dim(starts, log_t_all, i, 0)
         alpha = _alpha(_chunk(mean2d, i, c), _chunk(conic, i, c), _chunk(opacity, i, c), pix, cfg)
-        log1m_all = _log1m(alpha, cfg)
-        drawn = log_t_all[..., None] + jnp.cumsum(log1m_all, axis=-1) >= log_min_t
-        a = jnp.where(drawn, alpha, 0.0)
-        log1m = _log1m(a, cfg)
-        t_before = jnp.exp(log_t[..., None] + jnp.cumsum(log1m, axis=-1) - log1m)
-        acc = acc + jnp.einsum("tpk,tkf->tpf", a * t_before, _chunk(feat, i, c),
-                               precision=jax.lax.Precision.HIGHEST)
-        return (i + 1, log_t_all + jnp.sum(log1m_all, -1), log_t + jnp.sum(log1m, -1), acc,
-                starts_all, starts)
+        drawn, t_before, log_t_all, drawn_log1m = _transmittance(alpha, log_t_all, cfg)
+        acc = acc + _weighted_sum(jnp.where(drawn, alpha * t_before, 0.0), _chunk(feat, i, c))
+        return i + 1, log_t_all, log_t + drawn_log1m, acc, starts
 
     zeros = jnp.zeros((num_tiles, num_pix), dtype)
     init = (jnp.zeros((), jnp.int32), zeros, zeros,
             jnp.zeros((num_tiles, num_pix, feat.shape[-1]), dtype),
-            jnp.zeros((nc, num_tiles, num_pix), dtype), jnp.zeros((nc, num_tiles, num_pix), dtype))
-    i, _, log_t, acc, starts_all, starts = jax.lax.while_loop(cond, body, init)
+            jnp.zeros((nc, num_tiles, num_pix), dtype))
+    n_run, _, log_t, acc, starts = jax.lax.while_loop(cond, body, init)
     t_final = jnp.exp(log_t)
-    return _finish(acc, t_final, background), (i, t_final, starts_all, starts)
+    return _finish(acc, t_final, background), (n_run, t_final, starts)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
@@ -212,43 +222,30 @@ def _composite_chunked_fwd(mean2d, conic, opacity, feat, background, pix_spec, c
 
 def _composite_chunked_bwd(pix_spec, cfg, res, cotangents):
     """Back to front over the chunks the forward ran, carrying the sum over later slots."""
-    mean2d, conic, opacity, feat, background, n_run, t_final, starts_all, starts = res
+    mean2d, conic, opacity, feat, background, n_run, t_final, starts = res
     g_rgb, g_depth, g_alpha = cotangents
     k = mean2d.shape[1]
     pix = tile_pixel_centers(*pix_spec, mean2d.dtype)
     c, nc = _chunk_geometry(k, cfg.chunk)
     padded = tuple(_pad_slots(x, c * nc) for x in (mean2d, conic, opacity, feat))
-    hi = jax.lax.Precision.HIGHEST
-    log_min_t = jnp.log(cfg.min_transmittance)
     g_feat = jnp.concatenate([g_rgb, g_depth[..., None]], axis=-1)  # (T, P, F)
-    h_final = jnp.einsum("tpc,c->tp", g_rgb, background, precision=hi) - g_alpha
 
     def body(j, state):
         behind, grads = state
         i = n_run - 1 - j
         m, cn, o, f = (_chunk(x, i, c) for x in padded)
         alpha, alpha_vjp = jax.vjp(lambda m, cn, o: _alpha(m, cn, o, pix, cfg), m, cn, o)
-        log_t_all = jax.lax.dynamic_index_in_dim(starts_all, i, 0, keepdims=False)
-        log_t = jax.lax.dynamic_index_in_dim(starts, i, 0, keepdims=False)
-        drawn = log_t_all[..., None] + jnp.cumsum(_log1m(alpha, cfg), axis=-1) >= log_min_t
-        a = jnp.where(drawn, alpha, 0.0)
-        log1m = _log1m(a, cfg)
-        t_before = jnp.exp(log_t[..., None] + jnp.cumsum(log1m, axis=-1) - log1m)
-        w = a * t_before
-        h = jnp.einsum("tpf,tkf->tpk", g_feat, f, precision=hi)
-        wh = w * h
-        later = jax.lax.cumsum(wh, axis=2, reverse=True) - wh + behind[..., None]
-        one_minus = jnp.maximum(1.0 - a, cfg.min_one_minus_alpha)
-        g_a = jnp.where(drawn, t_before * h - later / one_minus, 0.0)
-        d_chunk = alpha_vjp(g_a) + (jnp.einsum("tpk,tpf->tkf", w, g_feat, precision=hi),)
+        log_t0 = jax.lax.dynamic_index_in_dim(starts, i, 0, keepdims=False)
+        d_chunk, behind = _slot_backward(alpha, alpha_vjp, log_t0, behind, f, g_feat, cfg)
         grads = tuple(
             jax.lax.dynamic_update_slice_in_dim(g, d, i * c, axis=1) for g, d in zip(grads, d_chunk)
         )
-        return behind + jnp.sum(wh, axis=-1), grads
+        return behind, grads
 
+    behind = t_final * _final_cotangent(g_rgb, g_alpha, background)
     grads0 = tuple(jnp.zeros_like(x) for x in padded)
-    _, grads = jax.lax.fori_loop(0, n_run, body, (t_final * h_final, grads0))
-    d_background = jnp.einsum("tp,tpc->c", t_final, g_rgb, precision=hi)
+    _, grads = jax.lax.fori_loop(0, n_run, body, (behind, grads0))
+    d_background = jnp.sum(t_final[..., None] * g_rgb, axis=(0, 1))
     return tuple(g[:, :k] for g in grads) + (d_background,)
 
 
