@@ -38,7 +38,7 @@ from mujoco import mjx  # noqa: E402
 
 from gsrl_jax.io_utils import atomic_write_text  # noqa: E402
 from gsrl_jax.sim import build  # noqa: E402
-from gsrl_jax.sim.env import make_env  # noqa: E402
+from gsrl_jax.sim.env import EnvConfig, make_env  # noqa: E402
 
 # The object whose divergence is reported, per task (robosuite observation key).
 OBJECT_KEY = {"lift": "cube_pos", "can": "Can_pos", "square": "SquareNut_pos", "transport": "payload_pos"}
@@ -150,9 +150,9 @@ def _base_frame_actions(rs, a: np.ndarray) -> np.ndarray:
     return out
 
 
-def crosscheck(task: str, steps: int, episodes: int, seed: int = 0) -> dict:
+def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: int | None = None) -> dict:
     rs = build.make_robosuite_env(task)
-    env = make_env(task)
+    env = make_env(task, EnvConfig(solver_iterations=iterations, ls_iterations=iterations))
     step = jax.jit(env.step)
     from_flat = jax.jit(env.state_from_flat)
     per_episode = []
@@ -206,6 +206,7 @@ def main(argv=None):
     p.add_argument("--crosscheck", action="store_true", help="trajectory divergence instead of speed")
     p.add_argument("--crosscheck-steps", type=int, default=100)
     p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--iterations", type=int, default=None, help="crosscheck with this many solver (and line-search) iterations instead of the model's")
     p.add_argument("--physics-batch-sizes", default="4096", help="physics-only timing at these B ('' = none)")
     p.add_argument("--quick", action="store_true", help="tiny CPU run: lift, B=1,2, 2 steps")
     p.add_argument("--out", default=None)
@@ -228,7 +229,8 @@ def main(argv=None):
         print(f"== {task}", flush=True)
         entry = results["tasks"].setdefault(task, {})
         if args.crosscheck:
-            entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes)
+            entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes, iterations=args.iterations)
+            entry["crosscheck"]["solver_iterations"] = args.iterations or build.SOLVER_ITERATIONS
             _write(args.out, results)
             continue
         env = make_env(task)

@@ -57,15 +57,18 @@ def lift_rollouts():
 
         return jax.lax.scan(body, env.state_from_flat(flat0), actions)
 
-    flat0 = jnp.asarray(np.stack([e[0] for e in episodes]), jnp.float32)
-    actions = jnp.asarray(np.stack([e[1] for e in episodes]), jnp.float32)
+    # a third env starts blown up (NaN joint speed): it must be flagged, alone
+    broken = episodes[0][0].copy()
+    broken[1 + env.mj_model.nq] = np.nan
+    flat0 = jnp.asarray(np.stack([e[0] for e in episodes] + [broken]), jnp.float32)
+    actions = jnp.asarray(np.stack([e[1] for e in episodes] + [episodes[0][1]]), jnp.float32)
     final, (eef, cube, success, unstable) = jax.jit(jax.vmap(rollout))(flat0, actions)
     return env, episodes, final, np.asarray(eef), np.asarray(cube), np.asarray(success), np.asarray(unstable)
 
 
 def test_lift_trajectory_follows_robosuite(lift_rollouts):
     _, episodes, _, eef, cube, success, unstable = lift_rollouts
-    for i, (_, _, rs_eef, rs_cube, rs_success) in enumerate(episodes):
+    for i, (_, _, rs_eef, rs_cube, rs_success) in enumerate(episodes):  # the two sane envs
         assert rs_success[-1], "the scripted grasp must lift the cube in robosuite"
         eef_err = np.linalg.norm(eef[i] - rs_eef, axis=-1)
         cube_err = np.linalg.norm(cube[i] - rs_cube, axis=-1)
@@ -79,11 +82,18 @@ def test_lift_trajectory_follows_robosuite(lift_rollouts):
 
 def test_rollout_state_bookkeeping(lift_rollouts):
     env, episodes, final, *_ = lift_rollouts
-    np.testing.assert_array_equal(np.asarray(final.info["step"]), [STEPS, STEPS])
-    assert not np.asarray(final.done).any()  # horizon 400 not reached, nothing blew up
-    np.testing.assert_allclose(np.asarray(final.data.time), STEPS * 0.05, rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(final.info["step"]), [STEPS] * 3)
+    # horizon 400 not reached: only the blown-up env is done
+    np.testing.assert_array_equal(np.asarray(final.done), [False, False, True])
+    np.testing.assert_allclose(np.asarray(final.data.time)[:2], STEPS * 0.05, rtol=1e-5)
     # gripper closed: command saturated at (-1, 1) after 5 closing steps
-    np.testing.assert_allclose(np.asarray(final.info["gripper_command"]), [[[-1.0, 1.0]]] * 2)
+    np.testing.assert_allclose(np.asarray(final.info["gripper_command"])[:2], [[[-1.0, 1.0]]] * 2)
     flat = np.asarray(jax.vmap(env.flat_state)(final))
-    assert flat.shape == (2, 1 + env.mj_model.nq + env.mj_model.nv)
-    assert np.isfinite(flat).all()
+    assert flat.shape == (3, 1 + env.mj_model.nq + env.mj_model.nv)
+    assert np.isfinite(flat[:2]).all()
+
+
+def test_blown_up_env_is_flagged_from_its_first_step(lift_rollouts):
+    *_, unstable = lift_rollouts
+    assert unstable[2].all()
+    assert not unstable[:2].any()

@@ -3,23 +3,28 @@
 robosuite writes the MJCF (robot, gripper, arena, objects, cameras) and we keep it as it is,
 except for collision properties and solver options, because robosuite's full model neither
 loads in MJX (cylinder-box/mesh pairs are unsupported) nor runs fast (every link mesh collides
-with everything). The changes, all made here and nowhere else:
+with everything). The changes, all made here and nowhere else (visual geoms, materials,
+cameras, masses, joints and actuators are untouched):
 
-  1. Collision filtering by category bits. Every geom robosuite makes collidable is put in one
-     of the task's categories below; anything not listed (the seven arm link meshes, the mount's
-     pedestal cylinder, controller box and feet) leaves collision. contype/conaffinity encode
-     which category pairs may touch, so MJX's static pair list holds only those pairs.
-     Contact parameters (friction, solref, solimp, condim) stay robosuite's, mixed per pair by
-     MuJoCo exactly as in robosuite.
-  2. Colliding cylinders MJX cannot pair with boxes/meshes become boxes with the same extent
-     (listed per task in `CYLINDERS_TO_BOXES`); visual geoms are untouched.
-  3. Solver: `SOLVER_ITERATIONS` Newton iterations and `LS_ITERATIONS` line-search steps
-     instead of robosuite's 100/50; same timestep (2 ms), Euler integrator, elliptic cone,
-     impratio 20.
+  1. Collision filtering by category (`PARTNERS`). Every geom robosuite makes collidable is put
+     in one of the task's categories; anything not listed (the arm link meshes, the mount's
+     pedestal cylinder, controller box and feet, parked objects) leaves collision.
+     contype/conaffinity encode which categories may touch, so MJX's static pair list holds
+     only those pairs. Contact parameters (friction, solref, solimp, condim) stay robosuite's,
+     mixed per pair by MuJoCo exactly as in robosuite. Bin walls touch only objects and the
+     Transport lid (the gripper passes through them).
+  2. Colliding cylinders MJX cannot pair with boxes/meshes become boxes with the same
+     half-extents (`CYLINDERS_TO_BOXES`: Square's round peg, the hammer's neck and face).
+  3. Colliding object meshes keep at most `OBJECT_MAX_HULL_VERT` convex-hull vertices (the can).
+  4. Objects robosuite parks far away in single-object modes (Can: milk, bread, cereal;
+     Square: round nut) are out of collision and gravity-compensated, so they stay parked.
+  5. Solver: `SOLVER_ITERATIONS` Newton iterations and `LS_ITERATIONS` line-search steps
+     instead of robosuite's 100/50; same timestep (2 ms), Euler, elliptic cone, impratio 20.
 
-Building needs robosuite (a few seconds); the result is cached under
-cache_dir("models") keyed by the robosuite and mujoco versions and `BUILD_VERSION`,
-so later runs load the binary model without importing robosuite.
+Bodies that robosuite moves in its compiled model at reset (PickPlace's bins and visual target
+objects) take their poses from robosuite's live model. Building needs robosuite (seconds); the
+result is cached under cache_dir("models"), keyed by the robosuite and mujoco versions and
+`BUILD_VERSION`, so later runs load the binary model without importing robosuite.
 """
 
 from __future__ import annotations
@@ -36,9 +41,10 @@ import numpy as np
 from gsrl_jax.io_utils import atomic_path, atomic_write_text, cache_dir
 
 TASKS = ("lift", "can", "square", "transport")
+ROBOSUITE_VERSION = "1.5.1"  # the robosuite the tasks are ported from
 
 # Bump when any patch below changes, so stale cached models are rebuilt.
-BUILD_VERSION = 4
+BUILD_VERSION = 7
 
 # Solver iterations for MJX (robosuite: 100 / 50). 10 measured sufficient in ../shared/DESIGN.md.
 SOLVER_ITERATIONS = 10
@@ -171,13 +177,13 @@ def controller_config() -> dict:
     return load_composite_controller_config(controller="BASIC", robot="Panda")
 
 
-def robosuite_env_kwargs(task: str, image_size: int = 84) -> dict:
+def robosuite_env_kwargs(task: str, image_size: int = 84, controller_configs: dict | None = None) -> dict:
     """robomimic's env_kwargs for the task's image datasets (env_args JSON)."""
     check_task(task)
     spec = TASK_SPECS[task]
     return dict(
         robots=["Panda"] * spec.num_robots,
-        controller_configs=controller_config(),
+        controller_configs=controller_configs if controller_configs is not None else controller_config(),
         has_renderer=False,
         has_offscreen_renderer=True,
         ignore_done=True,
@@ -210,15 +216,22 @@ def make_robosuite_env(task: str, seed: int = 0, **overrides):
 
 def versions() -> dict:
     return {
-        "robosuite": metadata.version("robosuite"),
+        "robosuite": _robosuite_version(),
         "mujoco": mujoco.__version__,
         "build": BUILD_VERSION,
     }
 
 
-def _cache_paths(task: str) -> tuple[Path, Path, Path]:
+def _robosuite_version() -> str:
+    try:
+        return metadata.version("robosuite")
+    except metadata.PackageNotFoundError:  # a machine that got its models by install_models
+        return ROBOSUITE_VERSION
+
+
+def _cache_paths(task: str, robosuite_version: str | None = None) -> tuple[Path, Path, Path]:
     v = versions()
-    key = f"{task}-rs{v['robosuite']}-mj{v['mujoco']}-b{v['build']}"
+    key = f"{task}-rs{robosuite_version or v['robosuite']}-mj{v['mujoco']}-b{v['build']}"
     root = cache_dir("models")
     return root / f"{key}.mjb", root / f"{key}.robosuite.xml", root / f"{key}.json"
 
@@ -339,6 +352,7 @@ def _build(task: str) -> tuple[mujoco.MjModel, str, dict]:
         "init_noise": [float(r.initialization_noise["magnitude"]) for r in env.robots],
         "gripper_init_qpos": [list(map(float, r.gripper["right"].init_qpos)) for r in env.robots],
         "robots": [_robot_names(env, r) for r in env.robots],
+        "controller_configs": controller_config(),  # for env_kwargs without robosuite
         "objects": {obj.name: _object_meta(obj) for obj in env.model.mujoco_objects},
         "table_offset": [float(x) for x in env.table_offset] if hasattr(env, "table_offset") else None,
     }
@@ -376,3 +390,60 @@ def robosuite_xml(task: str) -> str:
     """robosuite's unpatched MJCF the cached model was built from."""
     load_model(task)
     return _cache_paths(task)[1].read_text()
+
+
+# ----------------------------------------------------------------------------- shipping
+# A compiled model is 45-115 MB (robosuite's visual meshes and decoded textures). To run on a
+# machine without robosuite (the GPU box), ship the cached binary model, gzip-compressed
+# (lift ~24 MB), and install it into that machine's cache: the identical model, no rebuild.
+
+
+def export_models(out_dir: str | Path, tasks=TASKS) -> list[Path]:
+    import gzip
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for task in tasks:
+        load_model(task)
+        mjb, _, meta_path = _cache_paths(task)
+        with atomic_path(out / f"{mjb.name}.gz") as tmp:
+            with gzip.open(tmp, "wb", compresslevel=6) as f:
+                f.write(mjb.read_bytes())
+        atomic_write_text(out / meta_path.name, meta_path.read_text())
+        written.append(out / f"{mjb.name}.gz")
+    return written
+
+
+def install_models(in_dir: str | Path) -> list[str]:
+    """Copy exported models (*.mjb.gz + *.json) into this machine's model cache."""
+    import gzip
+
+    installed = []
+    for gz in sorted(Path(in_dir).glob("*.mjb.gz")):
+        meta_src = gz.with_name(gz.name[: -len(".mjb.gz")] + ".json")
+        root = cache_dir("models")
+        with atomic_path(root / gz.name[: -len(".gz")]) as tmp:
+            with gzip.open(gz, "rb") as f:
+                tmp.write_bytes(f.read())
+        atomic_write_text(root / meta_src.name, meta_src.read_text())
+        installed.append(gz.name)
+    return installed
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Build, export or install the MJX task models.")
+    parser.add_argument("--export", metavar="DIR", help="write compressed cached models here")
+    parser.add_argument("--install", metavar="DIR", help="install exported models into the cache")
+    parser.add_argument("--tasks", default=",".join(TASKS))
+    args = parser.parse_args()
+    chosen = args.tasks.split(",")
+    if args.install:
+        print(install_models(args.install))
+    elif args.export:
+        print(export_models(args.export, chosen))
+    else:
+        for t in chosen:
+            load_model(t, rebuild=True)

@@ -37,6 +37,9 @@ class EnvConfig:
     horizon: int | None = None  # None: robomimic's horizon for the task (400; Transport 700)
     init_noise: float | None = None  # None: robosuite's "default" joint noise (0.02 rad, gaussian)
     rebuild_model: bool = False  # rebuild the cached model from robosuite
+    # None: the built model's (build.SOLVER_ITERATIONS / LS_ITERATIONS); robosuite uses 100 / 50
+    solver_iterations: int | None = None
+    ls_iterations: int | None = None
 
 
 @struct.dataclass
@@ -61,6 +64,10 @@ class Env:
         self.camera_names = spec.camera_names
         self.env_name = spec.env_name
         self.mj_model, self.meta = build.load_model(task, rebuild=self.config.rebuild_model)
+        if self.config.solver_iterations is not None:
+            self.mj_model.opt.iterations = self.config.solver_iterations
+        if self.config.ls_iterations is not None:
+            self.mj_model.opt.ls_iterations = self.config.ls_iterations
         self.mjx_model = mjx.put_model(self.mj_model)
         self.robots = [osc.RobotIndex.from_names(self.mj_model, r) for r in self.meta["robots"]]
         self.prefixes = [r["prefix"] for r in self.meta["robots"]]
@@ -74,7 +81,7 @@ class Env:
     @property
     def env_kwargs(self) -> dict:
         """robomimic's env_kwargs for this task (for a dataset's env_args JSON)."""
-        return build.robosuite_env_kwargs(self.task)
+        return build.robosuite_env_kwargs(self.task, controller_configs=self.meta["controller_configs"])
 
     # ---------------------------------------------------------------- state <-> data
     def _initial_info(self, d: mjx.Data, step) -> dict:

@@ -11,9 +11,9 @@ Approximations (chosen so that depth stays within millimetres at robomimic's 84x
 - spheres, capsules, ellipsoids and meshes become the convex hull of surface points / mesh
   vertices, simplified to at most `max_planes` planes by keeping a farthest-point subset of the
   hull's vertices (an inner approximation whose error shrinks as `max_planes` grows);
-- a concave mesh (its hull bulges more than `concavity_tolerance` past the surface, e.g. the
-  robot pedestal) is cut, along the longest axis of the worst piece at its median, into at most
-  `max_pieces` pieces, each rendered as its own hull;
+- a strongly concave mesh (the area-weighted mean gap between its hull and its surface exceeds
+  `concavity_tolerance`: robosuite's robot pedestal, not the arm links) is cut through the middle
+  of the worst piece's longest side, into at most `max_pieces` pieces, each its own hull;
 - a geom whose polytope lies inside another polytope of the same body (within
   `contain_tolerance`) can never be seen in front of it and is dropped;
 - materials give one colour per geom: rgba times the mean of its RGB texture, no texture maps;
@@ -55,8 +55,8 @@ class ProxyConfig:
     cylinder_sides: int = 24  # tangent prism: corners stick out r (1/cos(pi/24) - 1) = 0.9% of r
     sphere_points: int = 162  # surface samples for sphere / capsule / ellipsoid hulls
     min_extent: float = 1.5e-3  # geoms smaller than this (metres) are below a pixel at 84x84: dropped
-    concavity_tolerance: float = 8e-3  # metres a mesh hull may bulge past the mesh before it is split
-    max_pieces: int = 6  # convex pieces per mesh at most
+    concavity_tolerance: float = 0.012  # mean gap (m) between a mesh's hull and its surface that triggers a cut
+    max_pieces: int = 8  # convex pieces per mesh at most
     contain_tolerance: float = 2e-3  # metres a geom may stick out of a same-body polytope and still be dropped
     plane_slab: float = 1e-3  # thickness (metres) of the slab standing in for a plane geom
     infinite_plane_half: float = 50.0  # half-size used for a plane geom with size 0 (infinite)
@@ -194,15 +194,20 @@ def _surface_samples(verts: np.ndarray, faces: np.ndarray, n: int, rng) -> np.nd
 
 
 def _hull_bulge(verts: np.ndarray, faces: np.ndarray, tree) -> float:
-    """How far (m) the hull of these faces' vertices reaches from the mesh surface (sampled)."""
+    """Area-weighted mean distance (m) from the hull of these faces to the sampled mesh surface.
+
+    A mean, not a max: visual meshes are often open shells, and one hull facet spanning an
+    opening that another geom covers should not force cuts.
+    """
     pts = verts[np.unique(faces)]
     try:
         hull = ConvexHull(pts)
     except QhullError:
         return 0.0
-    tri = pts[hull.simplices]  # points on the hull: face centroids and edge midpoints
-    probe = np.concatenate([tri.mean(1), 0.5 * (tri[:, 0] + tri[:, 1]), 0.5 * (tri[:, 1] + tri[:, 2])])
-    return float(tree.query(probe)[0].max())
+    tri = pts[hull.simplices]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    gap = tree.query(tri.mean(1))[0]
+    return float((gap * area).sum() / max(area.sum(), 1e-12))
 
 
 def convex_pieces(verts: np.ndarray, faces: np.ndarray, cfg: ProxyConfig) -> list[np.ndarray]:
@@ -219,8 +224,12 @@ def convex_pieces(verts: np.ndarray, faces: np.ndarray, cfg: ProxyConfig) -> lis
         if bulge <= cfg.concavity_tolerance or len(piece) < 8:
             break
         centroid = verts[piece].mean(1)
-        axis = int(np.argmax(np.ptp(centroid, axis=0)))
-        below = centroid[:, axis] <= np.median(centroid[:, axis])
+        corners = verts[piece].reshape(-1, 3)
+        lo, hi = corners.min(0), corners.max(0)
+        axis = int(np.argmax(hi - lo))
+        below = centroid[:, axis] <= 0.5 * (lo[axis] + hi[axis])
+        if below.all() or not below.any():
+            below = centroid[:, axis] <= np.median(centroid[:, axis])
         if below.all() or not below.any():
             break
         parts = [piece[below], piece[~below]]
