@@ -216,7 +216,9 @@ def convex_pieces(verts: np.ndarray, faces: np.ndarray, cfg: ProxyConfig) -> lis
 
     if len(faces) == 0:
         return [np.arange(len(verts))[:, None]]
-    tree = cKDTree(_surface_samples(verts, faces, 20000, np.random.default_rng(0)))
+    if cfg.max_pieces <= 1 or np.ptp(verts, axis=0).max() < 4 * cfg.concavity_tolerance:
+        return [faces]  # too small for a mean gap of concavity_tolerance to matter
+    tree = cKDTree(_surface_samples(verts, faces, 5000, np.random.default_rng(0)))
     pieces = [(faces, _hull_bulge(verts, faces, tree))]
     while len(pieces) < cfg.max_pieces:
         worst = max(range(len(pieces)), key=lambda i: pieces[i][1])
