@@ -40,7 +40,8 @@ from gsrl_jax.camera import intrinsics_from_fovy, look_at  # noqa: E402
 from gsrl_jax.io_utils import atomic_path  # noqa: E402
 from gsrl_jax.splat import RasterConfig, render  # noqa: E402
 from gsrl_jax.splat.config import COMPOSITORS  # noqa: E402
-from gsrl_jax.splat.tiles import tile_grid  # noqa: E402
+from gsrl_jax.splat.project import project_gaussians  # noqa: E402
+from gsrl_jax.splat.tiles import bin_gaussians, tile_grid  # noqa: E402
 from gsrl_jax.types import Camera, Gaussians  # noqa: E402
 
 BACKGROUND = np.array([0.1, 0.2, 0.3], np.float32)
@@ -121,6 +122,11 @@ def bench_ours(batch, size: int, cfg: RasterConfig, warmup: int, repeats: int):
         out = batched(g, dataclasses.replace(cam, world_to_cam=w2c))
         return jnp.sum(out.rgb) + jnp.sum(out.depth) + jnp.sum(out.alpha), out
 
+    def bins_only(g, c):  # stages 1-2 (projection + tile binning), to split the forward time
+        proj = project_gaussians(g, c, cfg)
+        return bin_gaussians(proj, size, size, cfg.tile_size, cfg.capacity, cfg.selection)
+
+    stage12 = jax.jit(jax.vmap(bins_only)).lower(g, cam).compile()
     fwd = jax.jit(batched).lower(g, cam).compile()
     fwd_bwd = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))
     fwd_bwd = fwd_bwd.lower(g, cam.world_to_cam).compile()
@@ -130,6 +136,9 @@ def bench_ours(batch, size: int, cfg: RasterConfig, warmup: int, repeats: int):
         "fwd_bwd_ms": _median_ms(
             lambda: jax.block_until_ready(fwd_bwd(g, cam.world_to_cam)), warmup, repeats
         ),
+        "project_and_bin_ms": _median_ms(
+            lambda: jax.block_until_ready(stage12(g, cam)), warmup, repeats
+        ),
         "fwd_compiled_bytes": _compiled_bytes(fwd),
         "fwd_bwd_compiled_bytes": _compiled_bytes(fwd_bwd),
         "device_peak_bytes_so_far": _jax_peak_bytes(),
@@ -137,6 +146,15 @@ def bench_ours(batch, size: int, cfg: RasterConfig, warmup: int, repeats: int):
         "num_tiles": int(np.prod(tile_grid(size, size, cfg.tile_size))),
     }
     return res, np.asarray(out.rgb), np.asarray(out.alpha)
+
+
+def render_batch(batch, size: int, cfg: RasterConfig) -> np.ndarray:
+    g = Gaussians(*(jnp.asarray(batch[k]) for k in ("means", "quats", "scales", "colors",
+                                                    "opacities")))
+    cam = Camera(K=jnp.asarray(batch["K"]), world_to_cam=jnp.asarray(batch["world_to_cam"]),
+                 height=size, width=size)
+    out = jax.jit(jax.vmap(lambda g, c: render(g, c, jnp.asarray(BACKGROUND), cfg)))(g, cam)
+    return np.asarray(out.rgb)
 
 
 # ------------------------------------------------------------------ gsplat
@@ -294,47 +312,55 @@ def main(argv=None):
                 with open(tmp, "w") as f:
                     json.dump(report, f, indent=1)
 
-    for size in sizes:
-        for n in nums:
-            for b in batches:
-                if time.perf_counter() - t_start > a.time_budget_s:
-                    print(f"[splat bench] time budget reached; skipping B={b} N={n} {size}px")
-                    report.setdefault("skipped", []).append([b, n, size])
-                    continue
-                batch = make_batch(b, n, size)
-                comps = a.compositors if (all_at is None or (b, n, size) == all_at) else (
-                    a.compositors[:1])
-                row = {"B": b, "N": n, "H": size, "W": size, "ours": {}}
-                ref = None
-                for comp in comps:
-                    cfg = RasterConfig(compositor=comp, capacity=a.capacity,
-                                       tile_size=a.tile_size, selection=a.selection)
-                    try:
-                        res, rgb, alpha = bench_ours(batch, size, cfg, warmup, repeats)
-                    except Exception as e:  # e.g. out of memory: record and go on
-                        res, rgb = {"error": f"{type(e).__name__}: {str(e)[:300]}"}, None
-                    if rgb is not None and ref is None:
-                        ref = (rgb, alpha)
-                    row["ours"][comp] = res
-                    print(f"[splat bench] B={b} N={n} {size}px ours/{comp}: {res}", flush=True)
-                if gsplat is not None:
-                    try:
-                        gres, grgb, galpha = bench_gsplat(gsplat, batch, size, RasterConfig(
-                            tile_size=a.tile_size), warmup, repeats)
-                        if ref is not None:
-                            gres["max_abs_rgb_diff"] = float(np.max(np.abs(ref[0] - grgb)))
-                            gres["mean_abs_rgb_diff"] = float(np.mean(np.abs(ref[0] - grgb)))
-                            gres["max_abs_alpha_diff"] = float(np.max(np.abs(ref[1] - galpha)))
-                        for comp, res in row["ours"].items():
-                            if "fwd_ms" in res:
-                                res["ratio_fwd"] = res["fwd_ms"] / gres["fwd_ms"]
-                                res["ratio_fwd_bwd"] = res["fwd_bwd_ms"] / gres["fwd_bwd_ms"]
-                    except Exception as e:
-                        gres = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
-                    row["gsplat"] = gres
-                    print(f"[splat bench] B={b} N={n} {size}px gsplat: {gres}", flush=True)
-                report["results"].append(row)
-                save()
+    grid = [(b, n, size) for size in sizes for n in nums for b in batches]
+    if all_at in grid:  # the headline configuration first, in case the time budget runs out
+        grid.remove(all_at)
+        grid.insert(0, all_at)
+    for b, n, size in grid:
+        if time.perf_counter() - t_start > a.time_budget_s:
+            print(f"[splat bench] time budget reached; skipping B={b} N={n} {size}px")
+            report.setdefault("skipped", []).append([b, n, size])
+            continue
+        batch = make_batch(b, n, size)
+        comps = a.compositors if (all_at is None or (b, n, size) == all_at) else (
+            a.compositors[:1])
+        row = {"B": b, "N": n, "H": size, "W": size, "ours": {}}
+        ref = None
+        for comp in comps:
+            cfg = RasterConfig(compositor=comp, capacity=a.capacity,
+                               tile_size=a.tile_size, selection=a.selection)
+            try:
+                res, rgb, alpha = bench_ours(batch, size, cfg, warmup, repeats)
+            except Exception as e:  # e.g. out of memory: record and go on
+                res, rgb = {"error": f"{type(e).__name__}: {str(e)[:300]}"}, None
+            if rgb is not None and ref is None:
+                ref = (rgb, alpha)
+            row["ours"][comp] = res
+            print(f"[splat bench] B={b} N={n} {size}px ours/{comp}: {res}", flush=True)
+        if gsplat is not None:
+            try:
+                gres, grgb, galpha = bench_gsplat(gsplat, batch, size, RasterConfig(
+                    tile_size=a.tile_size), warmup, repeats)
+                if ref is not None:
+                    gres["max_abs_rgb_diff"] = float(np.max(np.abs(ref[0] - grgb)))
+                    gres["mean_abs_rgb_diff"] = float(np.mean(np.abs(ref[0] - grgb)))
+                    gres["max_abs_alpha_diff"] = float(np.max(np.abs(ref[1] - galpha)))
+                # gsplat clamps alpha at 0.999 (Inria: 0.99); compare that way too.
+                rgb999 = render_batch(batch, size, RasterConfig(
+                    max_alpha=0.999, capacity=a.capacity, tile_size=a.tile_size,
+                    selection=a.selection))
+                gres["max_abs_rgb_diff_alpha_clamp_0.999"] = float(
+                    np.max(np.abs(rgb999 - grgb)))
+                for comp, res in row["ours"].items():
+                    if "fwd_ms" in res:
+                        res["ratio_fwd"] = res["fwd_ms"] / gres["fwd_ms"]
+                        res["ratio_fwd_bwd"] = res["fwd_bwd_ms"] / gres["fwd_bwd_ms"]
+            except Exception as e:
+                gres = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
+            row["gsplat"] = gres
+            print(f"[splat bench] B={b} N={n} {size}px gsplat: {gres}", flush=True)
+        report["results"].append(row)
+        save()
     report["total_s"] = time.perf_counter() - t_start
     save()
     print(json.dumps(report["results"][-1], indent=1))
