@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import sys
+from importlib.metadata import PackageNotFoundError, version
 
 CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
@@ -30,11 +31,20 @@ def _jax_backend_already_started() -> bool:
         return False
 
 
+def jaxlib_knows_flag() -> bool:
+    """jaxlib < 0.11 has the flag (read from package metadata: jax must not be imported yet)."""
+    try:
+        major, minor = (int(x) for x in version("jaxlib").split(".")[:2])
+    except (PackageNotFoundError, ValueError):
+        return False
+    return (major, minor) < (0, 11)
+
+
 def apply() -> None:
     """Add the CPU fusion flag to XLA_FLAGS unless the user already chose a value."""
     global backend_started_before_flag
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" not in flags:
+    if jaxlib_knows_flag() and "xla_cpu_use_fusion_emitters" not in flags:
         os.environ["XLA_FLAGS"] = (flags + " " + CPU_FUSION_FLAG).strip()
     backend_started_before_flag = _jax_backend_already_started()
 

@@ -23,6 +23,7 @@ def test_package_imports():
 def test_cpu_fusion_flag_in_effect():
     from gsrl_jax import _xla_env
 
+    assert _xla_env.jaxlib_knows_flag(), "this test expects the pinned CPU jaxlib (< 0.11)"
     assert _xla_env.CPU_FUSION_FLAG in os.environ["XLA_FLAGS"]
     assert _xla_env.cpu_fusion_flag_in_effect(), "a jax backend started before gsrl_jax set XLA_FLAGS"
     # A fresh interpreter that imports only the package gets the flag too.
