@@ -6,7 +6,7 @@ L_r is the squared error of the target view rendered by `gsrl_jax.splat` from th
 its two nearest source views.
 
 Each stage checkpoints (orbax) into `<workdir>/stage{1,2}` and resumes from its latest step;
-logs go to `<workdir>/log.csv` and `log.jsonl`; PNGs of target | render | depth go to
+logs go to `<workdir>/stage{1,2}_log.csv`, `eval_log.csv` and `.jsonl` twins; PNGs of target | render | depth go to
 `<workdir>/images/`. The final encoder is written with `save_encoder`.
 """
 
@@ -166,9 +166,9 @@ def make_step(loss_fn: Callable, optimizer: optax.GradientTransformation):
 class _Logger:
     """Append-only CSV and JSON-lines logs (one row per logged step)."""
 
-    def __init__(self, workdir: Path):
-        self.csv = workdir / "log.csv"
-        self.jsonl = workdir / "log.jsonl"
+    def __init__(self, workdir: Path, name: str):
+        self.csv = workdir / f"{name}.csv"
+        self.jsonl = workdir / f"{name}.jsonl"
         self.fields: list[str] | None = None
 
     def write(self, row: dict):
@@ -186,8 +186,10 @@ class _Logger:
 
 def _depth_to_rgb(depth, lo, hi):
     t = np.clip((np.log(np.maximum(depth, 1e-6)) - np.log(lo)) / np.log(hi / lo), 0, 1)
-    import matplotlib
-
+    try:
+        import matplotlib
+    except ImportError:  # the GPU machine may lack it: fall back to grey
+        return (np.repeat(t[..., None], 3, -1) * 255).astype(np.uint8)
     return (matplotlib.colormaps["viridis"](t)[..., :3] * 255).astype(np.uint8)
 
 
@@ -215,7 +217,7 @@ def _run_stage(name, steps, trainable, frozen, loss_fn, data, sample, train, wor
         mngr.close()
         return trainable
     step_fn = make_step(loss_fn, optimizer)
-    logger = _Logger(workdir)
+    logger = _Logger(workdir, f"{name}_log")
     bar = tqdm(range(start, steps), desc=name, disable=not train.progress, initial=start, total=steps)
     t0 = time.time()
     for step in bar:
@@ -291,7 +293,7 @@ def train_stage2(
             current = EncoderParams(variables=_merge(trainable, frozen), config=config)
             m = evaluate(current, heldout, train, max_items=train.eval_items, with_lpips=False)
             curve.append({"step": step, "psnr": m["psnr"], "ssim": m["ssim"]})
-            _Logger(workdir).write({"stage": "eval", "step": step, "psnr": m["psnr"], "ssim": m["ssim"]})
+            _Logger(workdir, "eval_log").write({"stage": "eval", "step": step, "psnr": m["psnr"], "ssim": m["ssim"]})
 
     trainable = _run_stage("stage2", train.stage2_steps, trainable, frozen, loss_fn, data,
                            lambda rng: data.stage2_batch(rng, train.batch_size), train, workdir, on_log)

@@ -1,0 +1,130 @@
+"""The assembled encoder: `encode` inside user jit/vmap/grad, view layouts, stage-2 learning,
+checkpoint round trip and the offline LPIPS. One tiny network, initialised once."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gsrl_jax.encoder import EncoderConfig, encode, encode_with_aux, init_params
+from gsrl_jax.encoder.multiview import MultiViewData
+from gsrl_jax.encoder.synthetic import make_multiview
+from gsrl_jax.types import Camera
+
+H = W = 32
+
+
+@pytest.fixture(scope="module")
+def data():
+    return MultiViewData.from_dict(make_multiview(num_states=4, num_views=5, height=H, width=W, seed=1))
+
+
+@pytest.fixture(scope="module")
+def params(data):
+    lo, hi = data.depth_range()
+    cfg = EncoderConfig(height=H, width=W, depth_min=lo, depth_max=hi, num_gaussians=1024)
+    return init_params(jax.random.PRNGKey(0), cfg)
+
+
+def _obs(data, state, views):
+    cams = Camera(K=jnp.asarray(data.K[state, views]), world_to_cam=jnp.asarray(data.world_to_cam[state, views]),
+                  height=H, width=W)
+    return jnp.asarray(data.rgb[state, views], jnp.float32) / 255.0, cams
+
+
+def test_encode_inside_user_jit_vmap_grad(params, data):
+    views = np.array([0, 1])
+    imgs, cams = zip(*[_obs(data, s, views) for s in range(3)])
+    images = jnp.stack(imgs)
+    cameras = jax.tree.map(lambda *a: jnp.stack(a), *cams)
+
+    def user_feature(g):  # a user's own scalar of the Gaussians
+        return jnp.sum(g.colors * g.opacities) + 10.0 * jnp.sum(g.scales) + jnp.mean(g.means)
+
+    batched = jax.jit(jax.vmap(lambda im, c: encode(params, im, c)))
+    g = batched(images, cameras)
+    assert g.means.shape == (3, 1024, 3) and g.quats.shape == (3, 1024, 4)
+    np.testing.assert_allclose(jnp.linalg.norm(g.quats, axis=-1), 1.0, rtol=1e-5)
+    assert bool(jnp.all(g.scales > 0)) and bool(jnp.all((g.opacities > 0) & (g.opacities < 1)))
+    assert bool(jnp.all(jnp.isfinite(g.means)))
+    assert float(jnp.min(g.colors)) >= 0.0 and float(jnp.max(g.colors)) <= 1.0
+    # Pure: same inputs, same outputs, and observations do not interact under vmap.
+    np.testing.assert_array_equal(g.means, batched(images, cameras).means)
+    swapped = batched(images[::-1], jax.tree.map(lambda a: a[::-1], cameras))
+    np.testing.assert_allclose(swapped.means[::-1], g.means, rtol=1e-5, atol=1e-6)
+
+    f = lambda im, c: jax.vmap(user_feature)(batched(im, c))  # noqa: E731
+    grad_fn = jax.jit(jax.vmap(jax.grad(lambda im, c: user_feature(encode(params, im, c)))))
+    grads = grad_fn(images, cameras)
+    assert grads.shape == images.shape and bool(jnp.all(jnp.isfinite(grads)))
+    assert float(jnp.abs(grads).max()) > 0
+    # Directional central finite difference agrees with the gradient.
+    v = jax.random.normal(jax.random.PRNGKey(3), images.shape) * 0.5
+    eps = 1e-2
+    fd = (f(images + eps * v, cameras) - f(images - eps * v, cameras)) / (2 * eps)
+    ad = jnp.sum((grads * v).reshape(3, -1), axis=1)
+    np.testing.assert_allclose(fd, ad, rtol=0.05, atol=0.05 * float(jnp.abs(ad).max()))
+
+
+def test_encode_single_global_plus_hand_view(params, data):
+    hand = int(data.hand_views[0])
+    images, cams = _obs(data, 0, np.array([0, hand]))
+    g, aux = jax.jit(lambda im, c: encode_with_aux(params, im, c, is_hand=(False, True)))(images, cams)
+    assert g.means.shape == (1024, 3) and aux["depth"].shape == (2, H, W)
+    lo, hi = params.config.depth_min, params.config.depth_max
+    assert bool(jnp.all((aux["depth"] >= lo * 0.999) & (aux["depth"] <= hi * 1.001)))  # eq. 6's range
+    with pytest.raises(ValueError, match="is_hand"):
+        encode(params, images, cams, is_hand=(False,))
+    with pytest.raises(ValueError, match="images must be"):
+        encode(params, images[0], cams)
+
+
+def test_stage2_lowers_render_loss(params, data):
+    import functools
+
+    from gsrl_jax.encoder.train import GAUSSIAN_MODULES, TrainConfig, _split, make_optimizer, make_step, stage2_loss
+    from gsrl_jax.splat import RasterConfig
+
+    # Real depth isolates stage 2 (regressor + refiner) from the untrained depth nets.
+    train = TrainConfig(lr=3e-3, warmup_steps=1, real_depth=True, raster=RasterConfig(capacity=128))
+    trainable, frozen = _split(params.variables, GAUSSIAN_MODULES)
+    loss_fn = functools.partial(stage2_loss, config=params.config, train=train)
+    steps = 30
+    opt = make_optimizer(train, steps)
+    step = make_step(loss_fn, opt)
+    opt_state = opt.init(trainable)
+    rng = np.random.default_rng(0)
+    fixed = data.stage2_batch(np.random.default_rng(123), 2)
+    frozen_before = jax.tree.map(np.asarray, frozen)
+    first = None
+    for i in range(steps):
+        batch = fixed if i == 0 else data.stage2_batch(rng, 2)
+        trainable, opt_state, losses, _ = step(trainable, opt_state, frozen, batch)
+        if i == 0:
+            first = float(losses["l_r"])
+    final = float(loss_fn(trainable, frozen, fixed)[1][0]["l_r"])
+    assert np.isfinite(final) and final < 0.8 * first, (first, final)
+    # Stage 2 never touches the depth modules.
+    jax.tree.map(np.testing.assert_array_equal, frozen_before, jax.tree.map(np.asarray, frozen))
+
+
+def test_save_load_roundtrip(params, tmp_path):
+    from gsrl_jax.encoder.train import load_encoder, save_encoder
+
+    save_encoder(tmp_path / "enc", params)
+    back = load_encoder(tmp_path / "enc")
+    assert back.config == params.config
+    jax.tree.map(np.testing.assert_array_equal, back.variables, params.variables)
+    with pytest.raises(FileNotFoundError):
+        load_encoder(tmp_path / "missing")
+
+
+def test_lpips_vgg_loads_offline():
+    from gsrl_jax.encoder.metrics import lpips_vgg, psnr
+
+    x = jax.random.uniform(jax.random.PRNGKey(0), (1, 32, 32, 3))
+    y = jnp.clip(x + 0.2 * jax.random.normal(jax.random.PRNGKey(1), x.shape), 0, 1)
+    same, diff = float(lpips_vgg(x, x)[0]), float(lpips_vgg(x, y)[0])
+    assert abs(same) < 1e-6 and diff > 0.01
+    mse = float(np.mean((np.asarray(x, np.float64) - np.asarray(y, np.float64)) ** 2))
+    np.testing.assert_allclose(float(psnr(y, x)[0]), -10 * np.log10(mse), rtol=1e-4)
