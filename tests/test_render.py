@@ -257,6 +257,16 @@ def test_kernel_matches_float64_reference():
             assert (np.asarray(seg[c]) == ref_body).mean() > 0.995
 
 
+_SINGLE: dict = {}
+
+
+def _single_lift(scene):
+    """One jitted 20x28 render of Lift's two cameras, shared by tests (one compile)."""
+    if "fn" not in _SINGLE:
+        _SINGLE["fn"] = jax.jit(lambda p: render_cameras(scene, p, ("agentview", "robot0_eye_in_hand"), 20, 28))
+    return _SINGLE["fn"]
+
+
 def test_batched_equals_per_env_and_static_shapes():
     m, d, scene, _, _, _ = _case("Lift")
     rng = np.random.default_rng(3)
@@ -273,7 +283,7 @@ def test_batched_equals_per_env_and_static_shapes():
     assert rgb.shape == (3, 2, 20, 28, 3) and rgb.dtype == jnp.uint8
     assert depth.shape == (3, 2, 20, 28) and depth.dtype == jnp.float32
     assert seg.shape == (3, 2, 20, 28) and seg.dtype == jnp.int32
-    single = jax.jit(lambda p: render_cameras(scene, p, cams, 20, 28))
+    single = _single_lift(scene)
     for i, s in enumerate(states):
         one = [np.asarray(a) for a in single(s)]
         # vmap may fuse differently: allow float rounding, and ties at silhouettes.
@@ -289,9 +299,9 @@ def test_batched_equals_per_env_and_static_shapes():
 
 def test_opengl_rows_flag_and_arc_cameras():
     m, _, scene, poses, _, _ = _case("Lift")
-    cams = ("agentview",)
-    up = jax.jit(lambda p: render_cameras(scene, p, cams, 16, 16))(poses)
-    flipped = jax.jit(lambda p: render_cameras(scene, p, cams, 16, 16, RenderConfig(opengl_rows=True)))(poses)
+    cams = ("agentview", "robot0_eye_in_hand")
+    up = _single_lift(scene)(poses)
+    flipped = jax.jit(lambda p: render_cameras(scene, p, cams, 20, 28, RenderConfig(opengl_rows=True)))(poses)
     for a, b in zip(up, flipped):
         np.testing.assert_array_equal(np.asarray(a)[:, ::-1], np.asarray(b))
     center = jnp.array([0.0, 0.0, 0.85])
@@ -324,3 +334,35 @@ def test_proxy_hulls_are_capped_and_inside_the_points_hull():
     m, *_ = _case("Lift")
     scene = build_render_scene(m, cfg)
     assert max(g.planes.shape[1] for g in scene.groups) <= max(20, cfg.cylinder_sides + 2)
+
+
+def test_analytic_box_scene_with_mjx_data():
+    """A box seen straight down: exact depth, body labels, background; mjx.Data works as input."""
+    from mujoco import mjx
+
+    xml = """
+    <mujoco><worldbody>
+      <camera name="top" pos="0 0 1" fovy="60"/>
+      <body name="block" pos="0.05 0 0"><geom type="box" size="0.1 0.2 0.1" rgba="1 0 0 1"/></body>
+      <body name="ball" pos="-0.3 0 0.2"><geom type="sphere" size="0.05" rgba="0 1 0 1"/></body>
+    </worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    scene = build_render_scene(m, ProxyConfig(geom_groups=(0,)))
+    fn = jax.jit(lambda p: render_cameras(scene, p, ("top",), 32, 32))
+    rgb, depth, seg = (np.asarray(a)[0] for a in fn(mjx.put_data(m, d)))
+    same = fn(poses_from_mjdata(d))
+    np.testing.assert_array_equal(np.asarray(same[1])[0], depth)
+    # Pixel centre (u, v) sees world point ((u - 16) / f, -(v - 16) / f) * depth (OpenCV y down = world -y).
+    f = 16 / np.tan(np.deg2rad(30))
+    v, u = np.meshgrid(np.arange(32) + 0.5, np.arange(32) + 0.5, indexing="ij")
+    x_top, y_top = (u - 16) / f * 0.9, -(v - 16) / f * 0.9
+    on_top = (np.abs(x_top - 0.05) < 0.1 - 1e-3) & (np.abs(y_top) < 0.2 - 1e-3)
+    np.testing.assert_allclose(depth[on_top], 0.9, atol=1e-5)
+    block = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "block")
+    ball = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "ball")
+    assert np.all(seg[on_top] == block)
+    assert (seg == ball).sum() > 3 and np.all(depth[seg == ball] >= 0.75 - 1e-3)  # sphere top at z 0.25
+    assert np.all(depth[seg == -1] == scene.background_depth) and (seg == -1).sum() > 100
+    assert np.all(rgb[on_top][:, 0] > 100) and np.all(rgb[on_top][:, 1:] == 0)
