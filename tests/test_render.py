@@ -7,7 +7,6 @@ seen returning garbage, so the references come first and are checked for sanity.
 
 from __future__ import annotations
 
-import os
 import pathlib
 
 import jax
@@ -19,7 +18,6 @@ import pytest
 from gsrl_jax.camera import project, unproject_depth
 from gsrl_jax.sim.proxies import ProxyConfig, build_render_scene, simplified_hull_planes
 from gsrl_jax.sim.render import (
-    Poses,
     RenderConfig,
     arc_cameras,
     camera_params,

@@ -9,10 +9,13 @@ near clip. The nearest hit over polytopes gives depth, the body id and the colou
 of the entry plane gives Lambert shading. A camera inside a polytope sees out of it, as
 MuJoCo's back-face-culled OpenGL renderer does.
 
-Memory is bounded: a `lax.scan` over chunks of polytopes (`planes_per_step`) keeps only the running
-nearest hit per pixel, and XLA fuses the per-plane arithmetic into the per-polytope reduction,
-so no [envs x pixels x polytopes] array exists; `pixel_chunk` additionally splits the pixels.
-Polytopes whose bounding sphere lies wholly behind the camera or outside its view are masked.
+Memory is bounded: a `lax.scan` over chunks of polytopes keeps only the running nearest hit
+per pixel; the largest intermediate is (cameras x pixels x `planes_per_step`) per env, which
+XLA may fuse into the per-polytope reductions (on GPU), so no [envs x pixels x polytopes] array
+exists; `pixel_chunk` additionally splits the pixels.
+Polytopes whose bounding sphere lies wholly behind the camera or outside its view are masked
+out; the mask does not skip arithmetic (under vmap every lane computes every polytope), so the
+cost is (pixels x planes) per frame, and a per-tile cull is the next step if speed demands it.
 
 Image orientation. Row 0 is the TOP of the image (the `gsrl_jax.types` convention), which is
 what robomimic's policies and datasets see: robosuite 1.5 defaults to
@@ -26,7 +29,6 @@ raw bottom-to-top order instead.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Sequence
 
 import jax
