@@ -52,6 +52,10 @@ class RobotIndex:
     eef_body: int
     arm_ctrlrange: np.ndarray  # (7, 2)
     gripper_ctrlrange: np.ndarray  # (2, 2)
+    grip_dof_mask: np.ndarray  # (nv,) dofs that move the grip site's body
+    base_dof_mask: np.ndarray  # (nv,) dofs that move the base site's body (none: fixed base)
+    grip_root: int  # root body of the grip site's body (for subtree_com)
+    base_root: int
 
     @classmethod
     def from_names(cls, m: mujoco.MjModel, names: dict) -> "RobotIndex":
@@ -73,6 +77,8 @@ class RobotIndex:
         grip_a = np.array([aid(n) for n in names["gripper_actuators"]])
         site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, names["grip_site"])
         base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, names["base_site"])
+        if site < 0 or base < 0:
+            raise ValueError(f"sites {names['grip_site']!r} / {names['base_site']!r} not both in model")
         return cls(
             arm_qpos=m.jnt_qposadr[arm_j].copy(),
             arm_dof=m.jnt_dofadr[arm_j].copy(),
@@ -87,7 +93,20 @@ class RobotIndex:
             eef_body=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, names["eef_body"]),
             arm_ctrlrange=m.actuator_ctrlrange[arm_a].copy(),
             gripper_ctrlrange=m.actuator_ctrlrange[grip_a].copy(),
+            grip_dof_mask=_ancestor_dofs(m, int(m.site_bodyid[site])),
+            base_dof_mask=_ancestor_dofs(m, int(m.site_bodyid[base])),
+            grip_root=int(m.body_rootid[m.site_bodyid[site]]),
+            base_root=int(m.body_rootid[m.site_bodyid[base]]),
         )
+
+
+def _ancestor_dofs(m: mujoco.MjModel, body: int) -> np.ndarray:
+    """Mask of the dofs on the kinematic chain from the world to `body` (static)."""
+    chain = set()
+    while body > 0:
+        chain.add(body)
+        body = int(m.body_parentid[body])
+    return np.array([int(m.dof_bodyid[i]) in chain for i in range(m.nv)])
 
 
 def scale_action(delta: jax.Array) -> jax.Array:
@@ -131,9 +150,21 @@ def site_pose(d: mjx.Data, site: int) -> tuple[jax.Array, jax.Array]:
     return d.site_xpos[site], d.site_xmat[site].reshape(3, 3)
 
 
-def site_jac(m: mjx.Model, d: mjx.Data, site: int, body: int) -> tuple[jax.Array, jax.Array]:
-    """mj_jacSite: (3, nv) positional and rotational Jacobians."""
-    jacp, jacr = mjx.jac(m, d, d.site_xpos[site], body)
+def site_jac(d: mjx.Data, site: int, dof_mask: np.ndarray, root: int) -> tuple[jax.Array, jax.Array]:
+    """mj_jacSite: (3, nv) positional and rotational Jacobians.
+
+    mjx.jac with the body's dof mask precomputed (the chain is static), so no tree scan runs
+    at every substep; a body no dof moves (a fixed base) gets exact zeros for free.
+    """
+    nv = dof_mask.shape[0]
+    if not dof_mask.any():
+        zero = jnp.zeros((3, nv), d.qpos.dtype)
+        return zero, zero
+    cdof = d.cdof  # (nv, 6): angular, linear
+    offset = d.site_xpos[site] - d.subtree_com[root]
+    mask = jnp.asarray(dof_mask, d.qpos.dtype)[:, None]
+    jacp = (cdof[:, 3:] + jnp.cross(cdof[:, :3], offset)) * mask
+    jacr = cdof[:, :3] * mask
     return jacp.T, jacr.T
 
 
@@ -168,8 +199,8 @@ def osc_torques(
     kp = jnp.full(6, KP)
     kd = 2.0 * jnp.sqrt(kp) * DAMPING_RATIO
     ref_pos, ref_rot = site_pose(d, idx.grip_site)
-    jacp, jacr = site_jac(m, d, idx.grip_site, idx.grip_site_body)
-    base_jacp, base_jacr = site_jac(m, d, idx.base_site, idx.base_site_body)
+    jacp, jacr = site_jac(d, idx.grip_site, idx.grip_dof_mask, idx.grip_root)
+    base_jacp, base_jacr = site_jac(d, idx.base_site, idx.base_dof_mask, idx.base_root)
     # get_site_xvelp / xvelr: full Jacobian times qvel
     ee_vel, ee_ang = jacp @ d.qvel, jacr @ d.qvel
     base_vel, base_ang = base_jacp @ d.qvel, base_jacr @ d.qvel
