@@ -239,7 +239,7 @@ def test_learner_beats_baselines(name, request, baselines):
     state, metrics = request.getfixturevalue(f"trained_{name}")
     assert all(np.isfinite(float(v)) for v in metrics.values()), metrics
     rate = evaluate(lambda: module.initial_policy_state(state),
-                    lambda o, c, k: module.policy_step(state, o, c, k))
+                    lambda o, c, k: module.policy_step(state, o, c, k), n=100)
     best_baseline = max(baselines.values())
     assert rate > 0.6 and rate > best_baseline + 0.4, (name, rate, baselines)
 

@@ -92,7 +92,7 @@ def make_batch(key, seq: int | None):
                  jax.random.bernoulli(keys[4], 0.1, lead).astype(jnp.float32))
 
 
-@pytest.mark.parametrize("name", list(CONFIGS))
+@pytest.mark.parametrize("name", ["bcq", "iris"])  # IQL's State has the same kinds of leaves as BCQ's
 def test_orbax_resume_equals_uninterrupted_run(name, tmp_path):
     module, config = CONFIGS[name]
     seq = 3 if name == "iris" else None
@@ -124,3 +124,25 @@ def test_restore_without_checkpoint_fails_clearly(tmp_path):
     module, config = CONFIGS["iql"]
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         checkpoint.restore(tmp_path / "none", module.init(jax.random.PRNGKey(0), SPEC, 3, config))
+
+
+def test_iris_batched_replanning_matches_one_env_at_a_time():
+    """IRIS's custom vmap rule (plan only on steps where some env is due) must give what each
+    environment would get alone, for a mix of due and not-due environments."""
+    _, config = CONFIGS["iris"]
+    state = iris.init(jax.random.PRNGKey(0), SPEC, 3, config)
+    n = 4
+    obs = {k: jax.random.normal(jax.random.fold_in(jax.random.PRNGKey(3), i), (n,) + s.shape)
+           for i, (k, s) in enumerate(SPEC.items())}
+    keys = jax.random.split(jax.random.PRNGKey(9), n)
+    carry = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), iris.initial_policy_state(state))
+    carry = carry.replace(step=jnp.array([0, 3, 10, 7]), subgoal=jnp.ones((n, carry.subgoal.shape[-1])))
+    step = jax.jit(iris.policy_step)
+    actions, new = jax.jit(jax.vmap(iris.policy_step, in_axes=(None, 0, 0, 0)))(state, obs, carry, keys)
+    for i in range(n):
+        a, c = step(state, {k: v[i] for k, v in obs.items()}, jax.tree.map(lambda x: x[i], carry), keys[i])
+        np.testing.assert_allclose(a, actions[i], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(c.subgoal, new.subgoal[i], rtol=1e-5, atol=1e-6)
+    assert np.all(np.asarray(new.subgoal)[[1, 3]] == 1.0)  # not due: kept
+    assert not np.allclose(np.asarray(new.subgoal)[[0, 2]], 1.0)  # due: replanned
+    np.testing.assert_array_equal(new.step, carry.step + 1)

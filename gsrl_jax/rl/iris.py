@@ -202,6 +202,38 @@ def plan(state: State, obs, key: jax.Array) -> jax.Array:
     return jnp.take_along_axis(goals, best[:, None, None], axis=1)[:, 0]
 
 
+@jax.custom_batching.custom_vmap
+def _replan_where_due(replan, state, obs, key, subgoal):
+    """plan(obs) if `replan` else the current subgoal, for one environment."""
+    return jax.lax.cond(replan, lambda: plan(state, common.add_batch_dim(obs), key)[0], lambda: subgoal)
+
+
+@_replan_where_due.def_vmap
+def _replan_where_due_batched(axis_size, in_batched, replan, state, obs, key, subgoal):
+    # Under vmap a lax.cond turns into a select that plans on EVERY step. Environments of one
+    # batched rollout replan together (every 10 steps), so plan only on steps where any env is
+    # due, for the whole batch, and keep the old subgoal of the others.
+    replan_b, state_b, obs_b, key_b, subgoal_b = in_batched
+    if any(jax.tree.leaves(state_b)):  # a batch of learner states: no shortcut, plain vmap
+        def one(r, st, o, k, g):
+            return jax.lax.cond(r, lambda: plan(st, common.add_batch_dim(o), k)[0], lambda: g)
+        axes = [jax.tree.map(lambda b: 0 if b else None, x) for x in in_batched]
+        return jax.vmap(one, in_axes=tuple(axes))(replan, state, obs, key, subgoal), True
+
+    def batch(x, is_batched):
+        return jax.tree.map(lambda v, b: v if b else jnp.broadcast_to(v, (axis_size,) + v.shape),
+                            x, is_batched)
+
+    replan, obs, key, subgoal = (batch(replan, replan_b), batch(obs, obs_b), batch(key, key_b),
+                                 batch(subgoal, subgoal_b))
+
+    def plan_all():
+        fresh = jax.vmap(lambda o, k: plan(state, common.add_batch_dim(o), k)[0])(obs, key)
+        return jnp.where(replan[:, None], fresh, subgoal)
+
+    return jax.lax.cond(jnp.any(replan), plan_all, lambda: subgoal), True
+
+
 def initial_policy_state(state: State) -> PolicyState:
     fdim = _feature_dim(state.value)
     _, _, actor = _nets(state.config, state.obs_info, state.action_dim, fdim)
@@ -216,7 +248,7 @@ def policy_step(state: State, obs, carry: PolicyState, key: jax.Array):
     encoder, _, actor = _nets(c, state.obs_info, state.action_dim, fdim)
     batched = common.add_batch_dim(obs)
     replan = carry.step % c.subgoal_update_interval == 0
-    subgoal = jax.lax.cond(replan, lambda: plan(state, batched, key)[0], lambda: carry.subgoal)
+    subgoal = _replan_where_due(replan, state, obs, key, carry.subgoal)
     fresh = jax.tree.map(lambda x: x[0], actor.initial_carry((1,)))
     lstm = jax.tree.map(lambda a, b: jnp.where(carry.step % c.rnn_horizon == 0, a, b), fresh, carry.lstm)
     feats = common.encode(encoder, state.actor.params["encoder"], batched, False, key, None)  # (1, F)
