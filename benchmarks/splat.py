@@ -39,7 +39,6 @@ import numpy as np  # noqa: E402
 from gsrl_jax.camera import intrinsics_from_fovy, look_at  # noqa: E402
 from gsrl_jax.io_utils import atomic_path  # noqa: E402
 from gsrl_jax.splat import RasterConfig, render  # noqa: E402
-from gsrl_jax.splat.config import COMPOSITORS  # noqa: E402
 from gsrl_jax.splat.project import project_gaussians  # noqa: E402
 from gsrl_jax.splat.tiles import bin_gaussians, tile_grid  # noqa: E402
 from gsrl_jax.types import Camera, Gaussians  # noqa: E402
@@ -50,19 +49,55 @@ BACKGROUND = np.array([0.1, 0.2, 0.3], np.float32)
 # ------------------------------------------------------------------ scenes
 
 
-def make_batch(b: int, n: int, size: int, seed: int = 0):
-    """B scenes of N Gaussians filling a 2 m cube at the origin, each seen by its own camera
-    on a 3.5 m sphere (60 deg fovy). Screen footprints of ~1-3 px std, like pixel-aligned
-    Gaussians of an image encoder."""
+def _surface_frames(normals: np.ndarray) -> np.ndarray:
+    """Quaternions (w, x, y, z) rotating +z onto each unit normal."""
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(z, normals)
+    s = np.linalg.norm(axis, axis=-1, keepdims=True)
+    c = normals @ z
+    half = np.arctan2(s[:, 0], c) / 2
+    axis = np.where(s > 1e-9, axis / np.maximum(s, 1e-9), np.array([1.0, 0.0, 0.0]))
+    return np.concatenate([np.cos(half)[:, None], np.sin(half)[:, None] * axis], axis=-1)
+
+
+def make_batch(b: int, n: int, size: int, seed: int = 0, scene: str = "surfaces"):
+    """B scenes of N Gaussians, each seen by its own camera on a 3.5 m sphere (60 deg fovy).
+
+    "surfaces" (default, like an image encoder's output): flat Gaussians on a 0.8 m sphere
+    (half of them, front and occluded back) and on a 4x4 m ground plane, spaced so that they
+    tile the surfaces, opacity 0.5-1. "cloud": a volume of small Gaussians filling a 2 m cube
+    (hundreds to thousands per tile; stresses the capacity).
+    """
     rng = np.random.default_rng(seed)
-    means = rng.uniform(-1.0, 1.0, size=(b, n, 3))
-    quats = rng.normal(size=(b, n, 4))
-    quats /= np.linalg.norm(quats, axis=-1, keepdims=True)
-    # World std such that the projected std is ~2 px at this resolution (f ~ 0.87 size, z ~ 3.5).
-    px = 3.5 / (0.87 * size)
-    scales = px * np.exp(rng.normal(size=(b, n, 3)) * 0.4 + np.log(2.0))
+    means, normals, spacing = [], [], []
+    for _ in range(b):
+        if scene == "cloud":
+            means.append(rng.uniform(-1.0, 1.0, size=(n, 3)))
+            normals.append(rng.normal(size=(n, 3)))
+            spacing.append(np.full(n, 3.5 / (0.87 * size) * 2.0))
+            continue
+        n_sphere = n // 2
+        d = rng.normal(size=(n_sphere, 3))
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        plane = np.concatenate(
+            [rng.uniform(-2.0, 2.0, size=(n - n_sphere, 2)), np.full((n - n_sphere, 1), -0.8)], -1
+        )
+        means.append(np.concatenate([0.8 * d, plane]))
+        normals.append(np.concatenate([d, np.tile([0.0, 0.0, 1.0], (n - n_sphere, 1))]))
+        spacing.append(np.concatenate([
+            np.full(n_sphere, np.sqrt(4 * np.pi * 0.64 / n_sphere)),
+            np.full(n - n_sphere, np.sqrt(16.0 / (n - n_sphere))),
+        ]))
+    means, spacing = np.stack(means), np.stack(spacing)
+    normals = np.stack(normals)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    quats = np.stack([_surface_frames(nrm) for nrm in normals])
+    jitter = np.exp(rng.normal(size=(b, n, 3)) * 0.2)
+    flat = np.array([0.7, 0.7, 0.05]) if scene == "surfaces" else np.ones(3)
+    scales = spacing[..., None] * flat * jitter
     colors = rng.uniform(size=(b, n, 3))
-    opacities = rng.uniform(0.1, 0.95, size=(b, n, 1))
+    lo = 0.5 if scene == "surfaces" else 0.1
+    opacities = rng.uniform(lo, 1.0, size=(b, n, 1))
     k = np.asarray(intrinsics_from_fovy(60.0, size, size), np.float64)
     w2c = []
     for _ in range(b):
@@ -245,6 +280,30 @@ def bench_gsplat(gsplat, batch, size: int, cfg: RasterConfig, warmup: int, repea
 
 # ------------------------------------------------------------------ driver
 
+# The default first (it alone runs off the headline configuration), then what it trades:
+# chunk size, a smaller capacity (faster, but tiles overflow in these scenes), and the other
+# compositors (at capacity 256: their memory grows with capacity).
+HEADLINE_VARIANTS = (
+    "",
+    "chunk=64",
+    "capacity=256",
+    "compositor=custom_vjp,capacity=256",
+    "compositor=cumsum,capacity=256",
+    "compositor=scan,capacity=256",
+)
+
+
+def parse_variant(spec: str) -> RasterConfig:
+    kwargs = {}
+    for item in filter(None, spec.split(",")):
+        key, _, value = item.partition("=")
+        field = RasterConfig.__dataclass_fields__.get(key)
+        if field is None:
+            raise SystemExit(f"unknown RasterConfig field {key!r} in variant {spec!r}")
+        kwargs[key] = type(getattr(RasterConfig(), key))(value)
+    return RasterConfig(**kwargs)
+
+
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -253,17 +312,14 @@ def main(argv=None):
     p.add_argument("--batch", type=int, nargs="*", default=None)
     p.add_argument("--num", type=int, nargs="*", default=None, help="Gaussians per scene")
     p.add_argument("--size", type=int, nargs="*", default=None, help="square image sizes")
-    default_comp = RasterConfig().compositor
-    p.add_argument("--compositors", nargs="*",
-                   default=[default_comp] + [c for c in COMPOSITORS if c != default_comp])
-    p.add_argument("--all-compositors-only-at", default="64,8192,128",
-                   help="B,N,size where every compositor runs; elsewhere only the first one "
-                        "(empty string: every compositor everywhere)")
-    p.add_argument("--capacity", type=int, default=RasterConfig().capacity)
-    p.add_argument("--tile-size", type=int, default=RasterConfig().tile_size)
-    p.add_argument("--selection", default=RasterConfig().selection)
+    p.add_argument("--variants", nargs="*", default=list(HEADLINE_VARIANTS),
+                   help="RasterConfig variants as 'field=value,field=value' ('' = defaults); "
+                        "all run at the headline configuration, only the first elsewhere")
+    p.add_argument("--headline", default="64,8192,128",
+                   help="B,N,size where every variant runs (empty string: everywhere)")
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--scene", choices=["surfaces", "cloud"], default="surfaces")
     p.add_argument("--no-gsplat", action="store_true")
     p.add_argument("--gsplat-build-only", action="store_true",
                    help="only import gsplat (JIT-building its CUDA code) and render once")
@@ -275,12 +331,13 @@ def main(argv=None):
         batches, nums, sizes = a.batch or [1, 2], a.num or [128], a.size or [32]
         warmup, repeats = a.warmup or 1, a.repeats or 3
         all_at = (2, 128, 32)
+        a.variants = [v for v in a.variants if "scan" not in v]  # slow to compile on CPU
     else:
         batches, nums, sizes = a.batch or [1, 16, 64], a.num or [2048, 8192, 16384], a.size or [
             84, 128]
         warmup, repeats = a.warmup or 3, a.repeats or 20
-        all_at = tuple(int(x) for x in a.all_compositors_only_at.split(",")) if (
-            a.all_compositors_only_at) else None
+        all_at = tuple(int(x) for x in a.headline.split(",")) if a.headline else None
+    variants = {v or "default": parse_variant(v) for v in a.variants}
 
     gsplat, gsplat_msg = (None, "disabled by --no-gsplat") if a.no_gsplat else load_gsplat()
     if gsplat is None:
@@ -297,10 +354,10 @@ def main(argv=None):
         "jax": jax.__version__,
         "python": platform.python_version(),
         "gsplat": gsplat_msg,
+        "scene": a.scene,
         "warmup": warmup,
         "repeats": repeats,
-        "config": dataclasses.asdict(RasterConfig(capacity=a.capacity, tile_size=a.tile_size,
-                                                  selection=a.selection)),
+        "variants": {k: dataclasses.asdict(v) for k, v in variants.items()},
         "results": [],
     }
     t_start = time.perf_counter()
@@ -321,14 +378,13 @@ def main(argv=None):
             print(f"[splat bench] time budget reached; skipping B={b} N={n} {size}px")
             report.setdefault("skipped", []).append([b, n, size])
             continue
-        batch = make_batch(b, n, size)
-        comps = a.compositors if (all_at is None or (b, n, size) == all_at) else (
-            a.compositors[:1])
+        batch = make_batch(b, n, size, scene=a.scene)
+        names = list(variants) if (all_at is None or (b, n, size) == all_at) else (
+            list(variants)[:1])
         row = {"B": b, "N": n, "H": size, "W": size, "ours": {}}
         ref = None
-        for comp in comps:
-            cfg = RasterConfig(compositor=comp, capacity=a.capacity,
-                               tile_size=a.tile_size, selection=a.selection)
+        for comp in names:
+            cfg = variants[comp]
             try:
                 res, rgb, alpha = bench_ours(batch, size, cfg, warmup, repeats)
             except Exception as e:  # e.g. out of memory: record and go on
@@ -339,16 +395,14 @@ def main(argv=None):
             print(f"[splat bench] B={b} N={n} {size}px ours/{comp}: {res}", flush=True)
         if gsplat is not None:
             try:
-                gres, grgb, galpha = bench_gsplat(gsplat, batch, size, RasterConfig(
-                    tile_size=a.tile_size), warmup, repeats)
+                first = variants[names[0]]
+                gres, grgb, galpha = bench_gsplat(gsplat, batch, size, first, warmup, repeats)
                 if ref is not None:
                     gres["max_abs_rgb_diff"] = float(np.max(np.abs(ref[0] - grgb)))
                     gres["mean_abs_rgb_diff"] = float(np.mean(np.abs(ref[0] - grgb)))
                     gres["max_abs_alpha_diff"] = float(np.max(np.abs(ref[1] - galpha)))
                 # gsplat clamps alpha at 0.999 (Inria: 0.99); compare that way too.
-                rgb999 = render_batch(batch, size, RasterConfig(
-                    max_alpha=0.999, capacity=a.capacity, tile_size=a.tile_size,
-                    selection=a.selection))
+                rgb999 = render_batch(batch, size, dataclasses.replace(first, max_alpha=0.999))
                 gres["max_abs_rgb_diff_alpha_clamp_0.999"] = float(
                     np.max(np.abs(rgb999 - grgb)))
                 for comp, res in row["ours"].items():

@@ -14,8 +14,10 @@ class RasterConfig:
     # 16x16 pixel tiles: gsplat `tile_size=16`, Inria BLOCK_X = BLOCK_Y = 16.
     tile_size: int = 16
     # Per-tile capacity: the K nearest overlapping Gaussians are kept (static shapes);
-    # tiles with more report as overflowed in `RenderOutput.num_overflow_tiles`.
-    capacity: int = 256
+    # tiles with more report as overflowed in `RenderOutput.num_overflow_tiles`. 1024 keeps
+    # surface scenes of 8k-16k Gaussians at 128x128 mostly unclipped; the chunked compositor's
+    # memory does not grow with it, its work grows with the slots actually filled.
+    capacity: int = 1024
     # Near plane: gsplat `near_plane=0.01` (Inria culls at z <= 0.2).
     near: float = 0.01
     # Far plane: gsplat `far_plane=1e10`.
