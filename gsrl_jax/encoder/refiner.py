@@ -2,7 +2,7 @@
 
 E_theta is FoldingNet-style (Yang et al. 2018): a per-point MLP on the point's properties and
 its local covariance, then two graph layers that max-pool edge features over the K = 16
-nearest neighbours, giving 128-d node features. D_theta is a 3-layer MLP back to (R, S, c, o).
+nearest neighbours (3 layers in all), giving 128-d node features. D_theta is a 3-layer MLP back to (R, S, c, o).
 The decoder predicts a residual on the raw (pre-activation) properties, zero at
 initialisation, so refinement starts as the identity and L_recon (eq. 10) measures how far the
 smoothing moved each Gaussian.
@@ -65,18 +65,22 @@ def from_raw_properties(means: jax.Array, raw: jax.Array) -> Gaussians:
 
 
 class _EdgeLayer(nn.Module):
-    """h_i' = max_j MLP([h_i, h_j - h_i, x_j - x_i]) over the KNN graph."""
+    """h_i' = MLP(max_j gelu(A h_i + B h_j + C (x_j - x_i))) over the KNN graph.
+
+    The edge map is linear before its activation, so A h_i and B h_j are computed once per node
+    and only gathered per edge (the DGCNN factorisation); the per-edge work is an add, a GELU
+    and the max, which keeps 8k-16k-point graphs cheap.
+    """
 
     features: int
 
     @nn.compact
     def __call__(self, h: jax.Array, rel: jax.Array, nbrs: jax.Array) -> jax.Array:
-        h_j = h[nbrs]  # (N, K, C)
-        h_i = jnp.broadcast_to(h[:, None, :], h_j.shape)
-        e = jnp.concatenate([h_i, h_j - h_i, rel], axis=-1)
-        e = nn.gelu(nn.Dense(self.features)(e))
-        e = nn.Dense(self.features)(e)
-        return nn.gelu(jnp.max(e, axis=1))
+        a = nn.Dense(self.features)(h)
+        b = nn.Dense(self.features, use_bias=False)(h)
+        c = nn.Dense(self.features, use_bias=False)(rel)  # (N, K, C)
+        e = nn.gelu(a[:, None, :] + b[nbrs] + c)
+        return nn.gelu(nn.Dense(self.features)(jnp.max(e, axis=1)))
 
 
 class GaussianRefiner(nn.Module):

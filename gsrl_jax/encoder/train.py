@@ -157,7 +157,7 @@ def make_step(loss_fn: Callable, optimizer: optax.GradientTransformation):
         (loss, (losses, extra)), grads = jax.value_and_grad(loss_fn, has_aux=True)(trainable, frozen, batch)
         updates, opt_state = optimizer.update(grads, opt_state, trainable)
         trainable = optax.apply_updates(trainable, updates)
-        losses = dict(losses, loss=loss, grad_norm=optax.global_norm(grads))
+        losses = dict(losses, loss=loss, grad_norm=optax.tree.norm(grads))
         return trainable, opt_state, losses, extra
 
     return step
