@@ -57,7 +57,8 @@ SPECIAL = [0.0, -0.0, 1e-30, -1e-30, 1e30, -1e30, 1e8, np.nan, np.inf, -np.inf]
 
 def field(shape, lo, hi):
     normal = st.floats(lo, hi, width=32)
-    return hnp.arrays(np.float32, shape, elements=st.one_of(normal, normal, st.sampled_from(SPECIAL)))
+    special = st.sampled_from(SPECIAL)
+    return hnp.arrays(np.float32, shape, elements=st.one_of(normal, normal, special))
 
 
 @settings(max_examples=40, deadline=None)
