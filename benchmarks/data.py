@@ -84,10 +84,17 @@ def main(argv=None) -> int:
     for task in args.tasks:
         res: dict = {}
         path = workdir / f"{task}_{args.image_size}.hdf5"
+        from gsrl_jax.data.experts import make_expert
+        from gsrl_jax.data.generate import Rollout
+        from gsrl_jax.sim.env import make_env
+
+        env = make_env(task)
+        gen_config = GenerateConfig(task=task, num_demos=args.num_demos,
+                                    batch_size=args.batch_size, image_size=args.image_size,
+                                    render_chunk=min(64, args.batch_size * 8))
+        rollout = Rollout(env, make_expert(task), env.horizon, stop_after=gen_config.hold_steps[1])
         t0 = time.perf_counter()
-        stats = generate(GenerateConfig(task=task, num_demos=args.num_demos,
-                                        batch_size=args.batch_size, image_size=args.image_size,
-                                        render_chunk=min(64, args.batch_size * 8)), path)
+        stats = generate(gen_config, path, env=env, rollout=rollout)
         stats["wall_s_including_compile"] = time.perf_counter() - t0
         res["generation"] = stats
         size = path.stat().st_size
@@ -99,8 +106,9 @@ def main(argv=None) -> int:
         res["dataset"] = {"bytes": size, "demos": args.num_demos, "transitions": transitions,
                           "bytes_per_transition": size / transitions,
                           "projected_bytes_200_demos": size / args.num_demos * 200}
-        res["expert_mjx"] = expert_success_rate(task, args.expert_episodes,
-                                                batch_size=min(args.batch_size, args.expert_episodes))
+        # same batch size as generation: the compiled rollout is reused
+        res["expert_mjx"] = expert_success_rate(task, max(args.expert_episodes, args.batch_size),
+                                                batch_size=args.batch_size, rollout=rollout)
         if args.robosuite_episodes:
             from gsrl_jax.data.experts.robosuite_rollout import robosuite_success_rate
 

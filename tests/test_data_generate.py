@@ -7,9 +7,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsrl_jax.data.generate import GenerateConfig, _load_part, _save_part, generate, keep_length
+from gsrl_jax.data.experts import make_expert
+from gsrl_jax.data.generate import (
+    GenerateConfig,
+    Rollout,
+    _load_part,
+    _save_part,
+    expert_success_rate,
+    generate,
+    keep_length,
+)
 from gsrl_jax.data.modalities import WORKSPACES, fused_points
-from gsrl_jax.data.observe import replay
 from gsrl_jax.data.robomimic_io import RobomimicDataset
 
 SIZE = 16
@@ -24,9 +32,15 @@ def lift_env():
 
 
 @pytest.fixture(scope="module")
-def lift_dataset(tmp_path_factory, lift_env):
+def lift_rollout(lift_env):
+    # one compiled rollout (batch 2) serves generation, the success rate and the replays
+    return Rollout(lift_env, make_expert("lift"), lift_env.horizon, stop_after=CONFIG.hold_steps[1])
+
+
+@pytest.fixture(scope="module")
+def lift_dataset(tmp_path_factory, lift_env, lift_rollout):
     path = tmp_path_factory.mktemp("gen") / "lift.hdf5"
-    stats = generate(CONFIG, path, progress=False, env=lift_env)
+    stats = generate(CONFIG, path, progress=False, env=lift_env, rollout=lift_rollout)
     return path, stats
 
 
@@ -58,17 +72,31 @@ def test_generated_layout(lift_dataset, lift_env):
             assert len(ds.attrs(name)["model_file"]) > 1000  # robosuite's MJCF
 
 
-def test_replay_from_initial_state_reproduces_success(lift_dataset, lift_env):
+def test_replay_from_initial_state_reproduces_success(lift_dataset, lift_env, lift_rollout):
     path, _ = lift_dataset
     with RobomimicDataset(path) as ds:
-        for name in ds.demo_names():
-            states = ds.read(name, "states")
-            actions = ds.read(name, "actions")
-            flats, success = replay(lift_env, states, actions)
-            assert success[-1], name
-            # the replay retraces the stored states (qpos) closely
-            nq = lift_env.mj_model.nq
-            np.testing.assert_allclose(flats[:-1, 1:1 + nq], states[:, 1:1 + nq], atol=2e-3)
+        demos = [ds.read_demo(n) for n in ds.demo_names()]
+    lengths = [len(d["actions"]) for d in demos]
+    T = max(lengths)
+    actions = np.zeros((len(demos), T, 7), np.float32)
+    for i, d in enumerate(demos):
+        actions[i, : lengths[i]] = d["actions"]
+    flat0 = np.stack([d["states"][0] for d in demos])
+    flats, _, _, success, unstable = jax.device_get(lift_rollout.replay(flat0, actions))
+    nq = lift_env.mj_model.nq
+    for i, d in enumerate(demos):
+        L = lengths[i]
+        assert not unstable[i]
+        np.testing.assert_array_equal(success[i, :L], d["rewards"] > 0)  # same success steps
+        assert success[i, L - 1]
+        # the replay retraces the stored states (qpos)
+        np.testing.assert_allclose(flats[i, :L, 1:1 + nq], d["states"][:, 1:1 + nq], atol=1e-4)
+
+
+def test_expert_success_rate_in_mjx(lift_rollout):
+    res = expert_success_rate("lift", 2, batch_size=2, seed=5, rollout=lift_rollout)
+    assert res["backend"] == "mjx" and res["episodes"] == 2
+    assert res["success_rate"] == 1.0
 
 
 def test_rendered_depth_unprojects_onto_the_cube_and_table(lift_dataset, lift_env):
@@ -104,7 +132,7 @@ def test_rendered_depth_unprojects_onto_the_cube_and_table(lift_dataset, lift_en
 def test_second_run_reuses_the_file(lift_dataset, lift_env):
     path, _ = lift_dataset
     before = path.stat().st_mtime_ns
-    assert generate(CONFIG, path, progress=False, env=lift_env)["reused"]
+    assert generate(CONFIG, path, progress=False, env=lift_env)["reused"]  # nothing recomputed
     assert path.stat().st_mtime_ns == before
 
 

@@ -62,27 +62,30 @@ class GenerateConfig:
     max_batches: int = 1000  # give up if the expert keeps failing
 
 
-def rollout_fn(env, expert, horizon: int, stop_after: int | None = 0):
-    """jit fn(keys (B, 2)) -> (states (B, H+1, S), actions (B, H, A), rewards (B, H),
-    success (B, H), unstable (B,)).
+class Rollout:
+    """Batched closed-loop rollouts of the expert, or replays of stored actions, in ONE compile.
 
-    The batch is stepped in a `lax.while_loop` that ends once every env has succeeded at least
-    `stop_after` steps ago (None: always the full horizon); entries past the stop stay zero.
+    `run(keys, flat0, replay_actions, replay)` starts every env from its flat state `flat0`
+    (robomimic `states` row) and steps it with the expert's action, or with
+    `replay_actions[:, t]` where `replay` is set. The batch is stepped in a `lax.while_loop`
+    that ends once every env has succeeded at least `stop_after` steps ago (None: the full
+    horizon); entries past the stop stay zero. Sharing one traced function between generation,
+    evaluation and replay avoids compiling the physics twice.
+
+    Returns (states (B, H+1, S), actions (B, H, A), rewards (B, H), success (B, H), unstable (B,)).
     """
-    def init(key):
-        k_reset, k_style, k_loop = jax.random.split(key, 3)
-        s0 = env.reset(k_reset)
-        return s0, expert.init(k_style, s0.obs), k_loop
 
-    def one_step(s, es, key):
-        key, k_act = jax.random.split(key)
-        action, es = expert.act(es, s.obs, k_act)
-        return env.step(s, action), es, key, action
+    def __init__(self, env, expert, horizon: int, stop_after: int | None = 0):
+        self.env, self.expert, self.horizon, self.stop_after = env, expert, horizon, stop_after
+        self._reset = jax.jit(jax.vmap(lambda k: env.flat_state(env.reset(k))))
+        self._run = jax.jit(self._run_impl)
 
-    def run(keys):
-        s, es, loop_keys = jax.vmap(init)(keys)
+    def _run_impl(self, keys, flat0, replay_actions, replay):
+        env, expert, horizon, stop_after = self.env, self.expert, self.horizon, self.stop_after
         B = keys.shape[0]
-        flat0 = jax.vmap(env.flat_state)(s)
+        s = jax.vmap(env.state_from_flat)(flat0)  # == env.reset(k) for flat0 = reset_flats(k)
+        k_style, k_loop = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
+        es = jax.vmap(expert.init)(k_style, s.obs)
         bufs = {
             "flats": jnp.zeros((B, horizon + 1, flat0.shape[-1]), flat0.dtype).at[:, 0].set(flat0),
             "actions": jnp.zeros((B, horizon, env.action_dim), jnp.float32),
@@ -92,15 +95,21 @@ def rollout_fn(env, expert, horizon: int, stop_after: int | None = 0):
         first = jnp.full((B,), horizon, jnp.int32)  # first success step per env
         unstable = jnp.zeros((B,), bool)
 
+        def one_step(s, es, key, stored, use_stored):
+            key, k_act = jax.random.split(key)
+            action, es = expert.act(es, s.obs, k_act)
+            action = jnp.where(use_stored, stored.astype(action.dtype), action)
+            return env.step(s, action), es, key, action
+
         def cond(carry):
-            t, _, _, _, _, first, _ = carry
+            t, first = carry[0], carry[5]
             if stop_after is None:
                 return t < horizon
             return (t < horizon) & ~jnp.all(first + stop_after < t)
 
         def body(carry):
             t, s, es, k, bufs, first, unstable = carry
-            s, es, k, action = jax.vmap(one_step)(s, es, k)
+            s, es, k, action = jax.vmap(one_step)(s, es, k, replay_actions[:, t], replay)
             bufs = {
                 "flats": bufs["flats"].at[:, t + 1].set(jax.vmap(env.flat_state)(s)),
                 "actions": bufs["actions"].at[:, t].set(action.astype(jnp.float32)),
@@ -110,11 +119,28 @@ def rollout_fn(env, expert, horizon: int, stop_after: int | None = 0):
             first = jnp.where(s.success & (first == horizon), t, first)
             return t + 1, s, es, k, bufs, first, unstable | s.info["unstable"]
 
-        carry = (jnp.int32(0), s, es, loop_keys, bufs, first, unstable)
+        carry = (jnp.int32(0), s, es, k_loop, bufs, first, unstable)
         _, _, _, _, bufs, _, unstable = jax.lax.while_loop(cond, body, carry)
         return bufs["flats"], bufs["actions"], bufs["rewards"], bufs["success"], unstable
 
-    return jax.jit(run)
+    def run_expert(self, keys):
+        """Closed-loop expert episodes from robosuite-distributed resets drawn with `keys`."""
+        k_reset, k_run = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
+        flat0 = self._reset(k_reset)
+        B = keys.shape[0]
+        zeros = jnp.zeros((B, self.horizon, self.env.action_dim), jnp.float32)
+        return self._run(k_run, flat0, zeros, jnp.zeros((B,), bool))
+
+    def replay(self, flat0, actions):
+        """Stored actions (B, T, A) from stored first states (B, S); zeros after T."""
+        flat0 = jnp.asarray(flat0, jnp.float32)
+        B, T = actions.shape[:2]
+        if T > self.horizon:
+            raise ValueError(f"replay of {T} actions exceeds the horizon {self.horizon}")
+        padded = np.zeros((B, self.horizon, self.env.action_dim), np.float32)
+        padded[:, :T] = actions
+        keys = jax.random.split(jax.random.PRNGKey(0), B)
+        return self._run(keys, flat0, jnp.asarray(padded), jnp.ones((B,), bool))
 
 
 def keep_length(success: np.ndarray, unstable: bool, hold: int) -> int:
@@ -161,7 +187,8 @@ def _config_record(config: GenerateConfig) -> dict:
     return json.loads(json.dumps(rec))
 
 
-def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env=None) -> dict:
+def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env=None,
+             rollout: "Rollout | None" = None) -> dict:
     """Write `out` with config.num_demos successful expert demos; returns generation stats."""
     from gsrl_jax.sim.env import make_env
     from gsrl_jax.sim.build import robosuite_xml
@@ -190,7 +217,7 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
     env = env or make_env(config.task)
     expert = make_expert(config.task)
     cams = tuple(config.camera_names or env.camera_names)
-    rollout = rollout_fn(env, expert, env.horizon, stop_after=config.hold_steps[1])
+    rollout = rollout or Rollout(env, expert, env.horizon, stop_after=config.hold_steps[1])
     observe = batched_observer(env, cams, config.image_size, config.image_size, config.depth)
     base_key = jax.random.PRNGKey(config.seed)
 
@@ -214,7 +241,7 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
                                f"{batch_index} batches ({attempts} episodes)")
         keys = jax.random.split(jax.random.fold_in(base_key, batch_index), config.batch_size)
         t0 = time.time()
-        flats, actions, rewards, success, unstable = jax.device_get(rollout(keys))
+        flats, actions, rewards, success, unstable = jax.device_get(rollout.run_expert(keys))
         timing["rollout_s"] += time.time() - t0
         batch_rng = np.random.default_rng([config.seed, batch_index])
         demos = []
@@ -267,16 +294,16 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
 
 
 def expert_success_rate(task: str, num_episodes: int, batch_size: int = 16, seed: int = 0,
-                        env=None) -> dict:
+                        env=None, rollout: Rollout | None = None) -> dict:
     """Closed-loop success of the task's expert in the MJX port (success at any step)."""
     from gsrl_jax.sim.env import make_env
 
-    env = env or make_env(task)
-    rollout = rollout_fn(env, make_expert(task), env.horizon, stop_after=0)
+    env = env or (rollout.env if rollout else make_env(task))
+    rollout = rollout or Rollout(env, make_expert(task), env.horizon, stop_after=0)
     successes, lengths, t0 = [], [], time.time()
     for i in range(-(-num_episodes // batch_size)):
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 10_000 + i), batch_size)
-        _, _, _, success, unstable = jax.device_get(rollout(keys))
+        _, _, _, success, unstable = jax.device_get(rollout.run_expert(keys))
         for s, u in zip(success, unstable):
             hit = np.flatnonzero(s)
             successes.append(bool(hit.size) and not bool(u))

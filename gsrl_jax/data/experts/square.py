@@ -48,8 +48,10 @@ class SquareExpert:
         handle = nut + nut_R @ jnp.array([p["handle_x"], 0.0, 0.0])
         # picking: hand x along the nut's x (the handle's long axis), either way round
         grasp_yaw = base.nearest_symmetric_yaw(nut_yaw, hand_yaw, jnp.pi)
-        # placing: turn the hand by the nut's offset from the nearest peg-square heading
-        square_yaw = base.nearest_symmetric_yaw(jnp.zeros(()), nut_yaw, jnp.pi / 2)
+        # placing: turn the nut square to the peg, at the nearest heading whose handle does not
+        # point away from the robot (+x): with the hand beyond the peg the arm is at full reach
+        headings = jnp.array([jnp.pi / 2, jnp.pi, -jnp.pi / 2])
+        square_yaw = headings[jnp.argmin(jnp.abs(base.wrap(headings - nut_yaw)))]
         place_yaw = hand_yaw + base.wrap(square_yaw - nut_yaw)
         hold = eef - nut
         goal_xy = PEG_XY + p["place_offset"] + hold[:2]
@@ -57,7 +59,8 @@ class SquareExpert:
         hover = grasp.at[2].set(handle[2] + p["hover"])
         lifted = jnp.concatenate([eef[:2], p["carry_z"][None]])
         above = jnp.concatenate([goal_xy, p["carry_z"][None]])
-        lowered = jnp.concatenate([goal_xy, (p["release_z"] + hold[2])[None]])
+        # lower gently (1.5 cm per step at most) so the xy servo keeps the hole over the peg
+        lowered = jnp.concatenate([goal_xy, jnp.maximum(p["release_z"] + hold[2], eef[2] - 0.015)[None]])
         targets = jnp.stack([hover, base.descend_target(eef, grasp), grasp, lifted, above, lowered, eef,
                              eef.at[2].add(0.05), eef.at[2].set(p["carry_z"])])
         yaws = jnp.stack([grasp_yaw, grasp_yaw, hand_yaw, hand_yaw, place_yaw, place_yaw,
@@ -80,8 +83,8 @@ class SquareExpert:
                 (ph == DESCEND) & ((jnp.linalg.norm(err) < 0.007) | (t > 40)),
                 (ph == CLOSE) & (t >= p["close_steps"]),
                 (ph == LIFT) & ((err[2] < 0.015) | (t > 60)),
-                (ph == CARRY) & (((nut_xy_err < 0.004) & (yaw_err < 0.06) & (nut[2] > PEG_TOP + 0.01))
-                                 | (t > 150)),
+                (ph == CARRY) & (nut[2] > PEG_TOP + 0.01)
+                & (((nut_xy_err < 0.005) & (yaw_err < 0.1)) | ((t > 150) & (nut_xy_err < 0.01))),
                 (ph == LOWER) & ((nut[2] < p["release_z"] + 0.005) | (t > 60)),
                 (ph == RELEASE) & (t > 6),
                 (ph == ABORT) & ((err[2] < 0.02) | (t > 40)),
