@@ -236,3 +236,24 @@ def test_output_is_a_pytree_with_documented_shapes():
     assert out.rgb.shape == (H, W, 3) and out.depth.shape == (H, W) and out.alpha.shape == (H, W)
     assert out.num_overflow_tiles.shape == () and out.num_overflow_tiles.dtype == jnp.int32
     assert len(jax.tree.leaves(out)) == 5
+
+
+# ---------------------------------------------------------------- memory bound
+
+
+def test_gradient_memory_is_far_below_n_times_pixels():
+    """XLA's compiled temp memory of jit(grad(vmap(render))) must not scale like N x pixels:
+    a dense (every Gaussian x every pixel) float32 backward would need >= 4 N H W bytes."""
+    b, n, size = 2, 32768, 64
+    g = Gaussians(*(jax.ShapeDtypeStruct((b, n, d), jnp.float32) for d in (3, 4, 3, 3, 1)))
+    cam = Camera(K=jax.ShapeDtypeStruct((b, 3, 3), jnp.float32),
+                 world_to_cam=jax.ShapeDtypeStruct((b, 4, 4), jnp.float32),
+                 height=size, width=size)
+
+    def loss(g, c):
+        return jnp.sum(jax.vmap(lambda g, c: render(g, c, BG).rgb)(g, c))
+
+    mem = jax.jit(jax.grad(loss, argnums=(0, 1))).lower(g, cam).compile().memory_analysis()
+    dense_bytes = 4 * b * n * size * size
+    # ours: ~50 MB here, of which ~27 MB does not depend on N (tiles x pixels x chunk)
+    assert mem.temp_size_in_bytes < 0.1 * dense_bytes, (mem.temp_size_in_bytes, dense_bytes)
