@@ -99,7 +99,8 @@ def ensure_dataset(args, preset: Preset, size: int) -> Path:
     from gsrl_jax.data.generate import GenerateConfig, generate
 
     path = args.out / "cache" / "datasets" / f"{args.task}_{preset.num_demos}demos_{size}px_seed{args.seed}.hdf5"
-    stats = generate(GenerateConfig(task=args.task, num_demos=preset.num_demos, image_size=size, seed=args.seed), path)
+    stats = generate(GenerateConfig(task=args.task, num_demos=preset.num_demos, image_size=size,
+                                    batch_size=preset.demo_batch_size, seed=args.seed), path)
     print(f"[run] dataset {path} ({json.dumps({k: v for k, v in stats.items() if k != 'path'})})", flush=True)
     return path
 

@@ -13,6 +13,7 @@ import dataclasses
 class Preset:
     name: str
     num_demos: int  # kept successful demos (paper / robomimic PH: 200)
+    demo_batch_size: int  # expert episodes rolled out together (vmapped) per generation batch
     image_size: int  # policy camera resolution (robomimic image datasets: 84)
     # encoder (paper Sec. IV): multi-view data and the two training stages
     multiview_states: int  # demo states rendered from all views
@@ -38,6 +39,7 @@ class Preset:
 GPU = Preset(
     name="gpu",
     num_demos=200,  # paper Sec. V: 200 PH demos per task
+    demo_batch_size=64,
     image_size=84,  # robomimic image observations
     multiview_states=400,
     multiview_arc_views=6,
@@ -60,6 +62,7 @@ GPU = Preset(
 CPU = Preset(
     name="cpu",
     num_demos=10,
+    demo_batch_size=12,  # the experts succeed >= 95%: one batch usually suffices
     image_size=32,
     multiview_states=24,
     multiview_arc_views=2,
@@ -81,7 +84,7 @@ CPU = Preset(
 
 # The test suite's smoke test: every stage runs, nothing is expected to learn.
 TINY = dataclasses.replace(
-    CPU, name="tiny", num_demos=2, image_size=16, multiview_states=4, multiview_arc_views=1,
+    CPU, name="tiny", num_demos=2, demo_batch_size=2, image_size=16, multiview_states=4, multiview_arc_views=1,
     encoder_image_size=16, encoder_depth_steps=2, encoder_render_steps=2, num_gaussians=64,
     num_points=64, learner_steps=4, eval_every=2, batch_size=4, voxel_batch_size=2,
     num_rollouts=2, horizon=3, video_envs=1, checkpoint_every=2,

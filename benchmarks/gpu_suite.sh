@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# The GPU benchmark suite as one device call (see BENCHMARKS.md for what each part measures).
+#   bash benchmarks/gpu_suite.sh OUT_DIR
+# Installs the carried wheels (.whl: jax-side stack; .devpkgs: robosuite code+assets, gsplat,
+# robomimic), then runs each benchmark under its own time cap, sequentially, so no two of them
+# share the GPU while timing. gsplat's CUDA build (CPU-only nvcc work) overlaps the first parts.
+set -u
+OUT=${1:?usage: gpu_suite.sh OUT_DIR}
+mkdir -p "$OUT"
+SITE=/tmp/site
+# EGL for MuJoCo's renderer (robosuite's side of the comparisons): glvnd from Debian's packages,
+# the NVIDIA vendor library from the driver mount.
+if [ -d .gl ]; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
+NV_EGL=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
+[ -f $NV_EGL ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$NV_EGL
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target $SITE \
+  .whl/*.whl .devpkgs/*.whl >"$OUT/install.log" 2>&1 || { cat "$OUT/install.log"; exit 1; }
+tar xzf .devpkgs/robosuite_min.tgz -C $SITE && cp -r .devpkgs/shim/numba $SITE/
+export PYTHONPATH=$SITE:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=egl GSRL_JAX_CACHE=/tmp/gsrl_cache
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt"
+python3 -c "import jax, torch; print(jax.__version__, jax.devices(), torch.__version__)" >> "$OUT/gpu.txt" 2>&1
+LOG="$OUT/suite.log"
+part() { local cap=$1; shift; echo "=== $(date +%T) [$cap s] $*" | tee -a "$LOG";
+         timeout "$cap" "$@" >>"$LOG" 2>&1; echo "=== rc=$?" | tee -a "$LOG"; }
+PARTS=${PARTS:-"sim render splat learners encoder"}
+has() { case " $PARTS " in *" $1 "*) return 0;; esac; return 1; }
+if has splat; then (python3 benchmarks/splat.py --gsplat-build-only > "$OUT/gsplat_build.log" 2>&1) & fi
+has sim && part "${SIM_CAP:-130}" python3 benchmarks/sim.py --tasks lift --batch-sizes ${SIM_BATCHES:-1,1024,4096} --steps 20 \
+     --robosuite-steps 100 --out "$OUT/sim.json"
+has render && part "${RENDER_CAP:-100}" python3 benchmarks/render.py --sizes ${RENDER_SIZES:-84,128} --batches ${RENDER_BATCHES:-64,1024} --iters 5 \
+     --robosuite-frames 20 --out "$OUT/render.json"
+wait
+has splat && part "${SPLAT_CAP:-140}" python3 benchmarks/splat.py --time-budget-s 110 --warmup 2 --repeats 10 \
+     --out "$OUT/splat.json"
+# robomimic's comparison runs on the image modality (what robomimic implements); the other
+# modalities are timed afterwards, ours only.
+has learners && part "${LEARNERS_CAP:-130}" python3 benchmarks/learners.py --steps 20 --algos bcq,iql \
+     --modalities image --out "$OUT/learners_image.json"
+has encoder && part "${ENCODER_CAP:-70}" python3 benchmarks/encoder.py speed --batches 1 16 64 --repeats 10 \
+     --out "$OUT/encoder.json"
+has learners && part "${LEARNERS2_CAP:-100}" python3 benchmarks/learners.py --steps 20 --algos bcq,iql,iris \
+     --modalities gaussians,points,voxels --no-torch --out "$OUT/learners_sets.json"
+tail -c 20000 "$LOG"
