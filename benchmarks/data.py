@@ -36,7 +36,7 @@ def time_sampler(path, keys, seq_length, batch_size, budget, repeats):
     for _ in range(repeats):
         sampler.sample()
     dt = (time.perf_counter() - t0) / repeats
-    return {"seq_length": seq_length, "batch_size": batch_size, "in_memory": sampler.in_memory,
+    return {"seq_length": seq_length, "batch_size": batch_size, "in_memory": bool(sampler.in_memory),
             "resident_bytes": sampler.resident_bytes, "batches_per_s": 1.0 / dt,
             "ms_per_batch": 1e3 * dt}
 

@@ -183,3 +183,20 @@ def test_resume_assembles_finished_parts_without_new_rollouts(tmp_path, lift_env
     assert stats["episodes"] == 4 and not parts.exists()
     with RobomimicDataset(out) as ds:
         np.testing.assert_array_equal(ds.read("demo_1", "actions"), demos[1]["actions"])
+
+
+def test_camera_poses_match_mujoco(lift_env):
+    """MJX leaves cam_xpos/cam_xmat at zero; the observer fills them as mj_camlight does."""
+    import mujoco
+
+    from gsrl_jax.data.observe import camera_pose_fn
+
+    m = lift_env.mj_model
+    state = lift_env.reset(jax.random.PRNGKey(3))
+    flat = np.asarray(lift_env.flat_state(state))
+    data = jax.jit(camera_pose_fn(m))(state.data)
+    ref = mujoco.MjData(m)
+    ref.qpos[:] = flat[1:1 + m.nq]
+    mujoco.mj_forward(m, ref)
+    np.testing.assert_allclose(np.asarray(data.cam_xpos), ref.cam_xpos, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(data.cam_xmat).reshape(-1, 9), ref.cam_xmat, atol=1e-5)

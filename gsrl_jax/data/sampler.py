@@ -55,7 +55,7 @@ class OfflineSampler:
         self._start_of = np.concatenate([np.arange(n) for n in self.lengths])
         self._rng = np.random.default_rng(config.seed)
         self.resident_bytes = self._bytes_needed()
-        self.in_memory = self.resident_bytes <= config.memory_budget_bytes
+        self.in_memory = bool(self.resident_bytes <= config.memory_budget_bytes)
         self._cache = [self._load(n) for n in names] if self.in_memory else None
 
     def __len__(self) -> int:
