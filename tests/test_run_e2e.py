@@ -48,6 +48,13 @@ def test_artifacts(runs):
     assert any((workdir / "tb").iterdir())
     datasets = list((out / "cache" / "datasets").glob("*.hdf5"))
     assert len(datasets) == 1
+    import h5py
+    import numpy as np
+
+    with h5py.File(datasets[0]) as f:  # images re-rendered from states see the scene, not background
+        depth = f["data/demo_0/obs/agentview_depth"][:]
+        image = f["data/demo_0/obs/agentview_image"][:]
+    assert np.mean(depth < 5.0) > 0.9 and image.mean() > 20
     assert "best success" in first.stdout
 
 

@@ -115,6 +115,9 @@ class Env:
         # need the kinematics (Transport's success also the contacts), and step() recomputes
         # everything else at its first substep.
         d = mjx.kinematics(self.mjx_model, d)
+        # Camera poses (cam_xpos/cam_xmat) come from mj_camlight, part of robosuite's forward;
+        # the renderer and camera_params read them.
+        d = mjx.camlight(self.mjx_model, mjx.com_pos(self.mjx_model, d))
         if contacts and getattr(self.task_logic, "needs_contacts", False):
             d = mjx.collision(self.mjx_model, d)
         return self._state(d, self._initial_info(d, step))
