@@ -82,6 +82,90 @@ def rollout_equality():
     return {"diff": float(jnp.max(jnp.abs(a - b))), "num_shards": len(b.sharding.device_set)}
 
 
+def _point_set_spec():
+    return {"robot0_eef_pos": jax.ShapeDtypeStruct((3,), jnp.float32),
+            "points": jax.ShapeDtypeStruct((32, 6), jnp.float32)}
+
+
+def _random_batch(key, batch, spec, action_dim=7):
+    ko, kn, ka, kr = jax.random.split(key, 4)
+    obs = {k: jax.random.normal(jax.random.fold_in(ko, i), (batch,) + s.shape) for i, (k, s) in enumerate(spec.items())}
+    nxt = {k: jax.random.normal(jax.random.fold_in(kn, i), (batch,) + s.shape) for i, (k, s) in enumerate(spec.items())}
+    from gsrl_jax.types import Batch
+
+    return Batch(obs=obs, actions=jnp.tanh(jax.random.normal(ka, (batch, action_dim))),
+                 rewards=(jax.random.uniform(kr, (batch,)) < 0.2).astype(jnp.float32),
+                 next_obs=nxt, dones=jnp.zeros((batch,), jnp.float32))
+
+
+def learner_updates():
+    """BCQ and IQL (SetTransformer on points): 3 sharded updates == 3 single-device updates."""
+    import dataclasses
+
+    from gsrl_jax.rl import bcq, iql
+
+    spec = _point_set_spec()
+    out = {}
+    for name, module, config in (
+        ("bcq", bcq, dataclasses.replace(bcq.Config(), encoder=bcq.Config().encoder.small(), critic_dims=(32, 32),
+                                         vae=dataclasses.replace(bcq.Config().vae, encoder_dims=(32,), decoder_dims=(32,)))),
+        ("iql", iql, dataclasses.replace(iql.Config(), encoder=iql.Config().encoder.small(), critic_dims=(32, 32),
+                                         actor_dims=(32, 32))),
+    ):
+        state = module.init(jax.random.PRNGKey(1), spec, 7, config)
+        mesh = parallel.make_mesh(4)
+        single = parallel.data_parallel_update(module.update.__wrapped__, None)
+        sharded = parallel.data_parallel_update(module.update.__wrapped__, mesh)
+        s1, s4 = state, parallel.replicate(state, mesh)
+        for step in range(3):
+            batch = _random_batch(jax.random.PRNGKey(10 + step), 16, spec)
+            s1, m1 = single(s1, batch)
+            s4, m4 = sharded(s4, parallel.shard_leading_axis(batch, mesh))
+        scale = max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(s1.critic.params))
+        out[name] = {"param_diff": _max_diff(s1.critic.params, s4.critic.params), "scale": scale,
+                     "lr": config.critic_lr, "steps": 3,
+                     "metric_diff": max(abs(float(m1[k]) - float(m4[k])) for k in m1)}
+    return out
+
+
+def evaluator_rollouts():
+    """gsrl_jax.evaluate.make_rollout on a small pure-JAX env: sharded == unsharded, same keys."""
+    from flax import struct
+
+    from gsrl_jax import evaluate
+
+    @struct.dataclass
+    class S:
+        pos: jax.Array
+        success: jax.Array
+        info: dict
+
+    class Reach:  # the Env protocol the evaluator uses: reset, step, horizon, success, info
+        horizon = 12
+
+        def reset(self, key):
+            return S(jax.random.uniform(key, (2,), minval=-1, maxval=1), jnp.zeros((), bool),
+                     {"unstable": jnp.zeros((), bool)})
+
+        def step(self, s, action):
+            pos = s.pos + 0.2 * action[:2]
+            return S(pos, jnp.linalg.norm(pos) < 0.15, s.info)
+
+    def observe(s, key):
+        return {"pos": s.pos + 0.01 * jax.random.normal(key, (2,))}
+
+    def policy_step(gain, obs, carry, key):
+        return jnp.concatenate([-gain * obs["pos"], jnp.zeros(5)]), carry
+
+    config = evaluate.EvalConfig(num_rollouts=8)
+    mesh = parallel.make_mesh(4)
+    a = evaluate.make_rollout(Reach(), observe, policy_step, lambda p: (), config)(jnp.float32(2.0), jax.random.PRNGKey(5))
+    b = evaluate.make_rollout(Reach(), observe, policy_step, lambda p: (), config, mesh=mesh)(jnp.float32(2.0), jax.random.PRNGKey(5))
+    return {"same_success": bool((np.asarray(a.success) == np.asarray(b.success)).all()),
+            "same_length": bool((np.asarray(a.episode_length) == np.asarray(b.episode_length)).all()),
+            "success_rate": a.success_rate, "num_shards": len(b.success.sharding.device_set)}
+
+
 def indivisible_batch_message():
     mesh = parallel.make_mesh(4)
     try:

@@ -11,7 +11,8 @@ import pytest
 HERE = Path(__file__).resolve().parent
 
 
-CASES = ("regression_update", "rollout_equality", "indivisible_batch_message")
+CASES = ("regression_update", "rollout_equality", "indivisible_batch_message", "learner_updates",
+         "evaluator_rollouts")
 
 
 @pytest.fixture(scope="module")
@@ -44,3 +45,20 @@ def test_sharded_rollout_equals_unsharded(results):
 def test_indivisible_batch_is_rejected_with_shape(results):
     r = results["indivisible_batch_message"]
     assert r["message"] and "(6, 2)" in r["message"] and "4 devices" in r["message"]
+
+
+@pytest.mark.parametrize("algo", ["bcq", "iql"])
+def test_sharded_learner_update_equals_single_device(results, algo):
+    r = results["learner_updates"][algo]
+    # Losses (computed from the whole global batch) agree to float rounding. Parameters may
+    # differ by part of one Adam step where a gradient is ~0 and rounding flips its sign
+    # (Adam's step is ~lr * sign(g) there), so the bound is in units of the learning rate.
+    assert r["metric_diff"] < 1e-4
+    assert r["param_diff"] <= 0.5 * r["lr"] * r["steps"]
+
+
+def test_sharded_evaluation_equals_unsharded(results):
+    r = results["evaluator_rollouts"]
+    assert r["num_shards"] == 4
+    assert r["same_success"] and r["same_length"]
+    assert r["success_rate"] > 0.5  # the proportional policy reaches the goal: the test can see success
