@@ -63,6 +63,10 @@ def time_transforms(path, task, cams, batch_size, num_points, voxel_res, repeats
     return out
 
 
+def _json(obj) -> str:
+    return json.dumps(obj, indent=2, default=lambda o: o.item() if hasattr(o, "item") else str(o))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
@@ -122,9 +126,9 @@ def main(argv=None) -> int:
                                             256 if args.quick else 4096, 16 if args.quick else 64,
                                             2 if args.quick else 20)
         results["tasks"][task] = res
-        print(json.dumps({task: res}, indent=2), flush=True)
+        print(_json({task: res}), flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(results, indent=2))
+    Path(args.out).write_text(_json(results))
     return 0
 
 
