@@ -51,7 +51,10 @@ def main(argv: list[str]) -> int:
     env = dict(os.environ)
     env.setdefault("MUJOCO_GL", "egl")  # robosuite's offscreen renderer; Mesa llvmpipe on CPU
     if command == "test":
-        return subprocess.call([py, "-m", "pytest", *(rest or ["-q", "tests"])], cwd=ROOT, env=env)
+        # Two workers, one test file each at a time: compiles are mostly single-threaded, and a
+        # file's module-scoped fixtures (compiled envs, learners) stay in one worker.
+        default = ["-q", "-n", "2", "--dist", "loadfile", "tests"]
+        return subprocess.call([py, "-m", "pytest", *(rest or default)], cwd=ROOT, env=env)
     args = rest or ["--task", "lift", "--algo", "iris", "--preset", "cpu"]
     return subprocess.call([py, str(ROOT / "experiments" / "run.py"), *args], cwd=ROOT, env=env)
 
