@@ -19,6 +19,7 @@ import dataclasses
 import functools
 import importlib
 import json
+import os
 import platform
 import time
 from importlib.metadata import version
@@ -294,7 +295,10 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     def run_eval(step: int):
         t0 = time.time()
         result = rollout(state, jax.random.fold_in(eval_key, step))
-        record = {"step": step, **evaluate.summarize(result), "seconds": time.time() - t0}
+        record = {"step": step, **evaluate.summarize(result), "seconds": time.time() - t0,
+                  # the first evaluation of a process also compiles the rollout
+                  "includes_compile": not any(e.get("process") == os.getpid() for e in evaluations),
+                  "process": os.getpid()}
         record["env_steps_per_s"] = preset.num_rollouts * (preset.horizon or env.horizon) / record["seconds"]
         evaluations.append(record)
         if result.frames is not None:
