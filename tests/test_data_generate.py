@@ -186,15 +186,14 @@ def test_resume_assembles_finished_parts_without_new_rollouts(tmp_path, lift_env
 
 
 def test_camera_poses_match_mujoco(lift_env):
-    """MJX leaves cam_xpos/cam_xmat at zero; the observer fills them as mj_camlight does."""
+    """The states the observer renders carry mj_camlight's camera poses (mjx.kinematics alone
+    leaves cam_xpos/cam_xmat at zero)."""
     import mujoco
-
-    from gsrl_jax.data.observe import camera_pose_fn
 
     m = lift_env.mj_model
     state = lift_env.reset(jax.random.PRNGKey(3))
     flat = np.asarray(lift_env.flat_state(state))
-    data = jax.jit(camera_pose_fn(m))(state.data)
+    data = lift_env.state_from_flat(flat).data
     ref = mujoco.MjData(m)
     ref.qpos[:] = flat[1:1 + m.nq]
     mujoco.mj_forward(m, ref)

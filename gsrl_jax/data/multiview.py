@@ -77,17 +77,14 @@ def make_multiview_renderer(env, config: MultiviewConfig):
     from gsrl_jax.sim.render import build_render_scene, camera_params, render_views
     from gsrl_jax.types import Camera
 
-    from gsrl_jax.data.observe import camera_pose_fn
-
     scene = build_render_scene(env.mj_model)
-    with_cameras = camera_pose_fn(env.mj_model)
     size = config.image_size
     task_cams = tuple(env.camera_names)
     K_arc = intrinsics_from_fovy(config.fovy_deg, size, size).astype(jnp.float32)
 
     def render(flat_state, key):
         state = env.state_from_flat(flat_state)
-        data = with_cameras(state.data)
+        data = state.data  # state_from_flat computes the camera poses
         cams = [camera_params(env.mj_model, data, c, size, size) for c in task_cams]
         K = jnp.concatenate([jnp.stack([c.K for c in cams]),
                              jnp.broadcast_to(K_arc, (config.num_arc_views, 3, 3))])

@@ -18,40 +18,6 @@ import numpy as np
 from gsrl_jax.data.robomimic_io import camera_keys
 
 
-def camera_pose_fn(mj_model) -> Callable:
-    """fn(mjx Data) -> Data with cam_xpos / cam_xmat filled in from the body poses.
-
-    The JAX MJX pipeline (mujoco-mjx 3.9) leaves cam_xpos and cam_xmat at zero after
-    `mjx.forward`; MuJoCo's mj_camlight places a fixed camera at
-    xpos[body] + xmat[body] @ cam_pos with orientation xmat[body] @ R(cam_quat). robosuite's
-    task cameras are all fixed to a body (mode mjCAMLIGHT_FIXED), the only mode handled here.
-    """
-    import mujoco
-
-    modes = np.asarray(mj_model.cam_mode)
-    if np.any(modes != int(mujoco.mjtCamLight.mjCAMLIGHT_FIXED)):
-        bad = [mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, i)
-               for i in np.flatnonzero(modes != 0)]
-        raise NotImplementedError(f"cameras {bad} are not body-fixed (cam_mode != fixed)")
-    body = jnp.asarray(mj_model.cam_bodyid)
-    pos = jnp.asarray(mj_model.cam_pos, jnp.float32)
-    rot = []
-    for q in np.asarray(mj_model.cam_quat):
-        m = np.zeros(9)
-        mujoco.mju_quat2Mat(m, q)
-        rot.append(m.reshape(3, 3))
-    rot = jnp.asarray(np.stack(rot), jnp.float32)
-
-    def fill(data):
-        xmat = data.xmat[body].reshape(-1, 3, 3).astype(jnp.float32)
-        cam_xpos = data.xpos[body].astype(jnp.float32) + jnp.einsum("cij,cj->ci", xmat, pos)
-        cam_xmat = jnp.einsum("cij,cjk->cik", xmat, rot)
-        return data.replace(cam_xpos=cam_xpos.astype(data.cam_xpos.dtype),
-                            cam_xmat=cam_xmat.reshape(data.cam_xmat.shape).astype(data.cam_xmat.dtype))
-
-    return fill
-
-
 def low_dim_obs(obs: dict) -> dict:
     """The env's observation dict minus anything image-like (kept for the dataset)."""
     return {k: v for k, v in obs.items() if jnp.ndim(v) <= 1}
@@ -64,13 +30,12 @@ def make_observer(env, camera_names: Sequence[str] | None = None, height: int = 
 
     cams = tuple(camera_names or env.camera_names)
     scene = build_render_scene(env.mj_model)
-    with_cameras = camera_pose_fn(env.mj_model)
 
     def observe(flat_state: jax.Array) -> dict:
-        state = env.state_from_flat(flat_state)
+        state = env.state_from_flat(flat_state)  # its Data carries the camera poses (camlight)
         out = dict(low_dim_obs(state.obs))
         if cams:
-            data = with_cameras(state.data)
+            data = state.data
             rgb, dep, _ = render_cameras(scene, data, cams, height, width)
             for i, cam in enumerate(cams):
                 keys = camera_keys(cam)
