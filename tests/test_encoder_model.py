@@ -79,6 +79,21 @@ def test_encode_single_global_plus_hand_view(params, data):
         encode(params, images[0], cams)
 
 
+def test_mono_only_uses_the_mono_net_per_view(params, data):
+    # Stage 2's mono steps must give each global view the depth a lone global view gets.
+    from gsrl_jax.encoder.model import GaussianEncoderNet
+
+    images, cams = _obs(data, 0, np.array([0, 1]))
+    net = GaussianEncoderNet(params.config)
+    _, both = net.apply(params.variables, images, cams, (False, False), None, True)
+    _, stereo = net.apply(params.variables, images, cams, (False, False))
+    for v in range(2):
+        one_cam = jax.tree.map(lambda a: a[v : v + 1], cams)
+        _, alone = net.apply(params.variables, images[v : v + 1], one_cam, (False,))
+        np.testing.assert_allclose(both["depth"][v], alone["depth"][0], rtol=1e-5, atol=1e-6)
+    assert float(jnp.abs(both["depth"] - stereo["depth"]).max()) > 1e-4  # the stereo path differs
+
+
 def test_stage2_lowers_render_loss(params, data):
     import functools
 

@@ -82,12 +82,22 @@ class GaussianEncoderNet(nn.Module):
     def features(self, images):
         return self.extractor(images)
 
-    def depth_logits(self, feats, images, cameras: Camera, is_hand: tuple[bool, ...]):
-        """(V, H, W) depth logits for every view (eq. 6 before the activation)."""
+    def depth_logits(self, feats, images, cameras: Camera, is_hand: tuple[bool, ...], mono_only: bool = False):
+        """(V, H, W) depth logits for every view (eq. 6 before the activation).
+
+        `mono_only` sends every global view through the mono net even when a stereo partner
+        exists: stage 2 uses it so the regressor also learns from mono depths, which is what a
+        policy's single global camera gets.
+        """
         glob = [i for i, h in enumerate(is_hand) if not h]
         hand = [i for i, h in enumerate(is_hand) if h]
         out = [None] * len(is_hand)
-        if len(glob) >= 2:
+        if mono_only and glob:
+            g = np.asarray(glob)
+            logits = self.mono(feats[g], images[g])
+            for k, i in enumerate(glob):
+                out[i] = logits[k]
+        elif len(glob) >= 2:
             g = np.asarray(glob)
             cams = jax.tree.map(lambda a: a[g], cameras)
             partner = nearest_other_view(cams)  # swapping s1/s2 gives both depth maps
@@ -123,10 +133,10 @@ class GaussianEncoderNet(nn.Module):
             return flat, jnp.zeros((), flat.means.dtype)
         return self.refiner(flat)
 
-    def __call__(self, images, cameras: Camera, is_hand: tuple[bool, ...], depths=None):
+    def __call__(self, images, cameras: Camera, is_hand: tuple[bool, ...], depths=None, mono_only: bool = False):
         feats = self.features(images)
         pred = depth_from_logit(
-            self.depth_logits(feats, images, cameras, is_hand), self.config.depth_min,
+            self.depth_logits(feats, images, cameras, is_hand, mono_only), self.config.depth_min,
             self.config.depth_max,
         )
         depth = pred if depths is None else depths

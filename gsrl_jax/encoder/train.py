@@ -51,6 +51,10 @@ class TrainConfig:
     grad_clip: float = 1.0
     recon_weight: float = RECON_WEIGHT
     real_depth: bool = False  # Table IV "real depth": stage 2 and evaluation use the GT depth
+    # Every mono_every-th stage-2 step encodes both sources with the mono depth net instead of
+    # stereo (0: never). Our choice: a policy with one global camera gets mono depths (model.py),
+    # so the regressor must be trained on them too; the paper does not say.
+    mono_every: int = 2
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     raster: RasterConfig = RasterConfig()
     seed: int = 0
@@ -119,23 +123,23 @@ def stage1_loss(trainable, frozen, batch, config: EncoderConfig):
     return sum(losses.values()), (losses, depth)
 
 
-def render_target(variables, item, config: EncoderConfig, train: TrainConfig):
+def render_target(variables, item, config: EncoderConfig, train: TrainConfig, mono_only: bool = False):
     """Encode the two source views and render the target view: (RenderOutput, aux)."""
     net = GaussianEncoderNet(config)
     h, w = item["src_rgb"].shape[-3:-1]
     cams = _cameras(item["src_K"], item["src_world_to_cam"], h, w)
     depths = item["src_depth"] if train.real_depth else None
-    g, aux = net.apply(variables, _images(item["src_rgb"]), cams, (False, False), depths)
+    g, aux = net.apply(variables, _images(item["src_rgb"]), cams, (False, False), depths, mono_only)
     tcam = _cameras(item["tgt_K"], item["tgt_world_to_cam"], h, w)
     out = render(g, tcam, jnp.asarray(train.background, jnp.float32), train.raster)
     return out, aux
 
 
-def stage2_loss(trainable, frozen, batch, config: EncoderConfig, train: TrainConfig):
+def stage2_loss(trainable, frozen, batch, config: EncoderConfig, train: TrainConfig, mono_only: bool = False):
     """L_total = L_r + lambda L_recon, with L_r the mean squared error of the rendered target."""
 
     def per_sample(item):
-        out, aux = render_target(_merge(trainable, frozen), item, config, train)
+        out, aux = render_target(_merge(trainable, frozen), item, config, train, mono_only)
         l_r = jnp.mean((out.rgb - _images(item["tgt_rgb"])) ** 2)
         return {"l_r": l_r, "l_recon": aux["recon"], "overflow": out.num_overflow_tiles}, out.rgb
 
@@ -201,8 +205,12 @@ def save_png(path: Path, panels: list[np.ndarray]):
         iio.imwrite(tmp, np.concatenate(panels, axis=1), extension=".png")
 
 
-def _run_stage(name, steps, trainable, frozen, loss_fn, data, sample, train, workdir, on_log):
-    """Generic resumable loop: orbax checkpoint of (trainable, opt_state) every ckpt_every steps."""
+def _run_stage(name, steps, trainable, frozen, loss_fns, data, sample, train, workdir, on_log):
+    """Generic resumable loop: orbax checkpoint of (trainable, opt_state) every ckpt_every steps.
+
+    `loss_fns` is a tuple cycled by step number (step s uses loss_fns[s % len]), so a resumed run
+    takes the same steps an uninterrupted one would.
+    """
     optimizer = make_optimizer(train, steps)
     opt_state = optimizer.init(trainable)
     mngr = ocp.CheckpointManager(
@@ -216,7 +224,8 @@ def _run_stage(name, steps, trainable, frozen, loss_fn, data, sample, train, wor
     if start >= steps:
         mngr.close()
         return trainable
-    step_fn = make_step(loss_fn, optimizer)
+    compiled = {id(fn): make_step(fn, optimizer) for fn in loss_fns}  # one compile per distinct loss
+    step_fns = [compiled[id(fn)] for fn in loss_fns]
     logger = _Logger(workdir, f"{name}_log")
     bar = tqdm(range(start, steps), desc=name, disable=not train.progress, initial=start, total=steps)
     t0 = time.time()
@@ -224,6 +233,7 @@ def _run_stage(name, steps, trainable, frozen, loss_fn, data, sample, train, wor
         # Batches come from (seed, stage, step): a resumed run sees the same data it would have.
         rng = np.random.default_rng([train.seed, 1 if name == "stage1" else 2, step])
         batch = sample(rng)
+        step_fn = step_fns[step % len(step_fns)]
         trainable, opt_state, losses, extra = step_fn(trainable, opt_state, frozen, batch)
         done = step + 1
         if done % train.log_every == 0 or done == steps:
@@ -257,7 +267,7 @@ def train_stage1(
                      [batch["pair_rgb"][0, 0], _depth_to_rgb(d, config.depth_min, config.depth_max),
                       _depth_to_rgb(batch["pair_depth"][0, 0], config.depth_min, config.depth_max)])
 
-    trainable = _run_stage("stage1", train.stage1_steps, trainable, frozen, loss_fn, data,
+    trainable = _run_stage("stage1", train.stage1_steps, trainable, frozen, (loss_fn,), data,
                            lambda rng: data.stage1_batch(rng, train.batch_size), train, workdir, on_log)
     return EncoderParams(variables=_merge(trainable, frozen), config=config)
 
@@ -283,7 +293,10 @@ def train_stage2(
     workdir.mkdir(parents=True, exist_ok=True)
     config = params.config
     trainable, frozen = _split(params.variables, GAUSSIAN_MODULES)
-    loss_fn = functools.partial(stage2_loss, config=config, train=train)
+    loss_fns = [functools.partial(stage2_loss, config=config, train=train)]
+    if train.mono_every > 0 and not train.real_depth:  # real depth bypasses the depth nets
+        mono = functools.partial(stage2_loss, config=config, train=train, mono_only=True)
+        loss_fns = [mono if i == train.mono_every - 1 else loss_fns[0] for i in range(train.mono_every)]
 
     def on_log(step, trainable, batch, rgb):
         if step % train.png_every == 0 or step == train.stage2_steps:
@@ -295,7 +308,7 @@ def train_stage2(
             curve.append({"step": step, "psnr": m["psnr"], "ssim": m["ssim"]})
             _Logger(workdir, "eval_log").write({"stage": "eval", "step": step, "psnr": m["psnr"], "ssim": m["ssim"]})
 
-    trainable = _run_stage("stage2", train.stage2_steps, trainable, frozen, loss_fn, data,
+    trainable = _run_stage("stage2", train.stage2_steps, trainable, frozen, tuple(loss_fns), data,
                            lambda rng: data.stage2_batch(rng, train.batch_size), train, workdir, on_log)
     return EncoderParams(variables=_merge(trainable, frozen), config=config)
 
