@@ -102,14 +102,34 @@ ABLATIONS = {  # Table IV rows: (encoder overrides, train overrides)
 }
 
 
+def generate_multiview(args) -> Path:
+    """Expert demos of `args.task` in the MJX port, then multi-view renders of their states
+    (the same path as experiments/run.py), cached in the workdir."""
+    from gsrl_jax.data.generate import GenerateConfig, generate
+    from gsrl_jax.data.multiview import MultiviewConfig, build_multiview
+
+    root = Path(args.workdir) / "data"
+    dataset = root / f"{args.task}_{args.demos}demos_{args.size}px.hdf5"
+    mv = root / f"{args.task}_{args.states}states_{args.arc_views}arc_{args.size}px_multiview.hdf5"
+    if not mv.exists():
+        t0 = time.time()
+        generate(GenerateConfig(task=args.task, num_demos=args.demos, image_size=args.size,
+                                batch_size=args.demos, depth=False), dataset)
+        t1 = time.time()
+        build_multiview(dataset, mv, MultiviewConfig(num_states=args.states, num_arc_views=args.arc_views,
+                                                     image_size=args.size))
+        print(json.dumps({"generate_s": t1 - t0, "multiview_s": time.time() - t1}), flush=True)
+    return mv
+
+
 def bench_train(args) -> dict:
     if args.quick:
         raw = make_multiview(num_states=8, num_views=6, height=32, width=32, seed=0)
         s1, s2, n, every = 20, 30, 1024, 15
     else:
-        if not args.data:
-            raise SystemExit("train mode needs --data <multi-view .npz/.h5> (or --quick)")
-        raw = load_multiview(args.data)
+        if not args.data and not args.task:
+            raise SystemExit("train mode needs --data <multi-view .npz/.h5>, --task (generate it) or --quick")
+        raw = load_multiview(args.data or generate_multiview(args))
         s1, s2, n, every = args.stage1_steps, args.stage2_steps, args.num_gaussians, args.eval_every
     data = MultiViewData.from_dict(raw)
     train_data, heldout = data.split(args.holdout)
@@ -143,6 +163,8 @@ def bench_train(args) -> dict:
         m = evaluate(params, heldout, tr, max_items=eval_items)
         results["ablations"][name] = {**m, "stage2_seconds": seconds, "psnr_vs_steps": curve}
         print(name, json.dumps(results["ablations"][name]), flush=True)
+        if args.out:  # partial results survive a time limit
+            atomic_write_text(args.out, json.dumps(results, indent=2))
     return results
 
 
@@ -157,6 +179,10 @@ def main():
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--data", type=Path)
+    p.add_argument("--task", help="generate the multi-view data from this task's expert demos")
+    p.add_argument("--demos", type=int, default=20)
+    p.add_argument("--states", type=int, default=400)
+    p.add_argument("--arc-views", type=int, default=6)
     p.add_argument("--workdir", type=Path, default=Path("/tmp/gsrl_encoder_bench"))
     p.add_argument("--stage1-steps", type=int, default=5000)
     p.add_argument("--stage2-steps", type=int, default=25000)
