@@ -7,9 +7,7 @@ set -u
 OUT=${1:?usage: gpu_encoder_train.sh OUT_DIR}
 mkdir -p "$OUT"
 SITE=/tmp/site
-# .devpkgs_sim: robosuite's code+assets, the numba shim, glfw, pyopengl (what building the MJX
-# model needs) -- the slim part of .devpkgs, so that orbax's wheels fit in the same call.
-PK=.devpkgs; [ -d .devpkgs_sim ] && PK=.devpkgs_sim
+PK=.devpkgs  # robosuite code+assets (the MJX model is built from it), numba shim, glfw, pyopengl
 if [ -d .gl ]; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
 NV_EGL=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
 [ -f $NV_EGL ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$NV_EGL
@@ -18,9 +16,7 @@ if [ ! -d $SITE/flax ]; then
     .whl/*.whl $PK/*.whl >"$OUT/install.log" 2>&1 || { cat "$OUT/install.log"; exit 1; }
   tar xzf $PK/robosuite_min.tgz -C $SITE && cp -r $PK/shim/numba $SITE/
 fi
-# orbax (encoder checkpoints) travels separately when it fits: .whl_ckpt
-[ -d .whl_ckpt ] && [ ! -d $SITE/orbax ] && python3 -m pip install -q --no-index --no-deps --no-compile \
-  --target $SITE .whl_ckpt/*.whl >>"$OUT/install.log" 2>&1
+# orbax-checkpoint and tensorstore come with the device image (KINDS.md), so they do not travel.
 export PYTHONPATH=$SITE:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=egl GSRL_JAX_CACHE=/tmp/gsrl_cache XLA_PYTHON_CLIENT_PREALLOCATE=false
 timeout "${CAP:-560}" python3 benchmarks/encoder.py train --task lift --demos "${DEMOS:-16}" --states "${STATES:-320}" \
   --arc-views 6 --size 128 --num-gaussians 8192 --stage1-steps "${STAGE1:-2000}" --stage2-steps "${STAGE2:-6000}" \
