@@ -201,18 +201,21 @@ def _time_robomimic(torch, obs_utils, algo_factory, config_factory, algo, modali
                          ac_dim=ACTION_DIM, device=device)
     b = 4 if quick else 100
 
+    # The batch starts on the host, as robomimic's DataLoader hands it over: its
+    # process_batch_for_training moves it to the model's device (the H2D copy is part of a real
+    # robomimic step). Tensors made on the GPU here failed inside robomimic with a cuda/cpu mix.
     def obs():
-        out = {k: torch.rand(b, 1, *s, device=device) for k, s in PROPRIO.items()}
+        out = {k: torch.rand(b, 1, *s) for k, s in PROPRIO.items()}
         if modality == "low_dim":
-            out["object"] = torch.rand(b, 1, *shape, device=device)
+            out["object"] = torch.rand(b, 1, *shape)
         for k in rgb:  # raw uint8 HWC frames, as robomimic's data loader hands them over
-            out[k] = torch.randint(0, 256, (b, 1, shape[0], shape[1], 3), dtype=torch.uint8, device=device)
+            out[k] = torch.randint(0, 256, (b, 1, shape[0], shape[1], 3), dtype=torch.uint8)
         return out
 
     raw = {"obs": obs(), "next_obs": obs(), "goal_obs": None,
-           "actions": torch.rand(b, 1, ACTION_DIM, device=device) * 2 - 1,
-           "rewards": (torch.rand(b, 1, device=device) < 0.1).float(),
-           "dones": (torch.rand(b, 1, device=device) < 0.02).float()}
+           "actions": torch.rand(b, 1, ACTION_DIM) * 2 - 1,
+           "rewards": (torch.rand(b, 1) < 0.1).float(),
+           "dones": (torch.rand(b, 1) < 0.02).float()}
 
     def one_step():
         batch = model.process_batch_for_training({k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()})

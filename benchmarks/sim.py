@@ -237,8 +237,9 @@ def main(argv=None):
         entry["horizon"] = env.horizon
         entry["model"] = {"nq": env.mj_model.nq, "nv": env.mj_model.nv, "ngeom": env.mj_model.ngeom,
                           "ncon": int(env._data0._impl.contact.dist.shape[0]), "nefc": int(env._data0._impl.efc_J.shape[0])}
-        entry["robosuite_cpu"] = bench_robosuite(task, args.robosuite_steps)
-        print(f"  robosuite: {entry['robosuite_cpu']}", flush=True)
+        if args.robosuite_steps > 0:  # 0 skips robosuite's side
+            entry["robosuite_cpu"] = bench_robosuite(task, args.robosuite_steps)
+            print(f"  robosuite: {entry['robosuite_cpu']}", flush=True)
         _write(args.out, results)
         for b in batches:
             r = bench_env(env, b, args.steps)
