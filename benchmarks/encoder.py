@@ -58,8 +58,10 @@ def bench_speed(args) -> dict:
     data = MultiViewData.from_dict(make_multiview(4, 5, size, size, hand_camera=False))
     lo, hi = data.depth_range()
     results = {"size": size, "num_gaussians": n, "views": 2, "inference": [], "train_step": []}
-    for refine in (True, False):
-        cfg = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n, refine=refine)
+    # (refine, knn_block): the paper's encoder, its two-stage KNN selection, and "w/o refine".
+    for refine, block in ((True, None), (True, 256), (False, None)):
+        cfg = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n, refine=refine,
+                            knn_block=block)
         params = init_params(jax.random.PRNGKey(0), cfg)
         fn = jax.jit(jax.vmap(lambda im, c: encode(params, im, c)))
         for b in batches:
@@ -68,7 +70,7 @@ def bench_speed(args) -> dict:
             cams = Camera(K=jnp.asarray(data.K[idx][:, :2]), world_to_cam=jnp.asarray(data.world_to_cam[idx][:, :2]),
                           height=size, width=size)
             dt = _timed(fn, images, cams, repeats=repeats)
-            row = {"refine": refine, "batch": b, "ms_per_batch": 1e3 * dt, "obs_per_s": b / dt}
+            row = {"refine": refine, "knn_block": block, "batch": b, "ms_per_batch": 1e3 * dt, "obs_per_s": b / dt}
             results["inference"].append(row)
             print(json.dumps(row), flush=True)
     # Training step times (both stages) at the training batch size.

@@ -135,17 +135,28 @@ def test_unprojection_inverts_projection():
     np.testing.assert_allclose(pts, p_cam @ c2w[:3, :3].T + c2w[:3, 3], atol=1e-5)
 
 
-@pytest.mark.parametrize("n,k,chunk", [(300, 16, 64), (50, 5, 1024), (17, 16, 4)])
-def test_knn_equals_brute_force(n, k, chunk):
+@pytest.mark.parametrize("n,k,chunk,block", [(300, 16, 64, None), (50, 5, 1024, None), (17, 16, 4, None),
+                                             (1500, 16, 256, 256)])
+def test_knn_equals_brute_force(n, k, chunk, block):
     rng = np.random.default_rng(n)
     pts = rng.normal(size=(n, 3))
-    got = np.asarray(knn_indices(jnp.asarray(pts, jnp.float32), k, chunk))
+    got = np.asarray(knn_indices(jnp.asarray(pts, jnp.float32), k, chunk, block))
     d2 = ((pts[:, None] - pts[None]) ** 2).sum(-1)
     np.fill_diagonal(d2, np.inf)
     want = np.argsort(d2, axis=1)[:, :k]
     assert got.shape == (n, k)
     np.testing.assert_array_equal(np.sort(got, 1), np.sort(want, 1))
     assert not np.any(got == np.arange(n)[:, None])
+
+
+def test_smallest_k_two_stage_equals_one_top_k():
+    # Blocks of 256 over 1000 columns (a ragged last block), with many exact ties.
+    from gsrl_jax.encoder.refiner import smallest_k_indices
+
+    d2 = np.random.default_rng(0).integers(0, 40, size=(64, 1000)).astype(np.float32)
+    got = np.asarray(smallest_k_indices(jnp.asarray(d2), 16, block=256))
+    want = np.argsort(d2, axis=1, kind="stable")[:, :16]  # ascending, ties to the lower column
+    np.testing.assert_array_equal(got, want)
 
 
 def test_knn_rejects_bad_k():

@@ -48,6 +48,10 @@ class EncoderConfig:
     refine: bool = True  # False: the "w/o refine" ablation (Table IV)
     knn_k: int = 16  # paper: K = 16
     knn_chunk: int = 1024  # queries per chunk: bounds KNN memory to chunk * N distances
+    # None: one top-k over all N per query. A block size selects the k nearest inside blocks
+    # first, then among their candidates (exact, refiner.smallest_k_indices): 2x slower on the
+    # CPU; on the GPU, where top-k over 8192 columns dominates `encode`, it has not been timed.
+    knn_block: int | None = None
     num_gaussians: int | None = 8192  # paper's RL setting (Table II); None keeps every pixel
 
     def __post_init__(self):
@@ -77,7 +81,7 @@ class GaussianEncoderNet(nn.Module):
         self.mono = MonoDepthNet(c.depth_min, c.depth_max)
         self.hand_mono = MonoDepthNet(c.depth_min, c.depth_max)  # paper: a separate hand-camera net
         self.regressor = GaussianRegressor(c.depth_min, c.depth_max, c.feat_inp)
-        self.refiner = GaussianRefiner(c.knn_k, c.knn_chunk)
+        self.refiner = GaussianRefiner(c.knn_k, c.knn_chunk, c.knn_block)
 
     def features(self, images):
         return self.extractor(images)

@@ -19,12 +19,33 @@ from gsrl_jax.types import Gaussians
 _COLOR_EPS = 1e-3  # colours are carried as logits; keep pure black/white finite
 
 
-def knn_indices(points: jax.Array, k: int, chunk: int = 1024) -> jax.Array:
+def smallest_k_indices(d2: jax.Array, k: int, block: int | None = None) -> jax.Array:
+    """(R, k) column indices of the k smallest entries of each row of `d2`, in ascending order.
+
+    Exact two-stage selection: top-k inside blocks of `block` columns, then top-k over the
+    blocks' candidates. The global k smallest are always among the per-block k smallest, and a
+    top-k over a few hundred columns is much cheaper than over thousands when top-k is done by
+    sorting. Ties still go to the lower column: candidates stay in block, then rank, order.
+    `block=None` is the plain single top-k.
+    """
+    rows, n = d2.shape
+    if block is None or n <= 2 * max(block, k):  # None: one top-k per row
+        return jax.lax.top_k(-d2, k)[1]
+    block = max(block, k)
+    num_blocks = -(-n // block)
+    padded = jnp.pad(d2, ((0, 0), (0, num_blocks * block - n)), constant_values=jnp.inf)
+    vals, idx = jax.lax.top_k(-padded.reshape(rows, num_blocks, block), k)
+    idx = idx + (jnp.arange(num_blocks) * block)[None, :, None]
+    best = jax.lax.top_k(vals.reshape(rows, num_blocks * k), k)[1]
+    return jnp.take_along_axis(idx.reshape(rows, num_blocks * k), best, axis=1)
+
+
+def knn_indices(points: jax.Array, k: int, chunk: int = 1024, block: int | None = None) -> jax.Array:
     """(N, k) indices of each point's k nearest other points (squared Euclidean distance).
 
     Queries are processed `chunk` at a time with `lax.map`, so peak memory is O(chunk * N)
-    instead of O(N^2); each chunk takes `lax.top_k` of the negated distances. A point is never
-    its own neighbour; ties go to the lower index (top_k's order).
+    instead of O(N^2); each chunk selects with `smallest_k_indices`. A point is never its own
+    neighbour; ties go to the lower index (top_k's order).
     """
     n = points.shape[0]
     if not 0 < k < n:
@@ -37,7 +58,7 @@ def knn_indices(points: jax.Array, k: int, chunk: int = 1024) -> jax.Array:
         diff = points[ids][:, None, :] - points[None, :, :]
         d2 = jnp.sum(diff * diff, axis=-1)  # exact differences: no |a|^2 - 2ab + |b|^2 cancellation
         d2 = jnp.where(ids[:, None] == jnp.arange(n)[None, :], jnp.inf, d2)
-        return jax.lax.top_k(-d2, k)[1]
+        return smallest_k_indices(d2, k, block)
 
     idx = jax.lax.map(one_chunk, query_ids)
     return idx.reshape(num_chunks * chunk, k)[:n]
@@ -88,12 +109,13 @@ class GaussianRefiner(nn.Module):
 
     k: int = 16  # paper: K = 16
     chunk: int = 1024
+    block: int | None = None  # smallest_k_indices' block (None: one top-k per query)
     node_features: int = 128  # paper: 128-d node features
 
     @nn.compact
     def __call__(self, g: Gaussians) -> tuple[Gaussians, jax.Array]:
         x = jax.lax.stop_gradient(g.means)  # the graph is built on fixed (frozen-depth) centres
-        nbrs = knn_indices(x, self.k, self.chunk)
+        nbrs = knn_indices(x, self.k, self.chunk, self.block)
         offsets = x[nbrs] - x[:, None, :]  # (N, K, 3)
         # Local length unit: mean neighbour distance, so the graph is scale-free.
         unit = jnp.mean(jnp.sqrt(jnp.sum(offsets * offsets, -1) + 1e-12), axis=1) + 1e-9
