@@ -149,11 +149,7 @@ def test_fidelity_against_robosuite(task):
         med = float(np.median(np.abs(dep - dep_r)[both]))
         agree = float((seg == seg_r)[either].mean())
         assert med <= 5e-3, f"{task}/{cam}: median depth error {med * 1e3:.2f} mm > 5 mm"
-        # Known gap: TwoArmTransport's eye-in-hand cameras see the other robot's pedestal, a
-        # strongly concave mesh whose 8 hull pieces still overhang it (~1-3% of pixels), and the
-        # inside of their own hand's hull, which MuJoCo draws and we cull: measured 0.92-0.96.
-        floor = 0.90 if (task == "TwoArmTransport" and "eye_in_hand" in cam) else 0.95
-        assert agree >= floor, f"{task}/{cam}: body segmentation agrees on {agree:.3f} < {floor} of pixels"
+        assert agree >= 0.95, f"{task}/{cam}: body segmentation agrees on {agree:.3f} < 0.95 of pixels"
 
 
 def _signed_distance_f64(points, scene, poses, geoms):
@@ -328,10 +324,18 @@ def test_proxy_hulls_are_capped_and_inside_the_points_hull():
     inside_simple = np.all(probe @ planes[:, :3].T - planes[:, 3] <= 0, axis=1)
     assert inside_simple.sum() > 1000
     assert np.all(probe[inside_simple] @ full[:, :3].T - full[:, 3] <= 1e-9)
-    cfg = ProxyConfig(max_planes=20)
+    cfg = ProxyConfig(max_planes=20, closeup_max_planes=40)
     m, *_ = _case("Lift")
     scene = build_render_scene(m, cfg)
-    assert max(g.planes.shape[1] for g in scene.groups) <= max(20, cfg.cylinder_sides + 2)
+    assert max(g.planes.shape[1] for g in scene.groups) <= max(20, cfg.cylinder_sides + 2, 40)
+    # Only the hand under the eye-in-hand camera is close-up and gets the larger budget.
+    closeup = [
+        mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, int(g))
+        for grp in scene.groups
+        if grp.planes.shape[1] == 40
+        for g in np.asarray(grp.geom)
+    ]
+    assert closeup == ["gripper0_right_hand_visual"], closeup
 
 
 def test_analytic_box_scene_with_mjx_data():

@@ -9,8 +9,11 @@ Approximations (chosen so that depth stays within millimetres at robomimic's 84x
 - box and plane geoms are exact (a plane geom is a 1 mm thick slab under its surface);
 - cylinders are prisms whose faces are tangent to the true cylinder (`cylinder_sides`);
 - spheres, capsules, ellipsoids and meshes become the convex hull of surface points / mesh
-  vertices, simplified to at most `max_planes` planes by keeping a farthest-point subset of the
-  hull's vertices (an inner approximation whose error shrinks as `max_planes` grows);
+  vertices, simplified to at most `max_planes` planes by greedily keeping the hull vertices that
+  stick out farthest (an inner approximation whose error shrinks as `max_planes` grows);
+- a geom rigidly attached to a camera and seen by it from within `closeup_range` (the gripper
+  hand under an eye-in-hand camera, a few centimetres away and at grazing angles, where 1 mm of
+  hull error is a pixel row) gets up to `closeup_max_planes` planes;
 - a strongly concave mesh (the area-weighted mean gap between its hull and its surface exceeds
   `concavity_tolerance`: robosuite's robot pedestal, not the arm links) is cut through the middle
   of the worst piece's longest side, into at most `max_pieces` pieces, each its own hull;
@@ -21,7 +24,7 @@ Approximations (chosen so that depth stays within millimetres at robomimic's 84x
   are absent from depth but present in segmentation.
 
 Polytopes are grouped by plane count (boxes 6, prisms `cylinder_sides + 2`, hulls padded to
-`max_planes`) so that padded work stays small.
+`max_planes`, close-up hulls to `closeup_max_planes`) so that padded work stays small.
 """
 
 from __future__ import annotations
@@ -52,6 +55,10 @@ class ProxyConfig:
 
     geom_groups: tuple[int, ...] = (1, 2)  # robosuite renders groups 1 and 2 (base.py sets geomgroup[0]=0, MjvOption shows 0-2)
     max_planes: int = 48  # cap on a hull's planes (a few dozen per robot link keeps every link within ~2 mm)
+    # Measured on TwoArmTransport's eye-in-hand cameras: the hand hull needs 130-160 planes
+    # (~1 mm greedy error) before its silhouette edge lands on robosuite's pixel row.
+    closeup_max_planes: int = 192
+    closeup_range: float = 0.15  # metres from a rigidly attached camera within which a geom is close-up
     cylinder_sides: int = 24  # tangent prism: corners stick out r (1/cos(pi/24) - 1) = 0.9% of r
     sphere_points: int = 162  # surface samples for sphere / capsule / ellipsoid hulls
     min_extent: float = 1.5e-3  # geoms smaller than this (metres) are below a pixel at 84x84: dropped
@@ -131,20 +138,25 @@ def _hull_planes(points: np.ndarray) -> np.ndarray:
     return planes[np.sort(keep)]
 
 
-def _farthest_points(points: np.ndarray, k: int) -> np.ndarray:
-    chosen = [int(np.argmax(np.linalg.norm(points - points.mean(0), axis=1)))]
-    dist = np.linalg.norm(points - points[chosen[0]], axis=1)
-    for _ in range(k - 1):
-        nxt = int(np.argmax(dist))
-        chosen.append(nxt)
-        dist = np.minimum(dist, np.linalg.norm(points - points[nxt], axis=1))
-    return points[chosen]
+def _seed_tetrahedron(verts: np.ndarray) -> list[int]:
+    """Indices of 4 well-spread points of a full-dimensional set (qhull accepted it)."""
+    i0 = int(np.argmax(np.linalg.norm(verts - verts.mean(0), axis=1)))
+    i1 = int(np.argmax(np.linalg.norm(verts - verts[i0], axis=1)))
+    rel = verts - verts[i0]
+    axis = rel[i1] / np.linalg.norm(rel[i1])
+    i2 = int(np.argmax(np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)))
+    normal = np.cross(axis, rel[i2])
+    i3 = int(np.argmax(np.abs(rel @ normal)))
+    return [i0, i1, i2, i3]
 
 
 def simplified_hull_planes(points: np.ndarray, max_planes: int) -> tuple[np.ndarray, np.ndarray]:
     """(hull planes of `points`, at most `max_planes` of them, the full hull's vertices).
 
-    Too many planes: re-hull a farthest-point subset of the hull's vertices.
+    Too many planes: grow a hull of a subset of the hull's vertices greedily, each time adding
+    the vertex farthest outside the current one, until the next vertex would exceed
+    `max_planes`. The result lies inside the full hull (an inner approximation) and, unlike a
+    uniform subset, spends its planes where the error is largest.
     """
     points = np.asarray(points, np.float64)
     try:
@@ -155,12 +167,27 @@ def simplified_hull_planes(points: np.ndarray, max_planes: int) -> tuple[np.ndar
         hull = ConvexHull(points)
     verts = points[hull.vertices]
     planes = _hull_planes(verts)
-    k = len(verts)
-    while len(planes) > max_planes and k > 4:
-        # A hull of k points in general position has at most 2k - 4 faces.
-        k = min(k - 1, max(4, (max_planes + 4) // 2 if k > max_planes else k - 1))
-        planes = _hull_planes(_farthest_points(verts, k))
-    return planes, verts
+    if len(planes) <= max_planes:
+        return planes, verts
+    chosen = _seed_tetrahedron(verts)
+    best = _hull_planes(verts[chosen])
+    # Merged near-coplanar faces leave chosen vertices a hair outside: ignore that much.
+    tol = 1e-7 * float(np.ptp(verts, axis=0).max())
+    taken = np.zeros(len(verts), bool)
+    taken[chosen] = True
+    while True:
+        gap = np.max(verts @ best[:, :3].T - best[:, 3], axis=1)
+        gap[taken] = -np.inf
+        nxt = int(np.argmax(gap))
+        if gap[nxt] <= tol:
+            break
+        grown = _hull_planes(verts[chosen + [nxt]])
+        if len(grown) > max_planes:
+            break
+        chosen.append(nxt)
+        taken[nxt] = True
+        best = grown
+    return best, verts
 
 
 def _material_rgb(m: mujoco.MjModel, geom: int) -> np.ndarray:
@@ -292,11 +319,15 @@ def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConf
     m = mj_model
     if not isinstance(m, mujoco.MjModel):
         raise TypeError(f"build_render_scene expects a mujoco.MjModel, got {type(m).__name__}")
+    closeup = _closeup_test(m, config)
+    fine = dataclasses.replace(config, max_planes=max(config.max_planes, config.closeup_max_planes))
     candidates = []  # (geom, body, planes, surface points in the geom frame)
     for g in range(m.ngeom):
         if int(m.geom_group[g]) not in config.geom_groups or float(m.geom_rgba[g, 3]) <= 0.0:
             continue
         out = _geom_planes(m, g, config)
+        if out and closeup(g, np.concatenate([pts for _, pts in out])):
+            out = _geom_planes(m, g, fine)
         for planes, pts in out or ():
             if np.ptp(pts, axis=0).max() >= config.min_extent:
                 candidates.append((g, int(m.geom_bodyid[g]), planes, pts))
@@ -328,8 +359,12 @@ def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConf
 
     by_count: dict[tuple[bool, int], list] = {}
     for g, b, planes, pts in kept:
-        f = 6 if len(planes) <= 6 else (len(planes) if len(planes) == config.cylinder_sides + 2 else config.max_planes)
-        f = max(f, len(planes))
+        if len(planes) <= 6:
+            f = 6
+        elif len(planes) == config.cylinder_sides + 2:
+            f = len(planes)
+        else:
+            f = config.max_planes if len(planes) <= config.max_planes else fine.max_planes
         transparent = float(m.geom_rgba[g, 3]) < 1.0
         by_count.setdefault((transparent, f), []).append((g, b, planes, pts))
     groups = []
@@ -359,6 +394,37 @@ def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConf
         camera_names=names,
         ngeom=int(m.ngeom),
     )
+
+
+def _closeup_test(m: mujoco.MjModel, cfg: ProxyConfig):
+    """closeup(geom, points in the geom frame) -> bool: a rigidly attached fixed camera sees a
+    point of the geom within cfg.closeup_range.
+
+    Bodies with the same `body_weldid` move as one, so their relative poses at qpos0 hold in
+    every state. The view cone is that of a square image (half-diagonal angle) plus 5 degrees.
+    """
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_camlight(m, d)
+    cams = [c for c in range(m.ncam) if int(m.cam_mode[c]) == int(mujoco.mjtCamLight.mjCAMLIGHT_FIXED)]
+    weld = np.asarray(m.body_weldid)
+
+    def closeup(g: int, pts: np.ndarray) -> bool:
+        body = int(m.geom_bodyid[g])
+        world = pts @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g]
+        for c in cams:
+            if weld[int(m.cam_bodyid[c])] != weld[body]:
+                continue
+            rel = world - d.cam_xpos[c]
+            dist = np.linalg.norm(rel, axis=1)
+            forward = -d.cam_xmat[c].reshape(3, 3)[:, 2]  # MuJoCo cameras look down their -z
+            half = np.arctan(np.sqrt(2.0) * np.tan(np.deg2rad(m.cam_fovy[c]) / 2.0)) + np.deg2rad(5.0)
+            seen = (rel @ forward >= dist * np.cos(half)) & (dist <= cfg.closeup_range)
+            if seen.any():
+                return True
+        return False
+
+    return closeup
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
