@@ -237,11 +237,13 @@ def _reference_cast_f64(scene, poses, camera):
 
 
 def test_kernel_matches_float64_reference():
-    """The chunked, culled float32 kernel equals a brute-force float64 cast (also with pixel chunks)."""
+    """Both culls' float32 kernels equal a brute-force float64 cast ("view" with pixel chunks,
+    "tiles" with tiles that do not divide the image and a few pairs per loop step)."""
     m, _, scene, poses, _, _ = _case("Lift")
     cams = [camera_params(m, poses, c, 24, 32) for c in TASKS["Lift"][1]]
     batch = jax.tree.map(lambda *a: jnp.stack(a), *cams)
-    for cfg in (RenderConfig(planes_per_step=60, pixel_chunk=100),):
+    for cfg in (RenderConfig(cull="view", planes_per_step=60, pixel_chunk=100),
+                RenderConfig(cull="tiles", tile=7, step_tests=20_000)):
         _, depth, seg = jax.jit(lambda p: render_views(scene, p, batch, cfg))(poses)
         for c, cam in enumerate(cams):
             ref_depth, ref_body = _reference_cast_f64(scene, poses, cam)
@@ -249,6 +251,53 @@ def test_kernel_matches_float64_reference():
             np.testing.assert_allclose(np.asarray(depth[c])[hit], ref_depth[hit], rtol=1e-4, atol=1e-5)
             assert np.all(np.asarray(depth[c])[~hit] == scene.background_depth)
             assert (np.asarray(seg[c]) == ref_body).mean() > 0.995
+
+
+def _random_views(m, poses, n, size, seed):
+    """n cameras at random places around the workspace looking at random points on it."""
+    rng = np.random.default_rng(seed)
+    table = np.array([0.0, 0.0, 0.85])
+    eyes = table + rng.uniform([-1.2, -1.2, -0.3], [1.2, 1.2, 1.0], (n, 3))
+    targets = table + rng.uniform(-0.3, 0.3, (n, 3))
+    from gsrl_jax.camera import intrinsics_from_fovy, look_at
+    from gsrl_jax.types import Camera
+
+    w2c = jnp.stack([look_at(jnp.asarray(e, jnp.float32), jnp.asarray(t, jnp.float32)) for e, t in zip(eyes, targets)])
+    fovy = rng.uniform(30, 100, n)
+    K = jnp.stack([intrinsics_from_fovy(float(f), size[0], size[1]) for f in fovy]).astype(jnp.float32)
+    return Camera(K=K, world_to_cam=w2c.astype(jnp.float32), height=size[0], width=size[1])
+
+
+@pytest.mark.parametrize("task", ["Lift", "TwoArmTransport"])
+def test_tile_cull_equals_view_cull(task):
+    """The "tiles" cull renders what the "view" cull (every ray, every polytope) renders.
+
+    The task's own cameras plus random wide and narrow views; tile sizes that do not divide the
+    image; a small step budget so that the pair loop takes several steps and tiles' pairs are
+    split across steps. Transport adds transparent geoms (bin walls) and the close-up hands.
+    """
+    from gsrl_jax.sim.render import cull_stats
+
+    m, _, scene, poses, _, _ = _case(task)
+    own = [camera_params(m, poses, c, 30, 36) for c in TASKS[task][1]]
+    own = jax.tree.map(lambda *a: jnp.stack(a), *own)
+    views = _random_views(m, poses, 3, (30, 36), seed=len(task))
+    view_cfg = RenderConfig(cull="view")
+    for cams in (own, views):
+        ref = [np.asarray(a) for a in jax.jit(lambda p, c: render_views(scene, p, c, view_cfg))(poses, cams)]
+        assert (ref[2] >= 0).mean() > 0.3  # the views see the scene
+        for cfg in (RenderConfig(), RenderConfig(tile=7, step_tests=30_000)):
+            out = [np.asarray(a) for a in jax.jit(lambda p, c, cfg=cfg: render_views(scene, p, c, cfg))(poses, cams)]
+            np.testing.assert_allclose(out[1], ref[1], rtol=1e-6, atol=0)
+            np.testing.assert_array_equal(out[2], ref[2])
+            assert np.abs(out[0].astype(int) - ref[0]).max() <= 1
+    # The cull does real work: far fewer pairs than cameras x tiles x polytopes, and the small
+    # budget makes the loop run several steps for some group.
+    small = RenderConfig(tile=7, step_tests=30_000)
+    stats = jax.jit(lambda p: cull_stats(scene, p, own, small))(poses)
+    pairs, every = int(sum(stats["pairs"])), int(sum(stats["all_pairs"]))
+    assert 0 < pairs < 0.5 * every, (pairs, every)
+    assert max(int(s) for s in stats["steps"]) > 1
 
 
 _SINGLE: dict = {}

@@ -77,7 +77,9 @@ class PolytopeGroup:
     geom: jax.Array  # (G,) int32 model geom id (poses come from data.geom_xpos / geom_xmat)
     body: jax.Array  # (G,) int32 body id, the segmentation label
     rgb: jax.Array  # (G, 3) float32 base colour in [0, 1]
-    radius: jax.Array  # (G,) float32 bounding-sphere radius about the geom origin
+    center: jax.Array  # (G, 3) float32 bounding-sphere centre in the geom frame (the points' box centre)
+    radius: jax.Array  # (G,) float32 bounding-sphere radius about `center`
+    half: jax.Array  # (G, 3) float32 half-extents of the bounding box about `center`, geom axes
     alpha: jax.Array  # (G,) float32 opacity, geom rgba[3]
     # MuJoCo's OpenGL renderer leaves geoms with alpha < 1 out of the depth buffer (robosuite's
     # depth sees through TwoArmTransport's bin walls and lid) but draws them in segmentation.
@@ -377,7 +379,12 @@ def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConf
                 geom=jnp.asarray([g for g, *_ in items], jnp.int32),
                 body=jnp.asarray([b for _, b, *_ in items], jnp.int32),
                 rgb=jnp.asarray(np.stack([_material_rgb(m, g) for g, *_ in items]), jnp.float32),
-                radius=jnp.asarray([np.linalg.norm(pts, axis=1).max() for *_, pts in items], jnp.float32),
+                center=jnp.asarray(np.stack([_box_center(pts) for *_, pts in items]), jnp.float32),
+                # float32 rounding of centre and planes must not let a polytope poke out of its sphere
+                radius=jnp.asarray([np.linalg.norm(pts - _box_center(pts), axis=1).max() * (1 + 1e-5) + 1e-6
+                                    for *_, pts in items], jnp.float32),
+                half=jnp.asarray(np.stack([0.5 * np.ptp(pts, axis=0) * (1 + 1e-5) + 1e-6 for *_, pts in items]),
+                                 jnp.float32),
                 alpha=jnp.asarray([float(m.geom_rgba[g, 3]) for g, *_ in items], jnp.float32),
                 transparent=transparent,
             )
@@ -425,6 +432,10 @@ def _closeup_test(m: mujoco.MjModel, cfg: ProxyConfig):
         return False
 
     return closeup
+
+
+def _box_center(pts: np.ndarray) -> np.ndarray:
+    return 0.5 * (pts.min(0) + pts.max(0))
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:

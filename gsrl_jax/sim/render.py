@@ -9,13 +9,22 @@ near clip. The nearest hit over polytopes gives depth, the body id and the colou
 of the entry plane gives Lambert shading. A camera inside a polytope sees out of it, as
 MuJoCo's back-face-culled OpenGL renderer does.
 
-Memory is bounded: a `lax.scan` over chunks of polytopes keeps only the running nearest hit
-per pixel; the largest intermediate is (cameras x pixels x `planes_per_step`) per env, which
-XLA may fuse into the per-polytope reductions (on GPU), so no [envs x pixels x polytopes] array
-exists; `pixel_chunk` additionally splits the pixels.
-Polytopes whose bounding sphere lies wholly behind the camera or outside its view are masked
-out; the mask does not skip arithmetic (under vmap every lane computes every polytope), so the
-cost is (pixels x planes) per frame, and a per-tile cull is the next step if speed demands it.
+Culling ("tiles", the default). The image is cut into `tile` x `tile` pixel tiles. A tile's
+rays lie in a pyramid of four planes through the camera; a polytope whose bounding box or
+bounding sphere lies wholly outside one of them, or wholly before the near clip, cannot be hit
+from that tile. The visible (camera, tile, polytope) pairs of each polytope group are compacted
+into a fixed-size list and cast in steps of `step_tests` ray-plane tests inside a
+`lax.while_loop`, which stops when the list is used up; hits land in their tiles by scatter-min.
+Work thus follows the visible pairs (4-20% of cameras x tiles x polytopes per group in robosuite's
+scenes), shapes stay static (the list has room for every pair, so nothing overflows), and the
+largest intermediate is `step_tests` values per env, so no [envs x pixels x polytopes] array
+exists. Under vmap the loop runs as long as the env with the most pairs needs. Ties in depth go
+to the lowest polytope index, as in the scan below, so both culls give the same images.
+
+"view" (the reference path): a `lax.scan` over chunks of polytopes keeps the running nearest
+hit per pixel; polytopes whose bounding sphere lies outside the whole view are masked, which
+skips no arithmetic, so the cost is (pixels x planes) per frame; the largest intermediate is
+(cameras x pixels x `planes_per_step`) per env, and `pixel_chunk` can split the pixels.
 
 Image orientation. Row 0 is the TOP of the image (the `gsrl_jax.types` convention), which is
 what robomimic's policies and datasets see: robosuite 1.5 defaults to
@@ -54,9 +63,24 @@ class RenderConfig:
     diffuse: float = 0.5  # times max(0, n . light)
     headlight: float = 0.25  # times |n . view|: faces turned from the light still read
     background_rgb: tuple[int, int, int] = (0, 0, 0)
-    planes_per_step: int = 192  # planes unrolled into one fused scan step (polytopes = this // planes each)
-    pixel_chunk: int | None = None  # pixels per map step (None: all pixels at once)
+    # "tiles": each pixel tile casts only against the polytopes whose bounds may meet its
+    # pyramid of rays (exact: the same depth and labels as "view"). "view": every ray tests
+    # every polytope, masked by whether the whole view may see it (the mask skips no arithmetic).
+    cull: str = "tiles"
+    tile: int = 8  # "tiles": tile side in pixels (CPU, Lift 84x84: 8 and 12 alike, 16 slower)
+    # "tiles": ray-plane tests per loop step and group; bounds memory, and the last step of a
+    # group is padded to it (CPU, Lift 84x84: 2**17-2**18 alike, 2**21 2x slower).
+    step_tests: int = 1 << 18
+    planes_per_step: int = 192  # "view": planes per fused scan step (polytopes = this // planes each)
+    pixel_chunk: int | None = None  # "view": pixels per map step (None: all pixels at once)
     opengl_rows: bool = False  # True: rows bottom-to-top, as robosuite's raw "opengl" images
+
+    def __post_init__(self):
+        if self.cull not in ("tiles", "view"):
+            raise ValueError(f"RenderConfig.cull must be 'tiles' or 'view', got {self.cull!r}")
+        for name in ("tile", "step_tests", "planes_per_step"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"RenderConfig.{name} must be >= 1, got {getattr(self, name)}")
 
 
 @struct.dataclass
@@ -148,8 +172,8 @@ def _world_planes(scene: RenderScene, data):
         pos = jnp.asarray(data.geom_xpos, jnp.float32)[grp.geom]  # (G, 3)
         n = jnp.einsum("gij,gfj->gfi", rot, grp.planes[..., :3])
         d = grp.planes[..., 3] + jnp.einsum("gfi,gi->gf", n, pos)
-        center = pos
-        out.append((n, d, center, grp))
+        center = pos + jnp.einsum("gij,gj->gi", rot, grp.center)
+        out.append((n, d, center, rot, grp))
     return out
 
 
@@ -217,6 +241,223 @@ def _nearest_hits(n_c, d_c, visible, rays, near, planes_per_step):
     return t, g, f
 
 
+def _merge(best, new):
+    """Nearest of two (t, g, f) hit sets; ties keep `best` (the earlier group)."""
+    if best is None:
+        return new
+    closer = new[0] < best[0]
+    return tuple(jnp.where(closer, a, b) for a, b in zip(new, best))
+
+
+def _no_hits(shape):
+    return jnp.full(shape, jnp.inf), jnp.full(shape, -1, jnp.int32), jnp.zeros(shape, jnp.int32)
+
+
+def _view_visible(c_cam, radius, half_angle, near):
+    """(C, G) mask: the bounding sphere meets the cone of all the view's rays, past the near clip."""
+    dist = jnp.linalg.norm(c_cam, axis=-1)
+    # A sphere meets a cone iff its centre's angle off the axis, less the cone's half-angle, is
+    # at most asin(r / dist).
+    off_axis = jnp.arccos(jnp.clip(c_cam[..., 2] / jnp.maximum(dist, 1e-9), -1.0, 1.0))
+    reach = jnp.arcsin(jnp.clip(radius / jnp.maximum(dist, 1e-9), 0.0, 1.0))
+    return ((dist <= radius) | (off_axis - half_angle[:, None] <= reach)) & (c_cam[..., 2] + radius > near)
+
+
+def _cast_view(scene, n_all, rays, config, offsets):
+    """The "view" cull: every ray against every polytope of the view, in scanned chunks."""
+    C, P = rays.shape[:2]
+    half_angle = jnp.arctan(jnp.max(jnp.linalg.norm(rays, axis=-1), axis=-1))  # (C,)
+
+    def cast_set(rays_part, transparent):
+        best = None
+        for i, ((n_c, d_c, c_cam, _, _), grp) in enumerate(zip(n_all, scene.groups)):
+            if grp.transparent != transparent:
+                continue
+            vis = _view_visible(c_cam, grp.radius[None], half_angle, scene.near_depth)
+            t, g, f = _nearest_hits(n_c, d_c, vis, rays_part, scene.near_depth, config.planes_per_step)
+            best = _merge(best, (t, jnp.where(g >= 0, g + offsets[i], -1), f))
+        return _no_hits(rays_part.shape[:2]) if best is None else best
+
+    def cast(rays_part):
+        return cast_set(rays_part, False) + cast_set(rays_part, True)
+
+    chunk = config.pixel_chunk
+    if chunk is None or chunk >= P:
+        return cast(rays)
+    pad = (-P) % chunk
+    rays_p = jnp.concatenate([rays, jnp.zeros((C, pad, 2), rays.dtype)], 1)
+    parts = jnp.moveaxis(rays_p.reshape(C, -1, chunk, 2), 1, 0)
+    hits = jax.lax.map(cast, parts)
+    return tuple(jnp.moveaxis(a, 0, 1).reshape(C, -1)[:, :P] for a in hits)
+
+
+def _tile_layout(H: int, W: int, tile: int):
+    """Static pixel indices (T, Q) of each tile (edge pixels repeated to fill the border tiles)."""
+    th, tw = -(-H // tile), -(-W // tile)
+    rows = np.minimum(np.arange(th * tile), H - 1)
+    cols = np.minimum(np.arange(tw * tile), W - 1)
+    flat = rows[:, None] * W + cols[None, :]  # (th*tile, tw*tile) flat pixel index
+    return flat.reshape(th, tile, tw, tile).transpose(0, 2, 1, 3).reshape(th * tw, tile * tile)
+
+
+# Widening of each tile's ray bounds (x, y at depth 1): float32 rounding is ~1e-7 there.
+_RAY_MARGIN = 1e-5
+
+
+def _tile_visible(c_cam, box_axes, half, radius, lo, hi, near):
+    """(C, T, G) mask: polytope g may be hit by a ray of tile t (conservative).
+
+    A tile's rays (x, y, 1) lie in the pyramid lo <= (x, y) <= hi, the intersection of four
+    half-spaces n . p >= 0 through the camera, n = +-(e_u - b e_z) for u in {x, y} and b its
+    bound. The polytope lies in its bounding box and in its bounding sphere, so its largest
+    n . p is at most the centre's value plus the smaller of their support radii; if that is
+    negative for any side, no ray of the tile meets it. Its depth must also pass the near clip
+    somewhere. Written elementwise so that XLA fuses it into the reductions.
+    """
+    az = box_axes[:, None, :, 2, :]  # (C, 1, G, 3) z components of the box axes
+    cz = c_cam[:, None, :, 2]  # (C, 1, G)
+    ok = None
+    for u in (0, 1):
+        au = box_axes[:, None, :, u, :]
+        cu = c_cam[:, None, :, u]
+        for sign, bound in ((1.0, lo[..., u]), (-1.0, hi[..., u])):
+            b = bound[..., None]  # (C, T, 1)
+            box = jnp.sum(jnp.abs(au - b[..., None] * az) * half, axis=-1)
+            ball = jnp.sqrt(1.0 + b * b) * radius
+            side = sign * (cu - b * cz) + jnp.minimum(box, ball) >= 0
+            ok = side if ok is None else ok & side
+    z_far = c_cam[..., 2] + jnp.minimum(jnp.sum(jnp.abs(box_axes[:, :, 2, :]) * half, -1), radius)
+    return ok & (z_far > near)[:, None]
+
+
+def _pairs_per_step(C: int, T: int, Q: int, G: int, F: int, step_tests: int) -> int:
+    return max(1, min(C * T * G, step_tests // (Q * F)))
+
+
+def _pair_nearest_hits(n_c, d_c, vis, rays_t, near, step_tests):
+    """Nearest hit per pixel, testing each tile's pixels against its visible polytopes only.
+
+    n_c (C, G, F, 3), d_c (C, G, F) camera-frame planes; vis (C, T, G) from `_tile_visible`;
+    rays_t (C, T, Q, 2) the tiles' pixels. The visible (camera, tile, polytope) pairs are
+    compacted into a fixed-size list (`jnp.nonzero` with size C*T*G) and a while loop casts
+    S = step_tests // (Q F) pairs per step until the list is used up, so the work follows the
+    number of visible pairs, not tiles x polytopes; under vmap the loop runs for the env with
+    the most pairs. Per step the largest value set is S x Q x F (fused into the reductions where
+    XLA can), and hits land in the tiles by scatter-min. Among equally near hits the lowest
+    polytope index wins, as in `_nearest_hits`' ordered scan, so both give the same result.
+    Returns depth (C, T, Q) (inf: no hit), group-local polytope index (-1: none), entry face.
+    """
+    C, G, F, _ = n_c.shape
+    T, Q = rays_t.shape[1:3]
+    S = _pairs_per_step(C, T, Q, G, F, step_tests)
+    total = C * T * G
+    count = jnp.sum(vis, dtype=jnp.int32)
+    (pairs,) = jnp.nonzero(vis.reshape(-1), size=total + (-total) % S, fill_value=0)
+    pairs = pairs.astype(jnp.int32)
+    rays_f = rays_t.reshape(C * T, Q, 2)
+    n_f = n_c.reshape(C * G, F, 3)
+    d_f = d_c.reshape(C * G, F)
+
+    def body(state):
+        s, best_t, best_g, best_f = state
+        pair = jax.lax.dynamic_slice_in_dim(pairs, s * S, S)  # (S,) flat (camera, tile, polytope)
+        valid = s * S + jnp.arange(S) < count
+        tile = pair // G  # camera * T + tile
+        local = pair % G
+        poly = (pair // (T * G)) * G + local  # camera * G + polytope
+        n = n_f[poly][:, None]  # (S, 1, F, 3)
+        d = d_f[poly][:, None]  # (S, 1, F)
+        r = rays_f[tile]  # (S, Q, 2)
+        den = n[..., 0] * r[..., 0:1] + n[..., 1] * r[..., 1:2] + n[..., 2]  # (S, Q, F)
+        t = d / den
+        entry = jnp.where(den < 0, t, -jnp.inf)
+        exit_ = jnp.where(den > 0, t, jnp.inf)
+        outside = (den == 0) & (d < 0)
+        t_in = jnp.max(entry, axis=-1)  # (S, Q)
+        f_in = jnp.argmax(entry, axis=-1).astype(jnp.int32)
+        t_out = jnp.min(exit_, axis=-1)
+        hit = (t_in <= t_out) & (t_in > near) & ~jnp.any(outside, axis=-1) & valid[:, None]
+        t_hit = jnp.where(hit, t_in, jnp.inf)
+        # Nearest per pixel among this step's pairs, then the lowest index among ties, then its face.
+        step_t = jnp.full((C * T, Q), jnp.inf).at[tile].min(t_hit)
+        tie = hit & (t_hit == step_t[tile])
+        step_g = jnp.full((C * T, Q), G, jnp.int32).at[tile].min(jnp.where(tie, local[:, None], G))
+        own = tie & (local[:, None] == step_g[tile])
+        step_f = jnp.zeros((C * T, Q), jnp.int32).at[tile].max(jnp.where(own, f_in, 0))
+        step_t, step_g, step_f = (a.reshape(C, T, Q) for a in (step_t, step_g, step_f))
+        closer = (step_g < G) & ((step_t < best_t) | ((step_t == best_t) & (step_g < best_g)))
+        return (
+            s + 1,
+            jnp.where(closer, step_t, best_t),
+            jnp.where(closer, step_g, best_g),
+            jnp.where(closer, step_f, best_f),
+        )
+
+    init = (jnp.int32(0),) + _no_hits((C, T, Q))
+    _, t, g, f = jax.lax.while_loop(lambda st: st[0] * S < count, body, init)
+    return t, g, f
+
+
+def _tiles(rays, H: int, W: int, tile: int):
+    """Static tile layout (T, Q), the tiles' rays (C, T, Q, 2) and their bounds lo, hi (C, T, 2)."""
+    layout = _tile_layout(H, W, tile)
+    rays_t = rays[:, layout]
+    # Ray bounds at depth 1, widened to cover float32 rounding of the side planes.
+    return layout, rays_t, jnp.min(rays_t, axis=2) - _RAY_MARGIN, jnp.max(rays_t, axis=2) + _RAY_MARGIN
+
+
+def _cast_tiles(scene, n_all, rays, H, W, config, offsets):
+    """The "tiles" cull: each tile casts against the polytopes its pyramid of rays may meet."""
+    C, P = rays.shape[:2]
+    layout, rays_t, lo, hi = _tiles(rays, H, W, config.tile)
+
+    def cast_set(transparent):
+        best = None
+        for i, ((n_c, d_c, c_cam, box_axes, _), grp) in enumerate(zip(n_all, scene.groups)):
+            if grp.transparent != transparent:
+                continue
+            vis = _tile_visible(c_cam, box_axes, grp.half, grp.radius, lo, hi, scene.near_depth)
+            t, g, f = _pair_nearest_hits(n_c, d_c, vis, rays_t, scene.near_depth, config.step_tests)
+            best = _merge(best, (t, jnp.where(g >= 0, g + offsets[i], -1), f))
+        return _no_hits(rays_t.shape[:3]) if best is None else best
+
+    hits = cast_set(False) + cast_set(True)
+    # Back to (C, P): each pixel's first place in the tiles (border repeats dropped).
+    first = np.full(P, -1)
+    flat = layout.reshape(-1)
+    first[flat[::-1]] = np.arange(flat.size)[::-1]
+    return tuple(a.reshape(C, -1)[:, first] for a in hits)
+
+
+def _camera_geometry(scene: RenderScene, data, cams: Camera):
+    """Pixel rays (C, P, 2) at depth 1, world-to-camera rotations (C, 3, 3), and per group the
+    camera-frame planes n (C, G, F, 3), d (C, G, F), bound centres (C, G, 3), box axes
+    (C, G, 3, 3) and world-frame normals padded to the largest plane count."""
+    H, W = cams.height, cams.width
+    uv = pixel_centers(H, W, jnp.float32).reshape(-1, 2)  # (P, 2)
+    k_inv = jnp.linalg.inv(cams.K.astype(jnp.float32))  # (C, 3, 3)
+    homog = jnp.concatenate([uv, jnp.ones_like(uv[:, :1])], -1)
+    dirs = jnp.einsum("cij,pj->cpi", k_inv, homog)
+    rays = dirs[..., :2] / dirs[..., 2:]  # (C, P, 2) camera-frame (x, y) at depth 1
+    rot = cams.world_to_cam[:, :3, :3].astype(jnp.float32)
+    trans = cams.world_to_cam[:, :3, 3].astype(jnp.float32)
+    groups = _world_planes(scene, data)
+    fmax = max(g[0].shape[1] for g in groups)
+    n_all = []
+    for n_w, d_w, center, geom_rot, grp in groups:
+        n_c = jnp.einsum("cij,gfj->cgfi", rot, n_w)  # (C, G, F, 3)
+        d_c = d_w[None] + jnp.einsum("cgfi,ci->cgf", n_c, trans)
+        c_cam = jnp.einsum("cij,gj->cgi", rot, center) + trans[:, None]  # bound centres, camera frame
+        box_axes = jnp.einsum("cij,gjk->cgik", rot, geom_rot)  # columns: box axes, camera frame
+        pad_f = fmax - n_c.shape[2]
+        if pad_f:  # same plane count everywhere for the final normal gather only
+            n_pad = jnp.concatenate([n_w, jnp.zeros(n_w.shape[:1] + (pad_f, 3), n_w.dtype)], 1)
+        else:
+            n_pad = n_w
+        n_all.append((n_c, d_c, c_cam, box_axes, n_pad))
+    return rays, rot, n_all
+
+
 def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = RenderConfig()):
     """Render a batch of C cameras of one state.
 
@@ -229,74 +470,17 @@ def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = 
         raise ValueError(f"render_views expects a batch of cameras with K of shape (C, 3, 3), got {cams.K.shape}")
     H, W = cams.height, cams.width
     C = cams.K.shape[0]
-    uv = pixel_centers(H, W, jnp.float32).reshape(-1, 2)  # (P, 2)
-    k_inv = jnp.linalg.inv(cams.K.astype(jnp.float32))  # (C, 3, 3)
-    homog = jnp.concatenate([uv, jnp.ones_like(uv[:, :1])], -1)
-    dirs = jnp.einsum("cij,pj->cpi", k_inv, homog)
-    rays = dirs[..., :2] / dirs[..., 2:]  # (C, P, 2) camera-frame (x, y) at depth 1
-    rot = cams.world_to_cam[:, :3, :3].astype(jnp.float32)
-    trans = cams.world_to_cam[:, :3, 3].astype(jnp.float32)
-    # Half-angle of the cone holding every pixel ray, for view culling of bounding spheres.
-    half_angle = jnp.arctan(jnp.max(jnp.linalg.norm(rays, axis=-1), axis=-1))  # (C,)
-
-    groups = _world_planes(scene, data)
-    n_all, rgb_all, body_all = [], [], []
-    fmax = max(g[0].shape[1] for g in groups)
-    for n_w, d_w, center, grp in groups:
-        n_c = jnp.einsum("cij,gfj->cgfi", rot, n_w)  # (C, G, F, 3)
-        d_c = d_w[None] + jnp.einsum("cgfi,ci->cgf", n_c, trans)
-        c_cam = jnp.einsum("cij,gj->cgi", rot, center) + trans[:, None]  # sphere centres, camera frame
-        dist = jnp.linalg.norm(c_cam, axis=-1)
-        r = grp.radius[None]
-        # A sphere meets the cone of pixel rays iff its centre's angle off the axis, less the
-        # cone's half-angle, is at most asin(r / dist); it must also reach past the near clip.
-        off_axis = jnp.arccos(jnp.clip(c_cam[..., 2] / jnp.maximum(dist, 1e-9), -1.0, 1.0))
-        reach = jnp.arcsin(jnp.clip(r / jnp.maximum(dist, 1e-9), 0.0, 1.0))
-        vis = ((dist <= r) | (off_axis - half_angle[:, None] <= reach)) & (c_cam[..., 2] + r > scene.near_depth)
-        pad_f = fmax - n_c.shape[2]
-        if pad_f:  # same plane count everywhere for the final normal gather only
-            n_pad = jnp.concatenate([n_w, jnp.zeros(n_w.shape[:1] + (pad_f, 3), n_w.dtype)], 1)
-        else:
-            n_pad = n_w
-        n_all.append((n_c, d_c, vis, n_pad))
-        rgb_all.append(grp.rgb)
-        body_all.append(grp.body)
-
-    offsets = np.cumsum([0] + [int(grp.geom.shape[0]) for grp in scene.groups])
-
-    def cast_set(rays_part, transparent):
-        best = None
-        for i, ((n_c, d_c, vis, _), grp) in enumerate(zip(n_all, scene.groups)):
-            if grp.transparent != transparent:
-                continue
-            t, g, f = _nearest_hits(n_c, d_c, vis, rays_part, scene.near_depth, config.planes_per_step)
-            g = jnp.where(g >= 0, g + int(offsets[i]), -1)
-            if best is None:
-                best = (t, g, f)
-            else:
-                closer = t < best[0]
-                best = tuple(jnp.where(closer, a, b) for a, b in zip((t, g, f), best))
-        if best is None:  # no polytope of this kind
-            shape = rays_part.shape[:2]
-            best = (jnp.full(shape, jnp.inf), jnp.full(shape, -1, jnp.int32), jnp.zeros(shape, jnp.int32))
-        return best
-
-    def cast(rays_part):
-        return cast_set(rays_part, False) + cast_set(rays_part, True)
-
-    P = rays.shape[1]
-    chunk = config.pixel_chunk
-    if chunk is None or chunk >= P:
-        hits = cast(rays)
+    rays, rot, n_all = _camera_geometry(scene, data, cams)
+    rgb_all = [grp.rgb for grp in scene.groups]
+    body_all = [grp.body for grp in scene.groups]
+    offsets = [int(o) for o in np.cumsum([0] + [int(grp.geom.shape[0]) for grp in scene.groups])]
+    if config.cull == "tiles":
+        hits = _cast_tiles(scene, n_all, rays, H, W, config, offsets)
     else:
-        pad = (-P) % chunk
-        rays_p = jnp.concatenate([rays, jnp.zeros((C, pad, 2), rays.dtype)], 1)
-        parts = jnp.moveaxis(rays_p.reshape(C, -1, chunk, 2), 1, 0)
-        hits = jax.lax.map(cast, parts)
-        hits = tuple(jnp.moveaxis(a, 0, 1).reshape(C, -1)[:, :P] for a in hits)
+        hits = _cast_view(scene, n_all, rays, config, offsets)
     t, g, f, t_tr, g_tr, f_tr = hits
 
-    normals_w = jnp.concatenate([n for *_, n in n_all], 0)  # (Gtot, Fmax, 3)
+    normals_w = jnp.concatenate([a[-1] for a in n_all], 0)  # (Gtot, Fmax, 3)
     rgb_tab = jnp.concatenate(rgb_all, 0)
     body_tab = jnp.concatenate(body_all, 0)
     alpha_tab = jnp.concatenate([grp.alpha for grp in scene.groups], 0)
@@ -350,3 +534,24 @@ def render_cameras(
     cams = [camera_from_pose(data.cam_xpos[i], data.cam_xmat[i], scene.cam_fovy[i], height, width) for i in ids]
     batch = jax.tree.map(lambda *a: jnp.stack(a), *cams)
     return render_views(scene, data, batch, config)
+
+
+def cull_stats(scene: RenderScene, data, cams: Camera, config: RenderConfig = RenderConfig()) -> dict:
+    """Work of the "tiles" cull for one state, per polytope group (vmappable over `data`).
+
+    Returns {"planes", "polytopes", "pairs_per_step": static ints per group; "pairs": visible
+    (camera, tile, polytope) pairs; "steps": loop steps; "all_pairs": cameras x tiles x
+    polytopes, what the "view" cull tests}.
+    """
+    rays, _, n_all = _camera_geometry(scene, data, cams)
+    _, rays_t, lo, hi = _tiles(rays, cams.height, cams.width, config.tile)
+    C, T, Q = rays_t.shape[:3]
+    out = {"planes": [], "polytopes": [], "pairs_per_step": [], "pairs": [], "steps": [], "all_pairs": []}
+    for (n_c, _, c_cam, box_axes, _), grp in zip(n_all, scene.groups):
+        G, F = n_c.shape[1:3]
+        S = _pairs_per_step(C, T, Q, G, F, config.step_tests)
+        count = jnp.sum(_tile_visible(c_cam, box_axes, grp.half, grp.radius, lo, hi, scene.near_depth))
+        for key, val in (("planes", F), ("polytopes", G), ("pairs_per_step", S), ("pairs", count),
+                         ("steps", -(-count // S)), ("all_pairs", C * T * G)):
+            out[key].append(val)
+    return out
