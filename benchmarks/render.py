@@ -2,6 +2,11 @@
 
     python benchmarks/render.py --quick --out /tmp/render.json            # tiny CPU run
     python benchmarks/render.py --out render.json                         # GPU: 84/128 px, B 64/256/1024
+    python benchmarks/render.py --cull tiles,view --sizes 84 --batches 4  # new cull beside the old one
+
+The default is RenderConfig()'s "tiles" cull; `--cull view` adds the reference path (every ray
+against every polytope, `--planes-per-step` per scan step). Each run prints its settings and
+the cull's work for the batch (visible (camera, tile, polytope) pairs and loop steps per group).
 
 The scene and the batched poses come from robosuite (mj_forward on perturbed arm poses). Where
 robosuite is not installed, pass `--scene-file` written earlier by `--save-scene` on a machine
@@ -28,7 +33,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gsrl_jax.io_utils import atomic_path  # noqa: E402
-from gsrl_jax.sim.render import Poses, RenderConfig, render_cameras  # noqa: E402
+from gsrl_jax.sim.render import Poses, RenderConfig, camera_id, camera_from_pose, cull_stats, render_cameras  # noqa: E402
 
 TASK_ROBOTS = {"Lift": "Panda", "PickPlaceCan": "Panda", "NutAssemblySquare": "Panda", "TwoArmTransport": ["Panda", "Panda"]}
 
@@ -108,14 +113,36 @@ def _bench(scene, poses_np, cameras, batch, size, config, iters):
         "batch": batch,
         "cameras": len(cameras),
         "size": size,
-        "planes_per_step": config.planes_per_step,
-        "pixel_chunk": config.pixel_chunk,
+        **_settings(config),
+        **({"cull_work": _cull_work(scene, poses, cameras, size, config)} if config.cull == "tiles" else {}),
         "ms_per_call": 1e3 * dt,
         "camera_frames_per_s": batch * len(cameras) / dt,
         "compile_s": compile_s,
         "temp_bytes": temp,
         "peak_bytes_in_use_so_far": stats.get("peak_bytes_in_use"),
     }
+
+
+def _settings(config):
+    keys = ("cull", "tile", "step_tests") if config.cull == "tiles" else ("cull", "planes_per_step", "pixel_chunk")
+    return {k: getattr(config, k) for k in keys}
+
+
+def _cull_work(scene, poses, cameras, size, config):
+    """Per polytope group: planes, polytopes, pairs per step, mean / max visible pairs, max steps."""
+
+    def one(p):
+        cams = [camera_from_pose(p.cam_xpos[i], p.cam_xmat[i], scene.cam_fovy[i], size, size)
+                for i in (camera_id(scene, c) for c in cameras)]
+        return cull_stats(scene, p, jax.tree.map(lambda *a: jnp.stack(a), *cams), config)
+
+    st = jax.jit(jax.vmap(one))(poses)
+    return [
+        {**{k: int(np.max(st[k][g])) for k in ("planes", "polytopes", "pairs_per_step", "all_pairs")},
+         "pairs_mean": float(np.mean(st["pairs"][g])), "pairs_max": int(np.max(st["pairs"][g])),
+         "steps_max": int(np.max(st["steps"][g]))}
+        for g in range(len(st["planes"]))
+    ]
 
 
 def main(argv=None):
@@ -126,8 +153,11 @@ def main(argv=None):
     ap.add_argument("--cameras", default="agentview,robot0_eye_in_hand")
     ap.add_argument("--sizes", default="84,128")
     ap.add_argument("--batches", default="64,256,1024")
-    ap.add_argument("--planes-per-step", default="192", help="comma list of RenderConfig.planes_per_step to try")
-    ap.add_argument("--pixel-chunk", type=int, default=None)
+    ap.add_argument("--cull", default="tiles", help="comma list of RenderConfig.cull: tiles (default), view")
+    ap.add_argument("--tile", type=int, default=RenderConfig.tile, help="RenderConfig.tile (tiles cull)")
+    ap.add_argument("--step-tests", type=int, default=RenderConfig.step_tests, help="RenderConfig.step_tests (tiles)")
+    ap.add_argument("--planes-per-step", default="192", help="comma list of RenderConfig.planes_per_step (view cull)")
+    ap.add_argument("--pixel-chunk", type=int, default=None, help="RenderConfig.pixel_chunk (view cull)")
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--robosuite-frames", type=int, default=20)
     ap.add_argument("--scene-file", default=None, help="pickled (scene, poses) from --save-scene")
@@ -137,9 +167,19 @@ def main(argv=None):
     sizes = [int(s) for s in args.sizes.split(",")]
     batches = [int(b) for b in args.batches.split(",")]
     chunks = [int(c) for c in args.planes_per_step.split(",")]
+    culls = args.cull.split(",")
     iters = args.iters
     if args.quick:
         sizes, batches, chunks, iters, args.robosuite_frames = [24], [2], chunks[:1], 1, 2
+    configs = []
+    for cull in culls:
+        if cull == "tiles":
+            configs.append(RenderConfig(cull="tiles", tile=args.tile, step_tests=args.step_tests))
+        elif cull == "view":
+            configs += [RenderConfig(cull="view", planes_per_step=c, pixel_chunk=args.pixel_chunk) for c in chunks]
+        else:
+            ap.error(f"--cull takes tiles and/or view, got {cull!r}")
+    print("settings:", json.dumps([_settings(c) for c in configs]), flush=True)
 
     result = {
         "task": args.task,
@@ -168,14 +208,14 @@ def main(argv=None):
     result["scene"] = {"polytopes": scene.num_polytopes, "planes": scene.num_planes,
                        "groups": [list(map(int, g.planes.shape)) for g in scene.groups]}
     runs = []
+    result["settings"] = [_settings(c) for c in configs]
     for size in sizes:
         for batch in batches:
-            for chunk in chunks:
-                cfg = RenderConfig(planes_per_step=chunk, pixel_chunk=args.pixel_chunk)
+            for cfg in configs:
                 try:
                     r = _bench(scene, poses, cameras, batch, size, cfg, iters)
                 except Exception as e:  # e.g. out of memory: record and go on
-                    r = {"batch": batch, "size": size, "planes_per_step": chunk, "error": repr(e)[:500]}
+                    r = {"batch": batch, "size": size, **_settings(cfg), "error": repr(e)[:500]}
                 print(json.dumps(r), flush=True)
                 runs.append(r)
     result["runs"] = runs
