@@ -63,7 +63,7 @@ class ProxyConfig:
     sphere_points: int = 162  # surface samples for sphere / capsule / ellipsoid hulls
     min_extent: float = 1.5e-3  # geoms smaller than this (metres) are below a pixel at 84x84: dropped
     concavity_tolerance: float = 0.012  # mean gap (m) between a mesh's hull and its surface that triggers a cut
-    max_pieces: int = 8  # convex pieces per mesh at most
+    max_pieces: int = 16  # convex pieces per mesh at most (the pedestal: 8 -> 16 pieces cut its overhang seen from Transport's hand cameras by ~15%)
     contain_tolerance: float = 2e-3  # metres a geom may stick out of a same-body polytope and still be dropped
     plane_slab: float = 1e-3  # thickness (metres) of the slab standing in for a plane geom
     infinite_plane_half: float = 50.0  # half-size used for a plane geom with size 0 (infinite)
