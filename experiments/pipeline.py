@@ -99,9 +99,11 @@ def ensure_dataset(args, preset: Preset, size: int) -> Path:
         return args.dataset
     from gsrl_jax.data.generate import GenerateConfig, generate
 
-    path = args.out / "cache" / "datasets" / f"{args.task}_{preset.num_demos}demos_{size}px_seed{args.seed}.hdf5"
+    tag = "" if preset.demo_horizon is None else f"_h{preset.demo_horizon}"
+    path = args.out / "cache" / "datasets" / f"{args.task}_{preset.num_demos}demos_{size}px{tag}_seed{args.seed}.hdf5"
     stats = generate(GenerateConfig(task=args.task, num_demos=preset.num_demos, image_size=size,
-                                    batch_size=preset.demo_batch_size, seed=args.seed), path)
+                                    batch_size=preset.demo_batch_size, seed=args.seed,
+                                    horizon=preset.demo_horizon), path)
     print(f"[run] dataset {path} ({json.dumps({k: v for k, v in stats.items() if k != 'path'})})", flush=True)
     return path
 

@@ -14,6 +14,10 @@ class Preset:
     name: str
     num_demos: int  # kept successful demos (paper / robomimic PH: 200)
     demo_batch_size: int  # expert episodes rolled out together (vmapped) per generation batch
+    # Max control steps of an expert episode; None: the task's horizon. Demos longer than the
+    # evaluation horizon show behaviour a rollout never reaches, and a batch where one expert
+    # fails runs to this limit, not to 400 steps.
+    demo_horizon: int | None
     image_size: int  # policy camera resolution (robomimic image datasets: 84)
     # encoder (paper Sec. IV): multi-view data and the two training stages
     multiview_states: int  # demo states rendered from all views
@@ -40,6 +44,7 @@ GPU = Preset(
     name="gpu",
     num_demos=200,  # paper Sec. V: 200 PH demos per task
     demo_batch_size=64,
+    demo_horizon=None,
     image_size=84,  # robomimic image observations
     multiview_states=400,
     multiview_arc_views=6,
@@ -63,6 +68,7 @@ CPU = Preset(
     name="cpu",
     num_demos=10,
     demo_batch_size=12,  # the experts succeed >= 95%: one batch usually suffices
+    demo_horizon=120,  # the evaluation horizon below
     image_size=32,
     multiview_states=24,
     multiview_arc_views=2,

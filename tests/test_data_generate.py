@@ -1,7 +1,9 @@
 """Expert demos generated in the MJX port (Lift): layout, replay, rendered geometry, resume."""
 
+import dataclasses
 import json
 
+import h5py
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,7 +23,8 @@ from gsrl_jax.data.modalities import WORKSPACES, fused_points
 from gsrl_jax.data.robomimic_io import RobomimicDataset
 
 SIZE = 16
-CONFIG = GenerateConfig(task="lift", num_demos=2, batch_size=2, image_size=SIZE, render_chunk=8)
+# horizon 120 (the cpu preset's): a scripted Lift demo succeeds in ~40-100 steps
+CONFIG = GenerateConfig(task="lift", num_demos=2, batch_size=2, image_size=SIZE, render_chunk=8, horizon=120)
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +37,7 @@ def lift_env():
 @pytest.fixture(scope="module")
 def lift_rollout(lift_env):
     # one compiled rollout (batch 2) serves generation, the success rate and the replays
-    return Rollout(lift_env, make_expert("lift"), lift_env.horizon, stop_after=CONFIG.hold_steps[1])
+    return Rollout(lift_env, make_expert("lift"), CONFIG.horizon, stop_after=CONFIG.hold_steps[1])
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +73,26 @@ def test_generated_layout(lift_dataset, lift_env):
                         "agentview_image"):
                 np.testing.assert_array_equal(d["next_obs"][key][:-1], d["obs"][key][1:], err_msg=key)
             assert len(ds.attrs(name)["model_file"]) > 1000  # robosuite's MJCF
+
+
+def test_horizon_bounds_the_expert_episodes(lift_dataset, lift_env, lift_rollout):
+    path, _ = lift_dataset
+    assert CONFIG.horizon < lift_env.horizon
+    flats, actions, _, success, _ = jax.device_get(lift_rollout.run_expert(jax.random.split(jax.random.PRNGKey(7), 2)))
+    assert actions.shape[1] == CONFIG.horizon and flats.shape[1] == CONFIG.horizon + 1
+    with RobomimicDataset(path) as ds:
+        assert all(len(ds.read(n, "actions")) <= CONFIG.horizon for n in ds.demo_names())
+    with h5py.File(path, "r") as f:
+        assert json.loads(f["data"].attrs["generate_config"])["horizon"] == CONFIG.horizon
+
+
+def test_horizon_is_validated(tmp_path, lift_rollout):
+    with pytest.raises(ValueError, match="horizon must exceed"):
+        GenerateConfig(horizon=CONFIG.hold_steps[1])
+    other = dataclasses.replace(CONFIG, horizon=CONFIG.horizon + 10)
+    with pytest.raises(ValueError, match="asks for"):
+        generate(other, tmp_path / "x.hdf5", progress=False, rollout=lift_rollout)
+    assert not list(tmp_path.iterdir())  # refused before writing anything
 
 
 def test_replay_from_initial_state_reproduces_success(lift_dataset, lift_env, lift_rollout):

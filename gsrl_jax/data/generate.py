@@ -3,10 +3,11 @@
     python -m gsrl_jax.data.generate --task lift --num-demos 200 --out lift.hdf5 \
         [--image-size 84] [--multiview] [--batch-size 32]
 
-1. A batch of envs is reset and driven by the task's scripted expert for the full horizon in
-   one jit(vmap(lax.scan)). An episode counts when the task succeeds; it is kept up to its first
-   success plus a short random hold (human PH demos stop soon after success), and episodes that
-   went unstable are dropped.
+1. A batch of envs is reset and driven by the task's scripted expert for at most `horizon`
+   steps in one jit(vmap(lax.while_loop)), which stops once every env of the batch has succeeded
+   and held. An episode counts when the task succeeds; it is kept up to its first success plus a
+   short random hold (human PH demos stop soon after success), and episodes that went unstable
+   or did not succeed within the horizon are dropped.
 2. The kept episodes' states are re-rendered (robomimic `dataset_states_to_obs`: obs[t] from
    states[t], next_obs[t] from states[t + 1], the last one from the real final step) with the
    batched renderer, and saved as one part file per batch under `<out>.parts/` (each written
@@ -60,6 +61,15 @@ class GenerateConfig:
     compression: str | None = None  # e.g. "gzip" (robomimic --compress)
     seed: int = 0
     max_batches: int = 1000  # give up if the expert keeps failing
+    # Control steps an expert episode may take; None: the task's robomimic horizon (400,
+    # Transport 700). A scripted Lift demo succeeds in ~40-100 steps, so a short horizon only
+    # cuts the batches where some expert fails (they otherwise run to the full horizon).
+    horizon: int | None = None
+
+    def __post_init__(self):
+        if self.horizon is not None and self.horizon <= self.hold_steps[1]:
+            raise ValueError(f"horizon must exceed the longest hold ({self.hold_steps[1]} steps), "
+                             f"got {self.horizon}")
 
 
 class Rollout:
@@ -184,6 +194,8 @@ def _config_record(config: GenerateConfig) -> dict:
     rec = dataclasses.asdict(config)
     rec.pop("num_demos")  # asking for more demos later continues the same stream
     rec.pop("max_batches")
+    if rec["horizon"] is None:
+        rec.pop("horizon")  # parts written before the field existed stay resumable
     return json.loads(json.dumps(rec))
 
 
@@ -194,6 +206,9 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
     from gsrl_jax.sim.build import robosuite_xml
 
     out = Path(out)
+    if rollout is not None and rollout.horizon != (config.horizon or rollout.env.horizon):
+        raise ValueError(f"the given rollout runs {rollout.horizon} steps, the config asks for "
+                         f"{config.horizon or rollout.env.horizon}")
     if out.exists():
         with RobomimicDataset(out) as existing:
             if len(existing.demos) >= config.num_demos:
@@ -217,7 +232,7 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
     env = env or make_env(config.task)
     expert = make_expert(config.task)
     cams = tuple(config.camera_names or env.camera_names)
-    rollout = rollout or Rollout(env, expert, env.horizon, stop_after=config.hold_steps[1])
+    rollout = rollout or Rollout(env, expert, config.horizon or env.horizon, stop_after=config.hold_steps[1])
     observe = batched_observer(env, cams, config.image_size, config.image_size, config.depth)
     base_key = jax.random.PRNGKey(config.seed)
 
@@ -307,7 +322,7 @@ def expert_success_rate(task: str, num_episodes: int, batch_size: int = 16, seed
         for s, u in zip(success, unstable):
             hit = np.flatnonzero(s)
             successes.append(bool(hit.size) and not bool(u))
-            lengths.append(int(hit[0] + 1) if hit.size else env.horizon)
+            lengths.append(int(hit[0] + 1) if hit.size else rollout.horizon)
     successes, lengths = successes[:num_episodes], lengths[:num_episodes]
     return {"task": task, "episodes": num_episodes, "success_rate": float(np.mean(successes)),
             "mean_length": float(np.mean(lengths)), "backend": "mjx",
@@ -325,6 +340,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-depth", action="store_true")
     p.add_argument("--compress", action="store_true", help="gzip images and depth")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--horizon", type=int, default=None,
+                   help="max control steps per expert episode (default: the task's horizon)")
     p.add_argument("--multiview", action="store_true",
                    help="also write <out stem>_multiview.hdf5 for the Gaussian encoder")
     p.add_argument("--multiview-states", type=int, default=500)
@@ -332,11 +349,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.num_demos <= 0 or args.image_size <= 0 or args.batch_size <= 0:
         p.error("--num-demos, --image-size and --batch-size must be positive")
+    if args.horizon is not None and args.horizon <= GenerateConfig.hold_steps[1]:
+        p.error(f"--horizon must exceed {GenerateConfig.hold_steps[1]} (the longest hold after success)")
     config = GenerateConfig(task=args.task, num_demos=args.num_demos, batch_size=args.batch_size,
                             image_size=args.image_size,
                             camera_names=tuple(args.cameras) if args.cameras else None,
                             depth=not args.no_depth, compression="gzip" if args.compress else None,
-                            seed=args.seed)
+                            seed=args.seed, horizon=args.horizon)
     stats = generate(config, args.out)
     print(json.dumps(stats, indent=2))
     if args.multiview:
