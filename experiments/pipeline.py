@@ -17,6 +17,7 @@ import argparse
 import csv
 import dataclasses
 import functools
+import hashlib
 import importlib
 import json
 import os
@@ -80,6 +81,42 @@ def versions() -> dict:
     return out
 
 
+class StaleRunError(RuntimeError):
+    """A run folder holds a learner trained with other settings than the ones asked for."""
+
+
+# Preset fields that only schedule training and evaluation: a rerun that changes them continues
+# the same learner (e.g. more learner_steps resume from the last checkpoint).
+SCHEDULE_FIELDS = ("learner_steps", "eval_every", "checkpoint_every", "video_envs")
+# Preset fields the Gaussian encoder (and its multi-view data) depends on.
+ENCODER_FIELDS = ("multiview_states", "multiview_arc_views", "encoder_image_size", "encoder_depth_steps",
+                  "encoder_render_steps", "num_gaussians")
+
+
+def fingerprint(value) -> str:
+    return hashlib.sha1(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+def run_key(args, preset: Preset) -> dict:
+    """What a run folder's learner was trained with: the preset bar its schedule, the dataset."""
+    fields = {k: v for k, v in dataclasses.asdict(preset).items() if k not in SCHEDULE_FIELDS}
+    return {"preset": fields, "dataset": None if args.dataset is None else str(Path(args.dataset).resolve())}
+
+
+def check_resumable(old: dict, new: dict, workdir: Path) -> None:
+    """Raise StaleRunError naming what differs when a run folder's learner was trained otherwise."""
+    diff = {k: (old["preset"].get(k), v) for k, v in new["preset"].items() if old["preset"].get(k) != v}
+    diff.update({k: (old.get(k), v) for k, v in new.items() if k != "preset" and old.get(k) != v})
+    if diff:
+        raise StaleRunError(f"{workdir} holds a learner trained with other settings {diff} (old, new); "
+                            "use another --out or delete that folder")
+
+
+def encoder_is_hand(task: str) -> tuple[bool, ...]:
+    """Per task camera: is it an eye-in-hand view (the encoder's hand depth net)?"""
+    return tuple("eye_in_hand" in c for c in task_cameras(task))
+
+
 def run_dir(args, preset: Preset) -> Path:
     return args.out / f"{args.task}_{args.algo}_{args.modality}_seed{args.seed}_{preset.name}"
 
@@ -109,6 +146,13 @@ def ensure_dataset(args, preset: Preset, size: int) -> Path:
 
 
 # ------------------------------------------------------------------------------------ stage 2
+def encoder_dir(args, preset: Preset, dataset: Path, size: int) -> Path:
+    """Keyed by what the encoder is trained with, so another preset's (or --set's) encoder is
+    never loaded in its place."""
+    key = fingerprint({**{k: getattr(preset, k) for k in ENCODER_FIELDS}, "dataset": str(Path(dataset).resolve())})
+    return args.out / "cache" / "encoders" / f"{args.task}_{size}px_seed{args.seed}_{preset.name}-{key}"
+
+
 def ensure_encoder(args, preset: Preset, dataset: Path, size: int):
     """Train (or load) the task's Gaussian encoder on multi-view renders of the dataset's states."""
     from gsrl_jax.data.multiview import MultiviewConfig, build_multiview
@@ -116,7 +160,7 @@ def ensure_encoder(args, preset: Preset, dataset: Path, size: int):
     from gsrl_jax.encoder.multiview import MultiViewData, load_multiview
     from gsrl_jax.encoder.train import TrainConfig, train_encoder
 
-    root = args.out / "cache" / "encoders" / f"{args.task}_{size}px_seed{args.seed}_{preset.name}"
+    root = encoder_dir(args, preset, dataset, size)
     mv_path = root / "multiview.hdf5"
     if not mv_path.exists():
         build_multiview(dataset, mv_path, MultiviewConfig(
@@ -132,19 +176,37 @@ def ensure_encoder(args, preset: Preset, dataset: Path, size: int):
                         ckpt_every=max(preset.encoder_render_steps // 4, 1))
     params, curve = train_encoder(train_data, config, train, root, heldout)
     return params, {"workdir": str(root), "steps": preset.encoder_depth_steps + preset.encoder_render_steps,
-                    "psnr": (curve[-1].get("psnr") if curve else None)}
+                    "psnr": (curve[-1].get("psnr") if curve else None), "fingerprint": params_fingerprint(params)}
+
+
+def params_fingerprint(params) -> str:
+    """A short hash of every parameter array (which encoder made a pre-encoded dataset)."""
+    digest = hashlib.sha1()
+    for leaf in jax.tree.leaves(params):
+        digest.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return digest.hexdigest()[:16]
 
 
 def encode_dataset(dataset: Path, out: Path, task: str, encode_fn, num_gaussians: int, seed: int,
-                   chunk: int = 16) -> Path:
+                   chunk: int = 16, encoder_id: str = "") -> Path:
     """A copy of `dataset` whose observations are the frozen encoder's Gaussians (N, 14).
 
     The encoder is frozen, so its output for a dataset step never changes: computing it once
     here (rather than inside every gradient step) is exact and makes training as cheap as for
-    point clouds. Evaluation runs the encoder live, inside the rollout's jit.
+    point clouds. Evaluation runs the encoder live, inside the rollout's jit. An existing `out`
+    is reused only if it was made from the same dataset, encoder (`encoder_id`) and Gaussian
+    count; otherwise it is encoded again.
     """
+    made_from = {"source": str(Path(dataset).resolve()), "encoder_id": encoder_id, "num_gaussians": num_gaussians,
+                 "seed": seed}
     if out.exists():
-        return out
+        import h5py
+
+        with h5py.File(out, "r") as f:
+            previous = f["data"].attrs.get("made_from")
+        if previous is not None and json.loads(previous) == made_from:
+            return out
+        print(f"[run] {out} was encoded from other inputs; encoding again", flush=True)
     cams = task_cameras(task)
     mod = modalities.ModalityConfig(modality="gaussians", camera_names=cams,
                                     proprio_keys=modalities.proprio_keys_for(task), num_points=num_gaussians,
@@ -154,7 +216,8 @@ def encode_dataset(dataset: Path, out: Path, task: str, encode_fn, num_gaussians
     key = jax.random.PRNGKey(seed)
     from tqdm import tqdm
 
-    with RobomimicDataset(dataset) as src, DatasetWriter(out, src.env_args, attrs={"source": str(dataset), "encoded_with": "gsrl_jax.encoder (frozen)"}) as dst:
+    attrs = {"source": str(dataset), "encoded_with": "gsrl_jax.encoder (frozen)", "made_from": json.dumps(made_from)}
+    with RobomimicDataset(dataset) as src, DatasetWriter(out, src.env_args, attrs=attrs) as dst:
         for i, name in enumerate(tqdm(src.demo_names(), desc="encode dataset", unit="demo")):
             demo = src.read_demo(name)
             steps = {k: np.concatenate([demo["obs"][k], demo["next_obs"][k][-1:]]) for k in raw_keys}
@@ -228,7 +291,8 @@ def make_batch_transform(transform, seq: bool):
     return apply
 
 
-def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn, workdir: Path, timer: Timer):
+def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn, workdir: Path, timer: Timer,
+                       encoder_id: str = ""):
     from gsrl_jax.data.observe import make_observer
     from gsrl_jax.sim.env import EnvConfig, make_env
 
@@ -246,7 +310,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     if args.modality == "gaussians":
         train_keys = tuple(mod_config.proprio_keys) + ("gaussians",)
         dataset = encode_dataset(dataset, workdir / "encoded_dataset.hdf5", args.task, encode_fn,
-                                 preset.num_gaussians, args.seed)
+                                 preset.num_gaussians, args.seed, encoder_id=encoder_id)
         train_transform = select_keys(train_keys)
     else:
         train_keys, train_transform = modalities.required_obs_keys(mod_config), transform
@@ -271,8 +335,10 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     progress_path = workdir / "progress.json"
     start, evaluations = 0, []
     last = checkpoint.latest_step(ckpt_dir)
+    key = {**run_key(args, preset), "encoder_id": encoder_id}
     if last is not None and progress_path.exists():
         progress = json.loads(progress_path.read_text())
+        check_resumable(progress.get("run_key", key), key, workdir)
         if progress.get("step") == last:
             state = checkpoint.restore(ckpt_dir, state, last)
             sampler._rng.bit_generator.state = progress["sampler_rng"]
@@ -340,7 +406,8 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         if step % preset.checkpoint_every == 0 or step == preset.learner_steps:
             checkpoint.save(ckpt_dir, step, state)
             atomic_write_text(progress_path, json.dumps({
-                "step": step, "sampler_rng": sampler._rng.bit_generator.state, "evaluations": evaluations}))
+                "step": step, "sampler_rng": sampler._rng.bit_generator.state, "evaluations": evaluations,
+                "run_key": key}))
     bar.close()
     csv_file.close()
     tb.close()
@@ -389,7 +456,8 @@ def run(args: argparse.Namespace) -> int:
     done = workdir / "results.json"
     if done.exists():
         previous = json.loads(done.read_text())
-        if previous.get("config", {}).get("preset") == dataclasses.asdict(preset):
+        if (previous.get("config", {}).get("preset") == dataclasses.asdict(preset)
+                and previous.get("config", {}).get("dataset_arg") == run_key(args, preset)["dataset"]):
             print(f"[run] already complete: best success {100 * previous['best_success_rate']:.1f}% "
                   f"-> {done} (delete it to rerun)", flush=True)
             return 0
@@ -404,9 +472,9 @@ def run(args: argparse.Namespace) -> int:
             params, encoder_info = ensure_encoder(args, preset, dataset, size)
         from gsrl_jax.encoder.model import encode
 
-        is_hand = tuple("eye_in_hand" in c for c in modalities.ModalityConfig().camera_names)
-        encode_fn = functools.partial(encode, params, is_hand=is_hand)
-    evaluations, info = train_and_evaluate(args, preset, dataset, size, encode_fn, workdir, timer)
+        encode_fn = functools.partial(encode, params, is_hand=encoder_is_hand(args.task))
+    evaluations, info = train_and_evaluate(args, preset, dataset, size, encode_fn, workdir, timer,
+                                           encoder_id=encoder_info["fingerprint"] if encoder_info else "")
     best = max(evaluations, key=lambda e: e["success_rate"])
     results = {
         "task": args.task, "algo": args.algo, "modality": args.modality, "seed": args.seed,
@@ -416,7 +484,8 @@ def run(args: argparse.Namespace) -> int:
         "evaluations": evaluations,
         "best_success_rate": best["success_rate"], "best_step": best["step"],
         "final_success_rate": evaluations[-1]["success_rate"],
-        "config": {"preset": dataclasses.asdict(preset), **{k: v for k, v in info.items() if k != "video"}},
+        "config": {"preset": dataclasses.asdict(preset), "dataset_arg": run_key(args, preset)["dataset"],
+                   **{k: v for k, v in info.items() if k != "video"}},
         "versions": versions(),
         "timings_s": {**timer.seconds, "total": time.time() - t0},
         "artifacts": {"video": info["video"], "curve": str(workdir / "learning_curve.png"),

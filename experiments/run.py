@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return pipeline.run(args)
-    except DatasetError as err:
+    except (DatasetError, pipeline.StaleRunError) as err:
         print(f"run.py: error: {err}", file=sys.stderr)
         return 2
 

@@ -1,0 +1,116 @@
+"""run.py's stage caches: a cached product is reused only for the inputs it was made from.
+
+No physics or encoder is compiled here: the datasets are tiny hand-written robomimic files and the
+"encoder" is a toy closure, so each test runs in seconds.
+"""
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+
+import pipeline  # noqa: E402
+from presets import CPU  # noqa: E402
+
+from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, camera_keys  # noqa: E402
+from gsrl_jax.types import Gaussians  # noqa: E402
+
+SIZE, N = 16, 32
+
+
+def _tiny_dataset(path: Path, shade: int) -> Path:
+    """Two 3-step Lift demos whose images are one flat grey level `shade`."""
+    rng = np.random.default_rng(shade)
+    with DatasetWriter(path, {"env_name": "Lift", "type": 1, "env_kwargs": {}}) as writer:
+        for _ in range(2):
+            obs = {"robot0_eef_pos": rng.normal(size=(3, 3)).astype(np.float32),
+                   "robot0_eef_quat": rng.normal(size=(3, 4)).astype(np.float32),
+                   "robot0_gripper_qpos": rng.normal(size=(3, 2)).astype(np.float32)}
+            for cam in pipeline.task_cameras("lift"):
+                keys = camera_keys(cam)
+                obs[keys["image"]] = np.full((3, SIZE, SIZE, 3), shade, np.uint8)
+                obs[keys["intrinsics"]] = np.tile(np.eye(3, dtype=np.float32), (3, 1, 1))
+                obs[keys["extrinsics"]] = np.tile(np.eye(4, dtype=np.float32), (3, 1, 1))
+            writer.add_demo({"states": rng.normal(size=(3, 5)), "actions": rng.uniform(-1, 1, (3, 7)),
+                             "rewards": np.zeros(3), "dones": np.array([0, 0, 1]),
+                             "obs": obs, "next_obs": obs})
+    return path
+
+
+def _toy_encoder(offset: float):
+    """(V, H, W, 3) images -> N Gaussians whose colours are the mean image value + offset."""
+    def encode(images, cameras):
+        del cameras
+        level = jnp.mean(images) + offset
+        return Gaussians(means=jnp.zeros((N, 3)), quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (N, 1)),
+                         scales=jnp.ones((N, 3)), colors=jnp.full((N, 3), level), opacities=jnp.ones((N, 1)))
+    return encode
+
+
+def _colors(path: Path) -> np.ndarray:
+    with RobomimicDataset(path) as ds:
+        return ds.read("demo_0", "obs/gaussians")[..., 10:13]
+
+
+def test_encoded_dataset_follows_its_source_and_encoder(tmp_path):
+    a, b = _tiny_dataset(tmp_path / "a.hdf5", 40), _tiny_dataset(tmp_path / "b.hdf5", 200)
+    out = tmp_path / "run" / "encoded.hdf5"
+    out.parent.mkdir()
+    pipeline.encode_dataset(a, out, "lift", _toy_encoder(0.0), N, 0, chunk=4, encoder_id="enc0")
+    first = _colors(out)
+    np.testing.assert_allclose(first, 40 / 255, rtol=1e-5)
+    stamp = out.stat().st_mtime_ns
+    pipeline.encode_dataset(a, out, "lift", _toy_encoder(0.0), N, 0, chunk=4, encoder_id="enc0")
+    assert out.stat().st_mtime_ns == stamp  # same inputs: reused, nothing recomputed
+    # another source dataset into the same run folder: its own Gaussians, not the cached ones
+    pipeline.encode_dataset(b, out, "lift", _toy_encoder(0.0), N, 0, chunk=4, encoder_id="enc0")
+    np.testing.assert_allclose(_colors(out), 200 / 255, rtol=1e-5)
+    # a retrained encoder (another fingerprint) re-encodes too
+    pipeline.encode_dataset(b, out, "lift", _toy_encoder(0.5), N, 0, chunk=4, encoder_id="enc1")
+    np.testing.assert_allclose(_colors(out), 200 / 255 + 0.5, rtol=1e-5)
+
+
+def test_params_fingerprint_tells_encoders_apart():
+    p = {"w": np.arange(6.0).reshape(2, 3), "b": np.zeros(3)}
+    q = {"w": np.arange(6.0).reshape(2, 3), "b": np.array([0.0, 0.0, 1e-6])}
+    assert pipeline.params_fingerprint(p) == pipeline.params_fingerprint({k: v.copy() for k, v in p.items()})
+    assert pipeline.params_fingerprint(p) != pipeline.params_fingerprint(q)
+
+
+def _args(tmp_path, dataset=None):
+    return argparse.Namespace(out=tmp_path, task="lift", seed=0, dataset=dataset)
+
+
+def test_resume_refuses_a_learner_trained_with_other_settings(tmp_path):
+    args = _args(tmp_path)
+    key = {**pipeline.run_key(args, CPU), "encoder_id": "e"}
+    longer = dataclasses.replace(CPU, learner_steps=2 * CPU.learner_steps, eval_every=7)
+    pipeline.check_resumable(key, {**pipeline.run_key(args, longer), "encoder_id": "e"}, tmp_path)  # resumes
+    bigger = dataclasses.replace(CPU, batch_size=CPU.batch_size + 1)
+    with pytest.raises(pipeline.StaleRunError, match="batch_size"):
+        pipeline.check_resumable(key, {**pipeline.run_key(args, bigger), "encoder_id": "e"}, tmp_path)
+    with pytest.raises(pipeline.StaleRunError, match="encoder_id"):
+        pipeline.check_resumable(key, {**pipeline.run_key(args, CPU), "encoder_id": "f"}, tmp_path)
+    other_data = {**pipeline.run_key(_args(tmp_path, tmp_path / "mine.hdf5"), CPU), "encoder_id": "e"}
+    with pytest.raises(pipeline.StaleRunError, match="dataset"):
+        pipeline.check_resumable(key, other_data, tmp_path)
+
+
+def test_encoder_cache_is_keyed_by_its_training_settings(tmp_path):
+    args, data = _args(tmp_path), tmp_path / "d.hdf5"
+    base = pipeline.encoder_dir(args, CPU, data, 32)
+    assert pipeline.encoder_dir(args, dataclasses.replace(CPU, learner_steps=9), data, 32) == base
+    assert pipeline.encoder_dir(args, dataclasses.replace(CPU, encoder_render_steps=9), data, 32) != base
+    assert pipeline.encoder_dir(args, CPU, tmp_path / "other.hdf5", 32) != base
+
+
+def test_encoder_hand_flags_follow_the_task_cameras():
+    assert pipeline.encoder_is_hand("lift") == (False, True)
+    # Transport's four cameras: two shoulder views, then both eye-in-hand views
+    assert pipeline.encoder_is_hand("transport") == (False, False, True, True)
