@@ -19,7 +19,8 @@ cameras, masses, joints and actuators are untouched):
   4. Objects robosuite parks far away in single-object modes (Can: milk, bread, cereal;
      Square: round nut) are out of collision and gravity-compensated, so they stay parked.
   5. Solver: `SOLVER_ITERATIONS` Newton iterations and `LS_ITERATIONS` line-search steps
-     instead of robosuite's 100/50; same timestep (2 ms), Euler, elliptic cone, impratio 20.
+     instead of robosuite's 100/50; same timestep (2 ms), Euler, impratio 20, and robosuite's
+     elliptic cone except where `TaskSpec.pyramidal_cone` says why not (Transport).
 
 Bodies that robosuite moves in its compiled model at reset (PickPlace's bins and visual target
 objects) take their poses from robosuite's live model. Building needs robosuite (seconds); the
@@ -44,7 +45,7 @@ TASKS = ("lift", "can", "square", "transport")
 ROBOSUITE_VERSION = "1.5.1"  # the robosuite the tasks are ported from
 
 # Bump when any patch below changes, so stale cached models are rebuilt.
-BUILD_VERSION = 7
+BUILD_VERSION = 8
 
 # Solver iterations for MJX (robosuite: 100 / 50). 10 measured sufficient in ../shared/DESIGN.md.
 SOLVER_ITERATIONS = 10
@@ -92,6 +93,8 @@ class TaskSpec:
     # bodies robosuite parks out of the scene (single-object modes): out of collision and
     # gravity-compensated, so that they stay parked instead of falling forever
     parked_bodies: tuple[str, ...] = ()
+    # False keeps robosuite's friction cone (elliptic, impratio 20); True: pyramidal, same impratio
+    pyramidal_cone: bool = False
     extra_kwargs: dict = dataclasses.field(default_factory=dict)
 
 
@@ -151,6 +154,11 @@ TASK_SPECS: dict[str, TaskSpec] = {
             "lid": [r"transport_start_bin_lid_(top|handle)"],
             "gripper": _GRIPPER_GEOMS,
         },
+        # MJX's float32 Newton solver with robosuite's elliptic cone (impratio 20) blows the
+        # hammer up within 10 substeps of reset (wedged between bin wall and floor), while the
+        # same model is stable in float64 or with the pyramidal cone; the elliptic Hessian is
+        # also dense in the constraint rows (nefc^2), the pyramidal one is not.
+        pyramidal_cone=True,
     ),
 }
 
@@ -287,6 +295,8 @@ def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
         body.gravcomp = 1.0
     spec.option.iterations = SOLVER_ITERATIONS
     spec.option.ls_iterations = LS_ITERATIONS
+    if task_spec.pyramidal_cone:
+        spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
     return {
         "kept": kept,
         "removed": removed,
@@ -294,6 +304,7 @@ def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
         "max_hull_vert": hulls,
         "parked_gravcomp": list(task_spec.parked_bodies),
         "iterations": [SOLVER_ITERATIONS, LS_ITERATIONS],
+        "cone": "pyramidal" if task_spec.pyramidal_cone else "elliptic",
     }
 
 
