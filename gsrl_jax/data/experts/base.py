@@ -80,12 +80,14 @@ def nearest_symmetric_yaw(target: jax.Array, current: jax.Array, period: float) 
 
 def pose_action(eef_pos: jax.Array, eef_quat: jax.Array, target_pos: jax.Array,
                 target_yaw: jax.Array, gripper: jax.Array, params: dict[str, jax.Array],
-                integral: jax.Array | None = None, base_rot: jax.Array | None = None) -> jax.Array:
+                integral: jax.Array | None = None, base_rot: jax.Array | None = None,
+                tilt: jax.Array | None = None) -> jax.Array:
     """7-D OSC_POSE action servoing the hand to (target_pos, pointing down at target_yaw).
 
     A proportional step towards the target plus `integral` (the running sum of position errors,
     which removes the OSC's steady-state sag under a payload), capped at params["speed"] of the
-    controller's range; `base_rot` (world <- base) rotates world deltas into the base frame.
+    controller's range; `base_rot` (world <- base) rotates world deltas into the base frame;
+    `tilt` turns the down-pointing target about the world x axis (radians).
     """
     R = quat_xyzw_to_mat(eef_quat)
     err = target_pos - eef_pos
@@ -95,6 +97,9 @@ def pose_action(eef_pos: jax.Array, eef_quat: jax.Array, target_pos: jax.Array,
     norm = jnp.linalg.norm(dpos)
     dpos = dpos * jnp.minimum(1.0, params["speed"] / jnp.maximum(norm, 1e-9))
     R_target = rot_z(target_yaw) @ DOWN
+    if tilt is not None:
+        c, s_ = jnp.cos(tilt), jnp.sin(tilt)
+        R_target = jnp.array([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]]) @ R_target
     drot = rotation_log(R_target @ R.T) * params["rot_gain"] / MAX_DROT
     drot = jnp.clip(drot, -params["rot_speed"], params["rot_speed"])
     if base_rot is not None:
