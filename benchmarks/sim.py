@@ -42,6 +42,8 @@ from gsrl_jax.sim.env import EnvConfig, make_env  # noqa: E402
 
 # The object whose divergence is reported, per task (robosuite observation key).
 OBJECT_KEY = {"lift": "cube_pos", "can": "Can_pos", "square": "SquareNut_pos", "transport": "payload_pos"}
+# Transport's script moves the lid and the trash, not the hammer: report those too (the max).
+EXTRA_OBJECT_KEYS = {"transport": ("lid_handle_pos", "trash_pos")}
 
 
 def _write(out, results):
@@ -135,8 +137,14 @@ def scripted_action(task: str, obs: dict, t: int, steps: int) -> np.ndarray:
 
     t_close = int(0.4 * steps)
     if task == "transport":
+        # the trash lies in a bin: come down from above its walls (top at z 0.951), which
+        # robosuite's gripper collides with and the port's passes through
+        def over(eef, target):
+            far = np.linalg.norm(target[:2] - eef[:2]) > 0.01
+            return target + np.array([0.0, 0.0, 0.13]) if far and t < t_close else target
+
         a0 = arm(obs["robot0_eef_pos"], obs["lid_handle_pos"], None, t_close)
-        a1 = arm(obs["robot1_eef_pos"], obs["trash_pos"], None, t_close)
+        a1 = arm(obs["robot1_eef_pos"], over(obs["robot1_eef_pos"], obs["trash_pos"]), None, t_close)
         return np.concatenate([a0, a1])
     return arm(obs["robot0_eef_pos"], obs[OBJECT_KEY[task]], None, t_close)
 
@@ -168,7 +176,8 @@ def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: 
             s_rs, s_port = bool(rs._check_success()), bool(state.success)
             errs = [np.linalg.norm(obs[f"robot{i}_eef_pos"] - np.asarray(state.obs[f"robot{i}_eef_pos"])) for i in range(len(rs.robots))]
             eef_err.append(float(max(errs)))
-            obj_err.append(float(np.linalg.norm(obs[OBJECT_KEY[task]] - np.asarray(state.obs[OBJECT_KEY[task]]))))
+            keys = (OBJECT_KEY[task],) + EXTRA_OBJECT_KEYS.get(task, ())
+            obj_err.append(max(float(np.linalg.norm(obs[k] - np.asarray(state.obs[k]))) for k in keys))
             agree.append(s_rs == s_port)
             rs_success.append(s_rs)
             port_success.append(s_port)
@@ -193,6 +202,7 @@ def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: 
         "object_err_mean_per_step": obj.mean(0).tolist(),
         "eef_err_mean_per_step": eef.mean(0).tolist(),
         "object_err_max_first50": float(obj[:, :50].max()),
+        "object_keys": [OBJECT_KEY[task], *EXTRA_OBJECT_KEYS.get(task, ())],
         "success_agreement_mean": float(np.mean([e["success_agreement"] for e in per_episode])),
     }
 

@@ -18,7 +18,8 @@ cameras, masses, joints and actuators are untouched):
   3. Colliding object meshes keep at most `OBJECT_MAX_HULL_VERT` convex-hull vertices (the can).
   4. Objects robosuite parks far away in single-object modes (Can: milk, bread, cereal;
      Square: round nut) are out of collision and gravity-compensated, so they stay parked.
-  5. Solver: `SOLVER_ITERATIONS` Newton iterations and `LS_ITERATIONS` line-search steps
+  5. Body pairs that cannot meet in the task are excluded (`TaskSpec.unreachable`, Transport).
+  6. Solver: `SOLVER_ITERATIONS` Newton iterations and `LS_ITERATIONS` line-search steps
      instead of robosuite's 100/50; same timestep (2 ms), Euler, impratio 20, and robosuite's
      elliptic cone except where `TaskSpec.pyramidal_cone` says why not (Transport).
 
@@ -45,7 +46,7 @@ TASKS = ("lift", "can", "square", "transport")
 ROBOSUITE_VERSION = "1.5.1"  # the robosuite the tasks are ported from
 
 # Bump when any patch below changes, so stale cached models are rebuilt.
-BUILD_VERSION = 8
+BUILD_VERSION = 9
 
 # Solver iterations for MJX (robosuite: 100 / 50). 10 measured sufficient in ../shared/DESIGN.md.
 SOLVER_ITERATIONS = 10
@@ -95,6 +96,9 @@ class TaskSpec:
     parked_bodies: tuple[str, ...] = ()
     # False keeps robosuite's friction cone (elliptic, impratio 20); True: pyramidal, same impratio
     pyramidal_cone: bool = False
+    # (body regex, body regex) pairs that cannot meet in the task: <exclude>d, so MJX's static
+    # pair list drops them (no effect on the physics, only on the work per step)
+    unreachable: tuple[tuple[str, str], ...] = ()
     extra_kwargs: dict = dataclasses.field(default_factory=dict)
 
 
@@ -159,6 +163,18 @@ TASK_SPECS: dict[str, TaskSpec] = {
         # same model is stable in float64 or with the pyramidal cone; the elliptic Hessian is
         # also dense in the constraint rows (nefc^2), the pyramidal one is not.
         pyramidal_cone=True,
+        # the opposed Pandas stand at y = -+0.81 and reach about 1 m (arm 0.85 m + hand): robot 0
+        # never gets to table 1 (y >= 0.3) nor robot 1 to table 0; the trash and the trash and
+        # target bins stay on table 1, the start bin and its lid on table 0 (only the hammer
+        # crosses). 295 -> 222 geom pairs.
+        unreachable=(
+            (r"gripper0_.*", r"table1|transport_(target|trash)_bin_root|trash_main"),
+            (r"gripper1_.*", r"table0|transport_start_bin(_lid)?_root"),
+            (r"trash_main", r"table0|transport_start_bin(_lid)?_root"),
+            (r"transport_start_bin_lid_root", r"table1|transport_(target|trash)_bin_root"),
+            (r"transport_start_bin_root", r"table1"),
+            (r"transport_(target|trash)_bin_root", r"table0"),
+        ),
     ),
 }
 
@@ -288,6 +304,16 @@ def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
                     hulls[geom.meshname] = OBJECT_MAX_HULL_VERT
     if cyl_to_box - matched:
         raise ValueError(f"{task}: cylinders to convert not found: {sorted(cyl_to_box - matched)}")
+    excluded = []
+    body_names = [b.name for b in spec.bodies]
+    for pattern1, pattern2 in task_spec.unreachable:
+        for b1 in body_names:
+            for b2 in body_names:
+                if re.fullmatch(pattern1, b1) and re.fullmatch(pattern2, b2):
+                    spec.add_exclude(bodyname1=b1, bodyname2=b2)
+                    excluded.append((b1, b2))
+    if task_spec.unreachable and not excluded:
+        raise ValueError(f"{task}: no bodies match the unreachable pairs")
     for name in task_spec.parked_bodies:
         body = spec.body(name)
         if body is None:
@@ -305,6 +331,7 @@ def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
         "parked_gravcomp": list(task_spec.parked_bodies),
         "iterations": [SOLVER_ITERATIONS, LS_ITERATIONS],
         "cone": "pyramidal" if task_spec.pyramidal_cone else "elliptic",
+        "excluded_body_pairs": excluded,
     }
 
 
