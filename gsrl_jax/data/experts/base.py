@@ -147,3 +147,47 @@ def descend_target(eef: jax.Array, grasp: jax.Array, xy_tol: float = 0.008) -> j
     (fingers at the object's level cannot slide sideways past it)."""
     off = jnp.linalg.norm(grasp[:2] - eef[:2]) > xy_tol
     return grasp.at[2].set(jnp.where(off, jnp.maximum(eef[2], grasp[2]), grasp[2]))
+
+
+def servo_step(state: ExpertState, key: jax.Array, eef: jax.Array, eef_quat: jax.Array,
+               target: jax.Array, yaw: jax.Array, gripper: jax.Array, params: dict[str, jax.Array],
+               next_phase: jax.Array, noise_scale: jax.Array) -> tuple[jax.Array, ExpertState]:
+    """One single-arm step: servo to this phase's target (integral reset on a phase change),
+    jitter the arm, and move on to `next_phase`."""
+    err = target - eef
+    action = pose_action(eef, eef_quat, target, yaw, gripper, params, state.memory["integral"])
+    action = add_noise(key, action, noise_scale)
+    memory = {**state.memory, "integral": integrate(state.memory["integral"], err, next_phase != state.phase)}
+    return action, advance(state, next_phase, memory)
+
+
+# Pick-and-place (Can, Square): reach over the object, go down, close, lift, carry over the goal,
+# lower, open, back off; a miss while holding aborts (up, then from the top).
+HOVER, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, ABORT = range(9)
+PLACE_GRIPPERS = jnp.array([OPEN, OPEN, CLOSE, CLOSE, CLOSE, CLOSE, OPEN, OPEN, OPEN])
+
+
+def place_targets(eef: jax.Array, grasp: jax.Array, hover: jax.Array, above: jax.Array,
+                  lowered: jax.Array, carry_z: jax.Array) -> jax.Array:
+    """The hand's target in each pick-and-place phase, (9, 3) in phase order."""
+    up = eef.at[2].set(carry_z)
+    return jnp.stack([hover, descend_target(eef, grasp), grasp, up, above, lowered, eef,
+                      eef.at[2].add(0.05), up])
+
+
+def place_next_phase(phase: jax.Array, timer: jax.Array, err: jax.Array, close_steps: jax.Array,
+                     missed: jax.Array, done: dict[int, jax.Array],
+                     first: tuple[tuple[jax.Array, int], ...] = ()) -> jax.Array:
+    """Next pick-and-place phase. `done[p]` ends HOVER, DESCEND, LIFT, CARRY and LOWER (the task's
+    own tests); CLOSE, RELEASE and ABORT end alike in every task; a miss while holding aborts, and
+    the task's `first` (condition, phase) pairs come right after that."""
+    holding = (phase == LIFT) | (phase == CARRY) | (phase == LOWER)
+    conditions = [holding & missed & (timer > 3)] + [c for c, _ in first]
+    phases = [ABORT] + [p for _, p in first]
+    for p in (HOVER, DESCEND, LIFT, CARRY, LOWER):
+        conditions.append((phase == p) & done[p])
+        phases.append(p + 1)
+    conditions += [(phase == CLOSE) & (timer >= close_steps), (phase == RELEASE) & (timer > 6),
+                   (phase == ABORT) & ((err[2] < 0.02) | (timer > 40))]
+    phases += [LIFT, RETREAT, HOVER]
+    return jnp.select(conditions, phases, phase)

@@ -8,7 +8,6 @@ import jax.numpy as jnp
 
 from gsrl_jax.data.experts import base
 
-HOVER, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, ABORT = range(9)
 # robosuite PickPlace: bin2_pos (0.1, 0.28, 0.8), bin table (0.39, 0.49); the can (object 3)
 # goes to target_bin_placements[3] = bin2 + (size_x / 4, size_y / 4) = (0.1975, 0.4025), and
 # counts as in the bin for z in (0.8, 0.9) (pick_place.py not_in_bin / _load_model).
@@ -38,7 +37,7 @@ class CanExpert:
                                         maxval=jnp.array(PLACE_HIGH)),
             release_z=u(k[7], 0.87, 0.9),  # can centre height when let go
         )
-        return base.ExpertState(phase=jnp.int32(HOVER), timer=jnp.int32(0), params=params,
+        return base.ExpertState(phase=jnp.int32(base.HOVER), timer=jnp.int32(0), params=params,
                                  memory={"integral": jnp.zeros(3)})
 
     def act(self, state: base.ExpertState, obs: dict, key: jax.Array):
@@ -49,33 +48,20 @@ class CanExpert:
         hold = eef - can  # hand relative to the can while carrying
         grasp = can + jnp.concatenate([p["offset"], p["grasp_dz"][None]])
         hover = grasp.at[2].set(can[2] + p["hover"])
-        lifted = jnp.concatenate([eef[:2], p["carry_z"][None]])
         above = jnp.concatenate([p["place_xy"] + hold[:2], p["carry_z"][None]])
         lowered = jnp.concatenate([p["place_xy"] + hold[:2], (p["release_z"] + hold[2])[None]])
-        targets = jnp.stack([hover, base.descend_target(eef, grasp), grasp, lifted, above, lowered, eef, eef.at[2].add(0.05),
-                             eef.at[2].set(p["carry_z"])])
-        grippers = jnp.array([base.OPEN, base.OPEN, base.CLOSE, base.CLOSE, base.CLOSE, base.CLOSE,
-                              base.OPEN, base.OPEN, base.OPEN])
+        targets = base.place_targets(eef, grasp, hover, above, lowered, p["carry_z"])
         ph, t = state.phase, state.timer
         err = targets[ph] - eef
-        holding_phase = (ph == LIFT) | (ph == CARRY) | (ph == LOWER)
+        n = jnp.linalg.norm(err)
         missed = (base.finger_gap(obs["robot0_gripper_qpos"]) < MISSED_GAP) | (jnp.linalg.norm(hold) > 0.06)
-        nxt = jnp.select(
-            [
-                holding_phase & missed & (t > 3),
-                (ph == HOVER) & ((jnp.linalg.norm(err) < 0.015) | (t > 60)),
-                (ph == DESCEND) & ((jnp.linalg.norm(err) < 0.008) | (t > 40)),
-                (ph == CLOSE) & (t >= p["close_steps"]),
-                (ph == LIFT) & ((err[2] < 0.02) | (t > 60)),
-                (ph == CARRY) & ((jnp.linalg.norm(err) < 0.015) | (t > 120)),
-                (ph == LOWER) & ((jnp.linalg.norm(err) < 0.015) | (t > 30)),
-                (ph == RELEASE) & (t > 6),
-                (ph == ABORT) & ((err[2] < 0.02) | (t > 40)),
-            ],
-            [ABORT, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, HOVER],
-            ph,
-        )
-        action = base.pose_action(eef, quat, targets[ph], yaw, grippers[ph], p, state.memory["integral"])
-        action = base.add_noise(key, action, p["noise"] * ((ph == HOVER) | (ph == CARRY)))
-        memory = {"integral": base.integrate(state.memory["integral"], err, nxt != ph)}
-        return action, base.advance(state, nxt, memory)
+        nxt = base.place_next_phase(ph, t, err, p["close_steps"], missed, {
+            base.HOVER: (n < 0.015) | (t > 60),
+            base.DESCEND: (n < 0.008) | (t > 40),
+            base.LIFT: (err[2] < 0.02) | (t > 60),
+            base.CARRY: (n < 0.015) | (t > 120),
+            base.LOWER: (n < 0.015) | (t > 30),
+        })
+        noise = p["noise"] * ((ph == base.HOVER) | (ph == base.CARRY))
+        return base.servo_step(state, key, eef, quat, targets[ph], yaw, base.PLACE_GRIPPERS[ph], p,
+                               nxt, noise)

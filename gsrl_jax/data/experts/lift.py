@@ -59,7 +59,5 @@ class LiftExpert:
             [DESCEND, CLOSE, LIFT, RELEASE, HOVER],
             ph,
         )
-        action = base.pose_action(eef, quat, targets[ph], yaw, grippers[ph], p, state.memory["integral"])
-        action = base.add_noise(key, action, p["noise"] * (ph != CLOSE))
-        memory = {"integral": base.integrate(state.memory["integral"], err, nxt != ph)}
-        return action, base.advance(state, nxt, memory)
+        return base.servo_step(state, key, eef, quat, targets[ph], yaw, grippers[ph], p, nxt,
+                               p["noise"] * (ph != CLOSE))

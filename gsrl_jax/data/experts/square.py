@@ -8,7 +8,6 @@ import jax.numpy as jnp
 
 from gsrl_jax.data.experts import base
 
-HOVER, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, ABORT = range(9)
 # robosuite NutAssembly: peg1 (the square nut's peg) body at (0.23, 0.1, 0.85), a 0.016-half-
 # width box reaching z = 0.95; the nut's handle centre lies 0.054 m along the nut's x axis
 # (SquareNut_g4); success: nut within 0.03 of the peg in x and y and below table z + 0.05 = 0.87.
@@ -36,7 +35,7 @@ class SquareExpert:
             release_z=u(k[7], 0.85, 0.865),  # nut centre height when let go
         )
         memory = {"integral": jnp.zeros(3)}
-        return base.ExpertState(phase=jnp.int32(HOVER), timer=jnp.int32(0), params=params,
+        return base.ExpertState(phase=jnp.int32(base.HOVER), timer=jnp.int32(0), params=params,
                                 memory=memory)
 
     def act(self, state: base.ExpertState, obs: dict, key: jax.Array):
@@ -57,43 +56,28 @@ class SquareExpert:
         goal_xy = PEG_XY + p["place_offset"] + hold[:2]
         grasp = handle + jnp.array([0.0, 0.0, p["grasp_dz"]])
         hover = grasp.at[2].set(handle[2] + p["hover"])
-        lifted = jnp.concatenate([eef[:2], p["carry_z"][None]])
         above = jnp.concatenate([goal_xy, p["carry_z"][None]])
         # lower gently (1.5 cm per step at most) so the xy servo keeps the hole over the peg
         lowered = jnp.concatenate([goal_xy, jnp.maximum(p["release_z"] + hold[2], eef[2] - 0.015)[None]])
-        targets = jnp.stack([hover, base.descend_target(eef, grasp), grasp, lifted, above, lowered, eef,
-                             eef.at[2].add(0.05), eef.at[2].set(p["carry_z"])])
+        targets = base.place_targets(eef, grasp, hover, above, lowered, p["carry_z"])
         yaws = jnp.stack([grasp_yaw, grasp_yaw, hand_yaw, hand_yaw, place_yaw, place_yaw,
                           hand_yaw, hand_yaw, hand_yaw])
-        grippers = jnp.array([base.OPEN, base.OPEN, base.CLOSE, base.CLOSE, base.CLOSE, base.CLOSE,
-                              base.OPEN, base.OPEN, base.OPEN])
         ph, t = state.phase, state.timer
         err = targets[ph] - eef
+        n = jnp.linalg.norm(err)
         yaw_err = jnp.abs(base.wrap(yaws[ph] - hand_yaw))
         nut_xy_err = jnp.linalg.norm(PEG_XY + p["place_offset"] - nut[:2])
-        holding_phase = (ph == LIFT) | (ph == CARRY) | (ph == LOWER)
         missed = (base.finger_gap(obs["robot0_gripper_qpos"]) < MISSED_GAP) | (jnp.linalg.norm(hold) > 0.1)
         # stuck on the peg top: lowering stalled above it while off-centre -> lift and realign
-        stuck = (ph == LOWER) & (t > 25) & (nut[2] > PEG_TOP - 0.01)
-        nxt = jnp.select(
-            [
-                holding_phase & missed & (t > 3),
-                stuck,
-                (ph == HOVER) & (((jnp.linalg.norm(err) < 0.012) & (yaw_err < 0.1)) | (t > 60)),
-                (ph == DESCEND) & ((jnp.linalg.norm(err) < 0.007) | (t > 40)),
-                (ph == CLOSE) & (t >= p["close_steps"]),
-                (ph == LIFT) & ((err[2] < 0.015) | (t > 60)),
-                (ph == CARRY) & (nut[2] > PEG_TOP + 0.01)
-                & (((nut_xy_err < 0.005) & (yaw_err < 0.1)) | ((t > 150) & (nut_xy_err < 0.01))),
-                (ph == LOWER) & ((nut[2] < p["release_z"] + 0.005) | (t > 60)),
-                (ph == RELEASE) & (t > 6),
-                (ph == ABORT) & ((err[2] < 0.02) | (t > 40)),
-            ],
-            [ABORT, LIFT, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, HOVER],
-            ph,
-        )
-        action = base.pose_action(eef, quat, targets[ph], yaws[ph], grippers[ph], p,
-                                  state.memory["integral"])
-        action = base.add_noise(key, action, p["noise"] * ((ph == HOVER) | (ph == LIFT)))
-        memory = {"integral": base.integrate(state.memory["integral"], err, nxt != ph)}
-        return action, base.advance(state, nxt, memory)
+        stuck = (ph == base.LOWER) & (t > 25) & (nut[2] > PEG_TOP - 0.01)
+        nxt = base.place_next_phase(ph, t, err, p["close_steps"], missed, {
+            base.HOVER: ((n < 0.012) & (yaw_err < 0.1)) | (t > 60),
+            base.DESCEND: (n < 0.007) | (t > 40),
+            base.LIFT: (err[2] < 0.015) | (t > 60),
+            base.CARRY: (nut[2] > PEG_TOP + 0.01)
+            & (((nut_xy_err < 0.005) & (yaw_err < 0.1)) | ((t > 150) & (nut_xy_err < 0.01))),
+            base.LOWER: (nut[2] < p["release_z"] + 0.005) | (t > 60),
+        }, first=((stuck, base.LIFT),))
+        noise = p["noise"] * ((ph == base.HOVER) | (ph == base.LIFT))
+        return base.servo_step(state, key, eef, quat, targets[ph], yaws[ph], base.PLACE_GRIPPERS[ph],
+                               p, nxt, noise)
