@@ -24,6 +24,6 @@ timeout "${CAP:-560}" python3 benchmarks/encoder.py train --task lift --demos "$
   --ablations ${ABLATIONS:-prediction_depth} --workdir /tmp/enc_lift --out "$OUT/encoder_train.json" 2>&1 \
   | tr '\r' '\n' | grep -v "it/s\]$" > "$OUT/encoder_train.log"
 echo "rc=${PIPESTATUS[0]}"
-cp /tmp/enc_lift/prediction_depth/eval_log.csv "$OUT/" 2>/dev/null
+cp /tmp/enc_lift/prediction_depth/eval_log.csv "$OUT/" 2>/dev/null  # heldout_*.npz are written beside the JSON
 ls /tmp/enc_lift/prediction_depth/images 2>/dev/null | tail -1 | xargs -I{} cp /tmp/enc_lift/prediction_depth/images/{} "$OUT/stage2_last.png"
 tail -30 "$OUT/encoder_train.log"

@@ -26,19 +26,20 @@ part() { local cap=$1; shift; echo "=== $(date +%T) [$cap s] $*" | tee -a "$LOG"
 PARTS=${PARTS:-"sim render splat learners encoder"}
 has() { case " $PARTS " in *" $1 "*) return 0;; esac; return 1; }
 if has splat; then (python3 benchmarks/splat.py --gsplat-build-only > "$OUT/gsplat_build.log" 2>&1) & fi
-has sim && part "${SIM_CAP:-130}" python3 benchmarks/sim.py --tasks lift --batch-sizes ${SIM_BATCHES:-1,1024,4096} --steps 20 \
-     --robosuite-steps 100 --out "$OUT/sim.json"
-has render && part "${RENDER_CAP:-100}" python3 benchmarks/render.py --sizes ${RENDER_SIZES:-84,128} --batches ${RENDER_BATCHES:-64,1024} --iters 5 \
+# Caps: first compiles take 30-45 s each on the H100, so each part gets 150-200 s by default.
+has render && part "${RENDER_CAP:-180}" python3 benchmarks/render.py --sizes ${RENDER_SIZES:-84,128} --batches ${RENDER_BATCHES:-64,256,1024} --iters 5 \
      --robosuite-frames 20 --out "$OUT/render.json"
+has sim && part "${SIM_CAP:-200}" python3 benchmarks/sim.py --tasks ${SIM_TASKS:-lift} --batch-sizes ${SIM_BATCHES:-1,256,1024,4096} --steps 20 \
+     --physics-batch-sizes ${SIM_PHYSICS:-4096} --cones "${SIM_CONES:-}" --robosuite-steps 100 --out "$OUT/sim.json"
 wait
 has splat && part "${SPLAT_CAP:-140}" python3 benchmarks/splat.py --time-budget-s 110 --warmup 2 --repeats 10 \
      --out "$OUT/splat.json"
 # robomimic's comparison runs on the image modality (what robomimic implements); the other
 # modalities are timed afterwards, ours only.
-has learners && part "${LEARNERS_CAP:-130}" python3 benchmarks/learners.py --steps 20 --algos bcq,iql \
+has learners && part "${LEARNERS_CAP:-180}" python3 benchmarks/learners.py --steps 20 --algos bcq,iql \
      --modalities image --out "$OUT/learners_image.json"
-has encoder && part "${ENCODER_CAP:-70}" python3 benchmarks/encoder.py speed --batches 1 16 64 --repeats 10 \
+has encoder && part "${ENCODER_CAP:-200}" python3 benchmarks/encoder.py speed --batches 1 16 64 --repeats 10 \
      --out "$OUT/encoder.json"
-has learners && part "${LEARNERS2_CAP:-100}" python3 benchmarks/learners.py --steps 20 --algos bcq,iql,iris \
+has learners && part "${LEARNERS2_CAP:-200}" python3 benchmarks/learners.py --steps 20 --algos bcq,iql,iris \
      --modalities gaussians,points,voxels --no-torch --out "$OUT/learners_sets.json"
 tail -c 20000 "$LOG"

@@ -4,6 +4,7 @@ Speed (default mode), per task:
   * env-steps/s of jit(vmap(env.step)) scanned over --steps control steps, B in --batch-sizes
     (one env-step = one 20 Hz control step = 25 physics substeps incl. OSC), and compile time;
   * physics only: the same substeps with mjx.step and a fixed ctrl (no controller, no obs);
+  * --cones pyramidal: the same with the friction cone swapped (TASK@CONE rows; also crosscheck);
   * robosuite single-env steps/s on the CPU (same control step), when robosuite is importable.
 
 Cross-check (--crosscheck), per task: robosuite runs a closed-loop scripted reach-grasp-lift
@@ -158,9 +159,10 @@ def _base_frame_actions(rs, a: np.ndarray) -> np.ndarray:
     return out
 
 
-def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: int | None = None) -> dict:
+def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: int | None = None,
+               cone: str | None = None) -> dict:
     rs = build.make_robosuite_env(task)
-    env = make_env(task, EnvConfig(solver_iterations=iterations, ls_iterations=iterations))
+    env = make_env(task, EnvConfig(solver_iterations=iterations, ls_iterations=iterations, cone=cone))
     step = jax.jit(env.step)
     from_flat = jax.jit(env.state_from_flat)
     per_episode = []
@@ -216,8 +218,10 @@ def main(argv=None):
     p.add_argument("--crosscheck", action="store_true", help="trajectory divergence instead of speed")
     p.add_argument("--crosscheck-steps", type=int, default=100)
     p.add_argument("--episodes", type=int, default=3)
-    p.add_argument("--iterations", type=int, default=None, help="crosscheck with this many solver (and line-search) iterations instead of the model's")
+    p.add_argument("--iterations", type=int, default=None, help="use this many solver (and line-search) iterations instead of the model's")
     p.add_argument("--physics-batch-sizes", default="4096", help="physics-only timing at these B ('' = none)")
+    p.add_argument("--cones", default="", help="also run with these friction cones (comma list "
+                   "of pyramidal, elliptic), reported as TASK@CONE")
     p.add_argument("--quick", action="store_true", help="tiny CPU run: lift, B=1,2, 2 steps")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
@@ -235,19 +239,23 @@ def main(argv=None):
         "mode": "crosscheck" if args.crosscheck else "speed",
         "tasks": {},
     }
-    for task in tasks:
-        print(f"== {task}", flush=True)
-        entry = results["tasks"].setdefault(task, {})
+    runs = [(t, None) for t in tasks] + [(t, c) for t in tasks for c in args.cones.split(",") if c]
+    for task, cone in runs:
+        label = task if cone is None else f"{task}@{cone}"
+        print(f"== {label}", flush=True)
+        entry = results["tasks"].setdefault(label, {})
         if args.crosscheck:
-            entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes, iterations=args.iterations)
+            entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes, iterations=args.iterations, cone=cone)
             entry["crosscheck"]["solver_iterations"] = args.iterations or build.SOLVER_ITERATIONS
             _write(args.out, results)
             continue
-        env = make_env(task)
+        env = make_env(task, EnvConfig(cone=cone, solver_iterations=args.iterations, ls_iterations=args.iterations))
+        entry["cone"] = {0: "pyramidal", 1: "elliptic"}[int(env.mj_model.opt.cone)]
+        entry["solver_iterations"] = [int(env.mj_model.opt.iterations), int(env.mj_model.opt.ls_iterations)]
         entry["horizon"] = env.horizon
         entry["model"] = {"nq": env.mj_model.nq, "nv": env.mj_model.nv, "ngeom": env.mj_model.ngeom,
                           "ncon": int(env._data0._impl.contact.dist.shape[0]), "nefc": int(env._data0._impl.efc_J.shape[0])}
-        if args.robosuite_steps > 0:  # 0 skips robosuite's side
+        if args.robosuite_steps > 0 and cone is None:  # 0 skips robosuite's side
             entry["robosuite_cpu"] = bench_robosuite(task, args.robosuite_steps)
             print(f"  robosuite: {entry['robosuite_cpu']}", flush=True)
         _write(args.out, results)

@@ -159,6 +159,22 @@ def test_second_run_reuses_the_file(lift_dataset, lift_env):
     assert path.stat().st_mtime_ns == before
 
 
+def test_a_dataset_from_another_renderer_is_not_reused(lift_dataset, lift_env, tmp_path):
+    from gsrl_jax.data.robomimic_io import DatasetError
+    from gsrl_jax.sim.render import RENDERER
+
+    path, _ = lift_dataset
+    with RobomimicDataset(path) as ds:
+        assert ds.data_attrs["renderer"] == RENDERER
+    stale = tmp_path / "stale.hdf5"
+    stale.write_bytes(path.read_bytes())
+    with h5py.File(stale, "r+") as f:
+        f["data"].attrs["renderer"] = "gsrl_jax.sim.render (ray-cast convex proxies)"  # before versions
+    with pytest.raises(DatasetError, match="another renderer"):
+        generate(CONFIG, stale, progress=False, env=lift_env)
+    assert stale.exists()  # refused, not overwritten
+
+
 def test_keep_length_and_parts_round_trip(tmp_path):
     success = np.array([0, 0, 1, 1, 1, 1, 1, 1], bool)
     assert keep_length(success, False, 3) == 6

@@ -44,8 +44,8 @@ from gsrl_jax.data.robomimic_io import (
     make_env_args,
 )
 from gsrl_jax.io_utils import atomic_path
+from gsrl_jax.sim.render import RENDERER
 
-RENDERER = "gsrl_jax.sim.render (ray-cast convex proxies)"
 
 
 @dataclass(frozen=True)
@@ -194,6 +194,7 @@ def _config_record(config: GenerateConfig) -> dict:
     rec = dataclasses.asdict(config)
     rec.pop("num_demos")  # asking for more demos later continues the same stream
     rec.pop("max_batches")
+    rec["renderer"] = RENDERER  # parts rendered by another renderer version do not resume
     if rec["horizon"] is None:
         rec.pop("horizon")  # parts written before the field existed stay resumable
     return json.loads(json.dumps(rec))
@@ -211,6 +212,10 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
                          f"{config.horizon or rollout.env.horizon}")
     if out.exists():
         with RobomimicDataset(out) as existing:
+            made_by = existing.data_attrs.get("renderer")
+            if made_by is not None and made_by != RENDERER:
+                raise DatasetError(f"{out}: its images come from another renderer ({made_by!r}, now "
+                                   f"{RENDERER!r}); remove it to regenerate")
             if len(existing.demos) >= config.num_demos:
                 return {"path": str(out), "reused": True, "demos": len(existing.demos)}
         raise DatasetError(f"{out}: exists with fewer than {config.num_demos} demos; remove it "

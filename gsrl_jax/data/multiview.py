@@ -26,6 +26,7 @@ import h5py
 import numpy as np
 
 from gsrl_jax.io_utils import atomic_path
+from gsrl_jax.sim.render import RENDERER
 
 # robomimic env_name -> task
 TASK_OF_ENV = {"Lift": "lift", "PickPlaceCan": "can", "NutAssemblySquare": "square",
@@ -147,7 +148,7 @@ def build_multiview(dataset_path: str | os.PathLike, out: str | os.PathLike,
         f.create_dataset("camera_names", data=np.array(cam_names, dtype="S"))
         f.create_dataset("source", data=np.stack([demo_of, step_of], 1).astype(np.int64))
         f.attrs["task"] = task
-        f.attrs["renderer"] = "gsrl_jax.sim.render (ray-cast convex proxies)"
+        f.attrs["renderer"] = RENDERER
         f.attrs["dataset"] = str(dataset_path)
     return {"path": str(out), "states": S, "views": V, "bytes": Path(out).stat().st_size}
 

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gsrl_jax.data.robomimic_io import camera_keys
+from gsrl_jax.sim.render import RENDERER
 
 
 def low_dim_obs(obs: dict) -> dict:
@@ -107,7 +108,7 @@ def states_to_obs(src, dst, camera_names: Sequence[str] | None = None, image_siz
         env_args["env_kwargs"] = {**ds.env_kwargs, "camera_names": list(cams),
                                   "camera_heights": image_size, "camera_widths": image_size}
         with DatasetWriter(dst, env_args, masks=ds.masks or None,
-                           attrs={"renderer": "gsrl_jax.sim.render (ray-cast convex proxies)",
+                           attrs={"renderer": RENDERER,
                                   "source": str(src)}) as writer:
             for name in tqdm(ds.demo_names(), desc="states -> obs", disable=not progress):
                 demo = ds.read_demo(name)

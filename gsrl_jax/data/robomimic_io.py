@@ -329,6 +329,11 @@ class RobomimicDataset:
         return dict(self.env_args.get("env_kwargs", {}))
 
     @property
+    def data_attrs(self) -> dict:
+        """The `data` group's attributes (robomimic's total/env_args, plus ours, e.g. renderer)."""
+        return {k: (v.decode() if isinstance(v, bytes) else v) for k, v in self._file["data"].attrs.items()}
+
+    @property
     def total(self) -> int:
         return sum(d.length for d in self.demos.values())
 

@@ -40,6 +40,9 @@ class EnvConfig:
     # None: the built model's (build.SOLVER_ITERATIONS / LS_ITERATIONS); robosuite uses 100 / 50
     solver_iterations: int | None = None
     ls_iterations: int | None = None
+    # None: the built model's friction cone (robosuite's elliptic; Transport pyramidal, see
+    # build.TaskSpec). "pyramidal" / "elliptic" override it, e.g. to time the cone's cost.
+    cone: str | None = None
 
 
 @struct.dataclass
@@ -68,6 +71,11 @@ class Env:
             self.mj_model.opt.iterations = self.config.solver_iterations
         if self.config.ls_iterations is not None:
             self.mj_model.opt.ls_iterations = self.config.ls_iterations
+        if self.config.cone is not None:
+            cones = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
+            if self.config.cone not in cones:
+                raise ValueError(f"EnvConfig.cone must be one of {sorted(cones)} or None, got {self.config.cone!r}")
+            self.mj_model.opt.cone = cones[self.config.cone]
         self.mjx_model = mjx.put_model(self.mj_model)
         self.robots = [osc.RobotIndex.from_names(self.mj_model, r) for r in self.meta["robots"]]
         self.prefixes = [r["prefix"] for r in self.meta["robots"]]

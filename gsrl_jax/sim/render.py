@@ -50,6 +50,12 @@ from gsrl_jax.camera import intrinsics_from_fovy, look_at, pixel_centers
 from gsrl_jax.sim.proxies import RenderScene, build_render_scene  # noqa: F401  (re-exported)
 from gsrl_jax.types import Camera
 
+# Bump when the pixels for the same state change (proxies, shading, culling), so that datasets
+# and multi-view caches rendered by an older renderer are told apart (they store RENDERER).
+# 2: greedy hull simplification, 192-plane hands, convex pieces (2026-12-14).
+RENDER_VERSION = 2
+RENDERER = f"gsrl_jax.sim.render v{RENDER_VERSION} (ray-cast convex proxies)"
+
 # OpenCV camera axes in MuJoCo's camera frame (x right, y up, looking down -z).
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
 
