@@ -26,12 +26,14 @@ from flax import struct
 
 from gsrl_jax.encoder.backbone import FeatureExtractor
 from gsrl_jax.encoder.depth import MonoDepthNet, StereoDepthNet, depth_from_logit
+from gsrl_jax.encoder.knn import pixel_window_candidates
 from gsrl_jax.encoder.refiner import GaussianRefiner
 from gsrl_jax.encoder.regressor import GaussianRegressor, pixel_gaussians
 from gsrl_jax.types import Camera, Gaussians
 
 DEPTH_MODULES = ("extractor", "stereo", "mono", "hand_mono")  # stage 1 trains these
 GAUSSIAN_MODULES = ("regressor", "refiner")  # stage 2 trains these, depth frozen
+KNN_METHODS = ("top_k", "argmin", "pixel_window")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +54,15 @@ class EncoderConfig:
     # first, then among their candidates (exact, refiner.smallest_k_indices): 2x slower on the
     # CPU; on the GPU, where top-k over 8192 columns dominates `encode`, it has not been timed.
     knn_block: int | None = None
+    # How the refiner finds the K neighbours (refiner.py, knn.py):
+    #   "top_k": lax.top_k over chunked N x N distances (the reference);
+    #   "argmin": K fused arg-min passes, exactly top_k's result (ties included), no sort;
+    #   "pixel_window": approximate; exact K nearest among the Gaussians in a pixel window
+    #     around each one in its own view and around its projection in every other view.
+    knn_method: str = "top_k"
+    # pixel_window's half size in Gaussian-grid (rows, cols); a grid column spans
+    # V*H*W / num_gaussians pixels (4 at the RL setting), so (4, 2) is ~9 x 20 pixels (recall 0.998 on synthetic scenes).
+    knn_window: tuple[int, int] = (4, 2)
     num_gaussians: int | None = 8192  # paper's RL setting (Table II); None keeps every pixel
 
     def __post_init__(self):
@@ -61,6 +72,12 @@ class EncoderConfig:
             raise ValueError(f"need 0 < depth_min < depth_max, got {self.depth_min}, {self.depth_max}")
         if self.num_gaussians is not None and self.num_gaussians <= self.knn_k:
             raise ValueError(f"num_gaussians={self.num_gaussians} must exceed knn_k={self.knn_k}")
+        if self.knn_method not in KNN_METHODS:
+            raise ValueError(f"knn_method must be one of {KNN_METHODS}, got {self.knn_method!r}")
+        half_r, half_c = self.knn_window
+        if half_r < 0 or half_c < 0 or (2 * half_r + 1) * (2 * half_c + 1) - 1 < self.knn_k:
+            raise ValueError(f"knn_window={self.knn_window} must hold at least knn_k={self.knn_k} "
+                             "Gaussians besides the centre")
 
 
 @struct.dataclass
@@ -81,7 +98,8 @@ class GaussianEncoderNet(nn.Module):
         self.mono = MonoDepthNet(c.depth_min, c.depth_max)
         self.hand_mono = MonoDepthNet(c.depth_min, c.depth_max)  # paper: a separate hand-camera net
         self.regressor = GaussianRegressor(c.depth_min, c.depth_max, c.feat_inp)
-        self.refiner = GaussianRefiner(c.knn_k, c.knn_chunk, c.knn_block)
+        method = "top_k" if c.knn_method == "pixel_window" else c.knn_method  # no layout: fall back
+        self.refiner = GaussianRefiner(c.knn_k, c.knn_chunk, c.knn_block, method=method)
 
     def features(self, images):
         return self.extractor(images)
@@ -135,7 +153,12 @@ class GaussianEncoderNet(nn.Module):
             flat = jax.tree.map(lambda a: a[stratified_indices(total, n)], flat)
         if not c.refine:
             return flat, jnp.zeros((), flat.means.dtype)
-        return self.refiner(flat)
+        candidates = None
+        if c.knn_method == "pixel_window":
+            grid, col_stride = gaussian_grid(v, h, w, n)
+            candidates = pixel_window_candidates(jax.lax.stop_gradient(flat.means), cameras, grid, col_stride,
+                                                 c.knn_window)
+        return self.refiner(flat, candidates)
 
     def __call__(self, images, cameras: Camera, is_hand: tuple[bool, ...], depths=None, mono_only: bool = False):
         feats = self.features(images)
@@ -175,6 +198,20 @@ def nearest_other_view(cameras: Camera) -> jax.Array:
     cost = dist + jnp.mean(dist) * angle
     cost = jnp.where(jnp.eye(pos.shape[0], dtype=bool), jnp.inf, cost)
     return jnp.argmin(cost, axis=1)
+
+
+def gaussian_grid(views: int, height: int, width: int, n: int) -> tuple[tuple[int, int, int], int]:
+    """((views, rows, cols), pixels per grid column) of the n Gaussians `gaussians` keeps.
+
+    With n = V*H*W / s and s dividing W, stratified_indices keeps one Gaussian per run of s
+    pixels of an image row, so the kept ones, in order, form a (V, H, W / s) grid.
+    """
+    total = views * height * width
+    stride = total // n
+    if total % n or width % stride:
+        raise ValueError(f"knn_method='pixel_window' needs every image row to keep the same number of "
+                         f"Gaussians: V*H*W / num_gaussians = {total}/{n} must be an integer dividing W={width}")
+    return (views, height, width // stride), stride
 
 
 @functools.lru_cache(maxsize=64)
