@@ -205,3 +205,138 @@ def test_stratified_indices_and_subsample_exact_n():
     assert batched.means.shape == (3, 8, 3)
     with pytest.raises(ValueError):
         subsample(g, 0, key)
+
+
+def _float32_d2(pts):
+    """float32 squared distances summed x, y, z in order (as both KNN methods sum them)."""
+    p = pts.astype(np.float32)
+    diff = p[:, None] - p[None]
+    return (diff[..., 0] ** 2 + diff[..., 1] ** 2) + diff[..., 2] ** 2
+
+
+def _point_sets():
+    rng = np.random.default_rng(7)
+    return {
+        "normal": rng.normal(size=(300, 3)),
+        # Coordinates on a 3^3 lattice: every point has ~10 exact duplicates and most distances tie.
+        "lattice_duplicates": rng.integers(0, 3, size=(300, 3)).astype(np.float64),
+        "all_identical": np.ones((40, 3)),
+        "k_is_n_minus_1": rng.normal(size=(17, 3)),
+    }
+
+
+@pytest.mark.parametrize("name", list(_point_sets()))
+@pytest.mark.parametrize("chunk", [None, 64, 7])
+def test_knn_argmin_equals_top_k_exactly_ties_included(name, chunk):
+    from gsrl_jax.encoder.knn import knn_argmin
+
+    pts = _point_sets()[name]
+    n, k = len(pts), 16
+    got = np.asarray(knn_argmin(jnp.asarray(pts, jnp.float32), k, chunk))
+    # Reference 1: lax.top_k on -d2 with the point itself at +inf (knn_indices), order and all.
+    np.testing.assert_array_equal(got, np.asarray(knn_indices(jnp.asarray(pts, jnp.float32), k, 64)))
+    # Reference 2: a stable sort of the same float32 distances: ascending, ties to the lower index.
+    d2 = _float32_d2(pts)
+    np.fill_diagonal(d2, np.inf)
+    np.testing.assert_array_equal(got, np.argsort(d2, axis=1, kind="stable")[:, :k])
+    assert not np.any(got == np.arange(n)[:, None])
+
+
+def test_knn_argmin_under_jit_and_vmap_matches_per_item():
+    from gsrl_jax.encoder.knn import knn_argmin
+
+    pts = jnp.asarray(np.random.default_rng(1).integers(0, 4, size=(3, 120, 3)), jnp.float32)
+    batched = jax.jit(jax.vmap(lambda p: knn_argmin(p, 16, 32)))(pts)
+    for b in range(3):
+        np.testing.assert_array_equal(batched[b], knn_indices(pts[b], 16, 1024))
+
+
+def test_knn_among_candidates_is_exact_within_each_candidate_set():
+    from gsrl_jax.encoder.knn import knn_among_candidates
+
+    rng = np.random.default_rng(2)
+    n, m, k = 200, 40, 16
+    pts = rng.integers(0, 3, size=(n, 3)).astype(np.float32)  # many ties
+    # Distinct, ascending candidate ids per row, the row itself included (it must be skipped).
+    cand = np.stack([np.sort(np.append(rng.choice(np.delete(np.arange(n), i), m - 1, replace=False), i))
+                     for i in range(n)])
+    got = np.asarray(knn_among_candidates(jnp.asarray(pts), jnp.asarray(cand), k, chunk=48))
+    d2 = _float32_d2(pts)
+    np.fill_diagonal(d2, np.inf)
+    sub = np.take_along_axis(d2, cand, axis=1)
+    want = np.take_along_axis(cand, np.argsort(sub, axis=1, kind="stable")[:, :k], axis=1)
+    np.testing.assert_array_equal(got, want)
+    # Every candidate given: the exact KNN.
+    full = np.broadcast_to(np.arange(n), (n, n))
+    np.testing.assert_array_equal(knn_among_candidates(jnp.asarray(pts), jnp.asarray(full), k),
+                                  knn_indices(jnp.asarray(pts), k))
+
+
+def _two_view_scene(size, seed=0):
+    from gsrl_jax.encoder.synthetic import make_multiview
+
+    d = make_multiview(num_states=1, num_views=5, height=size, width=size, hand_camera=False, seed=seed)
+    cams = Camera(K=jnp.asarray(d["K"][0, :2]), world_to_cam=jnp.asarray(d["world_to_cam"][0, :2]),
+                  height=size, width=size)
+    pts = jax.vmap(unproject_depth)(jnp.asarray(d["depth"][0, :2]), cams).reshape(-1, 3)
+    return pts, cams
+
+
+def test_pixel_window_candidates_layout():
+    from gsrl_jax.encoder.knn import pixel_window_candidates, window_offsets
+    from gsrl_jax.encoder.model import gaussian_grid
+
+    pts, cams = _two_view_scene(16)
+    n = pts.shape[0] // 4
+    (views, rows, cols), stride = gaussian_grid(2, 16, 16, n)
+    assert (views, rows, cols, stride) == (2, 16, 4, 4)
+    cand = np.asarray(pixel_window_candidates(pts[stratified_indices(pts.shape[0], n)], cams,
+                                              (views, rows, cols), stride, (3, 1)))
+    m = len(window_offsets(3, 1))
+    assert cand.shape == (n, views * m)
+    assert np.all(np.diff(cand, axis=1) > 0)  # distinct and ascending: ties go to the lower id
+    assert cand.min() >= 0 and cand.max() < n
+    own = np.arange(n) // (rows * cols)
+    for v in range(views):  # each view's block stays in that view; the own block holds the point
+        block = cand[:, v * m:(v + 1) * m]
+        assert np.all(block // (rows * cols) == v)
+        assert np.all(np.any(block[own == v] == np.arange(n)[own == v, None], axis=1))
+    with pytest.raises(ValueError, match="integer dividing W"):
+        gaussian_grid(2, 16, 16, 3 * 16 * 2)
+
+
+def test_pixel_window_covering_the_grid_is_exact():
+    from gsrl_jax.encoder.knn import knn_among_candidates, pixel_window_candidates
+
+    pts, cams = _two_view_scene(16)
+    # A 16 x 16 view kept whole is a (2, 16, 16) grid; drop to 9 x 5 per view so a (4, 2)
+    # window spans it all (the candidates are then every point).
+    grid_pts = pts.reshape(2, 16, 16, 3)[:, :9, :5].reshape(-1, 3)
+    cand = pixel_window_candidates(grid_pts, cams, (2, 9, 5), 1, (4, 2))
+    np.testing.assert_array_equal(knn_among_candidates(grid_pts, cand, 16), knn_indices(grid_pts, 16))
+
+
+def test_pixel_window_recall_on_a_rendered_scene():
+    from gsrl_jax.encoder.knn import knn_among_candidates, knn_argmin, pixel_window_candidates
+    from gsrl_jax.encoder.model import gaussian_grid
+
+    pts, cams = _two_view_scene(32)
+    n = pts.shape[0] // 4  # the RL setting's ratio: 1 Gaussian per 4 pixels
+    p = pts[stratified_indices(pts.shape[0], n)]
+    grid, stride = gaussian_grid(2, 32, 32, n)
+    exact = np.asarray(knn_argmin(p, 16))
+
+    def recall(half_window, own_view_only=False):
+        cand = pixel_window_candidates(p, cams, grid, stride, half_window)
+        if own_view_only:  # keep only the block of the point's own view
+            m = cand.shape[1] // 2
+            own = (np.arange(n) // (n // 2))[:, None]
+            cand = jnp.where(own == 0, cand[:, :m], cand[:, m:])
+        got = np.asarray(knn_among_candidates(p, cand, 16))
+        return np.mean([len(np.intersect1d(a, b)) for a, b in zip(got, exact)]) / 16
+
+    # Measured 0.999 and 0.989 (seed 0); the floors leave a small margin.
+    assert recall((4, 2)) >= 0.99
+    assert recall((4, 1)) >= 0.975
+    # Both views matter: the true neighbours mix them, so the own view alone misses many.
+    assert recall((4, 2), own_view_only=True) < 0.8

@@ -61,7 +61,8 @@ class EncoderConfig:
     #     around each one in its own view and around its projection in every other view.
     knn_method: str = "top_k"
     # pixel_window's half size in Gaussian-grid (rows, cols); a grid column spans
-    # V*H*W / num_gaussians pixels (4 at the RL setting), so (4, 2) is ~9 x 20 pixels (recall 0.998 on synthetic scenes).
+    # V*H*W / num_gaussians pixels (4 at the RL setting), so (4, 2) is ~9 x 20 pixels;
+    # recall 0.998 of the exact 16 on the synthetic scenes (benchmarks/encoder.py knn_recall).
     knn_window: tuple[int, int] = (4, 2)
     num_gaussians: int | None = 8192  # paper's RL setting (Table II); None keeps every pixel
 
