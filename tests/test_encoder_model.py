@@ -143,3 +143,52 @@ def test_lpips_vgg_loads_offline():
     assert abs(same) < 1e-6 and diff > 0.01
     mse = float(np.mean((np.asarray(x, np.float64) - np.asarray(y, np.float64)) ** 2))
     np.testing.assert_allclose(float(psnr(y, x)[0]), -10 * np.log10(mse), rtol=1e-4)
+
+
+def test_knn_methods_inside_user_jit_vmap_grad(params, data):
+    import dataclasses
+
+    from gsrl_jax.encoder import EncoderParams
+
+    imgs, cams = zip(*[_obs(data, s, np.array([0, 1])) for s in range(2)])
+    images = jnp.stack(imgs)
+    cameras = jax.tree.map(lambda *a: jnp.stack(a), *cams)
+
+    # The decoder starts at zero (refinement = identity, blind to the graph): perturb the
+    # refiner's weights so the neighbours reach the output and its gradient.
+    variables = jax.tree.map(lambda a: a, params.variables)
+    refiner = variables["params"]["refiner"]
+    keys = iter(jax.random.split(jax.random.PRNGKey(5), len(jax.tree.leaves(refiner))))
+    variables["params"]["refiner"] = jax.tree.map(
+        lambda a: a + 0.1 * jax.random.normal(next(keys), a.shape, a.dtype), refiner)
+
+    def with_method(method):  # same weights: the KNN method changes no parameter
+        return EncoderParams(variables, dataclasses.replace(params.config, knn_method=method))
+
+    def user_feature(p, im, c):
+        g = encode(p, im, c)
+        return jnp.sum(g.colors * g.opacities) + 10.0 * jnp.sum(g.scales)
+
+    outs, grads = {}, {}
+    for method in ("top_k", "argmin", "pixel_window"):
+        p = with_method(method)
+        outs[method] = jax.jit(jax.vmap(lambda im, c: encode(p, im, c)))(images, cameras)
+        grads[method] = jax.jit(jax.vmap(jax.grad(lambda im, c: user_feature(p, im, c))))(images, cameras)
+        assert bool(jnp.all(jnp.isfinite(grads[method]))) and float(jnp.abs(grads[method]).max()) > 0
+    # argmin picks the very same neighbours, so the refined Gaussians and gradients are identical.
+    for a, b in zip(jax.tree.leaves(outs["argmin"]), jax.tree.leaves(outs["top_k"])):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(grads["argmin"], grads["top_k"])
+    # pixel_window: an approximate graph. The untrained depth gives smooth surfaces where it
+    # finds every true neighbour, so compare on the real depth of the scene. Two graph layers
+    # reach ~16 * 16 Gaussians, so a 0.2% neighbour miss rate changes ~12% of the outputs.
+    depths = jnp.asarray(data.depth[:2, :2])
+    real = {m: jax.jit(jax.vmap(lambda im, c, d, p=with_method(m): encode(p, im, c, depths=d)))(images, cameras, depths)
+            for m in ("top_k", "pixel_window")}
+    np.testing.assert_array_equal(real["pixel_window"].means, real["top_k"].means)  # centres never move
+    changed = np.mean(np.any(np.asarray(real["pixel_window"].colors != real["top_k"].colors), axis=-1))
+    assert 0 < changed < 0.3
+    with pytest.raises(ValueError, match="knn_method"):
+        EncoderConfig(knn_method="faiss")
+    with pytest.raises(ValueError, match="knn_window"):
+        EncoderConfig(knn_window=(1, 1))
