@@ -28,7 +28,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gsrl_jax.encoder import EncoderConfig, encode, init_params  # noqa: E402
+from gsrl_jax.encoder import EncoderConfig, EncoderParams, encode, init_params  # noqa: E402
 from gsrl_jax.encoder.multiview import MultiViewData, load_multiview  # noqa: E402
 from gsrl_jax.encoder.synthetic import make_multiview  # noqa: E402
 from gsrl_jax.encoder.train import (  # noqa: E402
@@ -50,30 +50,130 @@ def _timed(fn, *args, repeats):
     return (time.perf_counter() - t0) / repeats
 
 
+def _compiled_timing(fn, args: tuple, max_repeats: int, measure_s: float) -> dict:
+    """Compile ahead of time (timed on its own), one warm-up call, then at most `max_repeats`
+    calls and about `measure_s` seconds of them, so a slow configuration cannot eat the run."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    first_s = time.perf_counter() - t0
+    repeats = int(max(1, min(max_repeats, measure_s // max(first_s, 1e-6))))
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        out = compiled(*args)
+    jax.block_until_ready(out)
+    return {"compile_s": compile_s, "seconds": (time.perf_counter() - t0) / repeats, "repeats": repeats}
+
+
+def _observations(data: MultiViewData, batch: int, size: int):
+    idx = np.arange(batch) % data.num_states
+    images = jnp.asarray(data.rgb[idx][:, :2])  # uint8, as an environment emits them
+    cams = Camera(K=jnp.asarray(data.K[idx][:, :2]), world_to_cam=jnp.asarray(data.world_to_cam[idx][:, :2]),
+                  height=size, width=size)
+    return images, cams, jnp.asarray(data.depth[idx][:, :2])
+
+
+def _scene_points(data: MultiViewData, batch: int, size: int, n: int):
+    """(B, n, 3) Gaussian centres as the encoder orders them (2 views, stratified subsample),
+    unprojected from the scenes' true depth, plus their cameras: realistic KNN inputs."""
+    from gsrl_jax.camera import unproject_depth
+    from gsrl_jax.encoder.model import stratified_indices
+
+    _, cams, depth = _observations(data, batch, size)
+    pts = jax.vmap(jax.vmap(unproject_depth))(depth, cams).reshape(batch, -1, 3)
+    return pts[:, stratified_indices(pts.shape[1], n)], cams
+
+
+# (name, EncoderConfig overrides): the paper's encoder with each KNN method, and "w/o refine".
+# Fast ones first, so a time limit cuts the known-slow reference rather than the new methods.
+SPEED_CONFIGS = (
+    ("no_refine", {"refine": False}),
+    ("pixel_window", {"knn_method": "pixel_window"}),
+    ("argmin", {"knn_method": "argmin"}),
+    ("argmin_unchunked", {"knn_method": "argmin", "knn_chunk": 1 << 30}),
+    ("top_k_block256", {"knn_method": "top_k", "knn_block": 256}),
+    ("top_k", {"knn_method": "top_k"}),
+)
+
+
+def _knn_functions(k: int, window: tuple[int, int], grid, stride: int) -> dict:
+    from gsrl_jax.encoder.knn import knn_among_candidates, knn_argmin, pixel_window_candidates
+    from gsrl_jax.encoder.refiner import knn_indices
+
+    return {
+        "top_k": lambda p, c: knn_indices(p, k, 1024),
+        "top_k_block256": lambda p, c: knn_indices(p, k, 1024, 256),
+        "argmin": lambda p, c: knn_argmin(p, k, 1024),
+        "argmin_unchunked": lambda p, c: knn_argmin(p, k, None),
+        "pixel_window": lambda p, c: knn_among_candidates(p, pixel_window_candidates(p, c, grid, stride, window), k),
+    }
+
+
 def bench_speed(args) -> dict:
+    from gsrl_jax.encoder.model import gaussian_grid
+
     size = 32 if args.quick else args.size
     n = 1024 if args.quick else args.num_gaussians
     batches = [2, 4] if args.quick else args.batches
     repeats = 2 if args.quick else args.repeats
+    started = time.perf_counter()
+    left = lambda: args.time_budget - (time.perf_counter() - started)  # noqa: E731
     data = MultiViewData.from_dict(make_multiview(4, 5, size, size, hand_camera=False))
     lo, hi = data.depth_range()
-    results = {"size": size, "num_gaussians": n, "views": 2, "inference": [], "train_step": []}
-    # (refine, knn_block): the paper's encoder, its two-stage KNN selection, and "w/o refine".
-    for refine, block in ((True, None), (True, 256), (False, None)):
-        cfg = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n, refine=refine,
-                            knn_block=block)
-        params = init_params(jax.random.PRNGKey(0), cfg)
-        fn = jax.jit(jax.vmap(lambda im, c: encode(params, im, c)))
+    results = {"size": size, "num_gaussians": n, "views": 2, "time_budget_s": args.time_budget,
+               "knn": [], "inference": [], "train_step": [], "skipped": []}
+
+    def record(section, row):
+        results[section].append(row)
+        print(json.dumps(row), flush=True)
+        _write(args, results)  # partial results survive a time limit
+
+    base = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n)
+    # 1. KNN alone (N Gaussians, K neighbours) on realistic centres, every method; recall vs exact.
+    grid, stride = gaussian_grid(2, size, size, n)
+    knn_fns = _knn_functions(base.knn_k, base.knn_window, grid, stride)
+    exact = {}
+    for b in args.knn_batches:
+        pts, cams = _scene_points(data, b, size, n)
+        for name, fn in knn_fns.items():
+            if name not in args.knn_methods:
+                continue
+            if left() < args.min_left:
+                results["skipped"].append({"knn": name, "batch": b})
+                continue
+            t = _compiled_timing(jax.vmap(fn), (pts, cams), repeats, args.measure_s)
+            row = {"method": name, "batch": b, "n": n, "k": base.knn_k, "ms_per_batch": 1e3 * t["seconds"],
+                   "ms_per_cloud": 1e3 * t["seconds"] / b, "compile_s": t["compile_s"], "repeats": t["repeats"]}
+            idx = np.asarray(jax.jit(jax.vmap(fn))(pts, cams))
+            if name == "argmin":
+                exact[b] = idx
+            if b in exact:
+                row["recall_vs_exact"] = _recall(idx, exact[b])
+            record("knn", row)
+    # 2. The whole encoder per configuration; one set of weights (the KNN method has none).
+    params = init_params(jax.random.PRNGKey(0), base)
+    for name, overrides in SPEED_CONFIGS:
+        if name != "no_refine" and name not in args.knn_methods:
+            continue
+        cfg = dataclasses.replace(base, **overrides)
+        p = EncoderParams(params.variables, cfg)
+        fn = jax.vmap(lambda im, c, p=p: encode(p, im, c))
         for b in batches:
-            idx = np.arange(b) % data.num_states
-            images = jnp.asarray(data.rgb[idx][:, :2])  # uint8, as an environment emits them
-            cams = Camera(K=jnp.asarray(data.K[idx][:, :2]), world_to_cam=jnp.asarray(data.world_to_cam[idx][:, :2]),
-                          height=size, width=size)
-            dt = _timed(fn, images, cams, repeats=repeats)
-            row = {"refine": refine, "knn_block": block, "batch": b, "ms_per_batch": 1e3 * dt, "obs_per_s": b / dt}
-            results["inference"].append(row)
-            print(json.dumps(row), flush=True)
-    # Training step times (both stages) at the training batch size.
+            if left() < args.min_left:
+                results["skipped"].append({"config": name, "batch": b})
+                continue
+            images, cams, _ = _observations(data, b, size)
+            t = _compiled_timing(fn, (images, cams), repeats, args.measure_s)
+            record("inference", {"config": name, "refine": cfg.refine, "knn_method": cfg.knn_method,
+                                 "knn_block": cfg.knn_block, "knn_chunk": cfg.knn_chunk, "batch": b,
+                                 "ms_per_batch": 1e3 * t["seconds"], "obs_per_s": b / t["seconds"],
+                                 "compile_s": t["compile_s"], "repeats": t["repeats"]})
+    if args.skip_train_step or left() < 4 * args.min_left:  # two training compiles: allow more
+        results["skipped"].append({"train_step": "skipped" if args.skip_train_step else "time budget"})
+        return results
+    # 3. Training step times (both stages) at the training batch size, the default KNN.
     cfg = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n)
     params = init_params(jax.random.PRNGKey(0), cfg)
     train = TrainConfig(batch_size=2 if args.quick else args.batch_size)
@@ -90,10 +190,53 @@ def bench_speed(args) -> dict:
         state = opt.init(trainable)
         batch = sample(rng, train.batch_size)
         dt = _timed(lambda: step(trainable, state, frozen, batch)[2]["loss"], repeats=repeats)
-        row = {"stage": stage, "batch": train.batch_size, "ms_per_step": 1e3 * dt}
-        results["train_step"].append(row)
-        print(json.dumps(row), flush=True)
+        record("train_step", {"stage": stage, "batch": train.batch_size, "ms_per_step": 1e3 * dt})
     return results
+
+
+def _recall(approx: np.ndarray, exact: np.ndarray) -> float:
+    """Mean fraction of each point's exact k nearest that `approx` also found."""
+    a, e = approx.reshape(-1, approx.shape[-1]), exact.reshape(-1, exact.shape[-1])
+    hits = (a[:, :, None] == e[:, None, :]).any(-1).sum()
+    return float(hits / e.size)
+
+
+def bench_knn_recall(args) -> dict:
+    """Recall of knn_method='pixel_window' against exact KNN on Gaussian centres unprojected
+    from rendered depth (synthetic box scenes), per window and depth-noise level."""
+    from gsrl_jax.encoder.knn import knn_among_candidates, knn_argmin, pixel_window_candidates
+    from gsrl_jax.encoder.model import gaussian_grid
+
+    size = 32 if args.quick else args.size
+    n = 2 * size * size // 4 if args.quick else args.num_gaussians
+    data = MultiViewData.from_dict(make_multiview(args.scenes, 5, size, size, hand_camera=False, seed=1))
+    grid, stride = gaussian_grid(2, size, size, n)
+    results = {"size": size, "num_gaussians": n, "scenes": args.scenes, "k": 16, "rows": []}
+    exact_fn = jax.jit(jax.vmap(lambda p: knn_argmin(p, 16, 1024)))
+    rng = np.random.default_rng(0)
+    clean = data.depth
+    for noise in args.depth_noise:
+        # Multiplicative per-pixel depth noise: a stand-in for predicted (imperfect) depth.
+        data.depth = (clean * np.exp(noise * rng.standard_normal(clean.shape))).astype(np.float32)
+        pts, cams = _scene_points(data, args.scenes, size, n)
+        exact = np.asarray(exact_fn(pts))
+        for window in args.windows:
+            half = (window[0], window[1])
+            fn = jax.jit(jax.vmap(lambda p, c: knn_among_candidates(
+                p, pixel_window_candidates(p, c, grid, stride, half), 16)))
+            row = {"depth_noise": noise, "knn_window": list(half), "candidates": 2 * (2 * half[0] + 1) * (2 * half[1] + 1),
+                   "recall": _recall(np.asarray(fn(pts, cams)), exact)}
+            results["rows"].append(row)
+            print(json.dumps(row), flush=True)
+            _write(args, results)
+    data.depth = clean
+    return results
+
+
+def _write(args, results: dict) -> None:
+    out = dict(results, device=str(jax.devices()[0]), device_kind=jax.devices()[0].device_kind,
+               jax=jax.__version__, argv=sys.argv[1:])
+    atomic_write_text(args.out, json.dumps(out, indent=2))
 
 
 ABLATIONS = {  # Table IV rows: (encoder overrides, train overrides)
@@ -172,18 +315,29 @@ def bench_train(args) -> dict:
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", choices=["speed", "train"])
+    p.add_argument("mode", choices=["speed", "train", "knn_recall"])
     p.add_argument("--quick", action="store_true", help="tiny CPU run that proves the path works")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--num-gaussians", type=int, default=8192)
     p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64, 256])
     p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--knn-batches", type=int, nargs="+", default=[1, 16], help="KNN micro-benchmark batches")
+    p.add_argument("--knn-methods", nargs="+", default=["top_k", "top_k_block256", "argmin", "argmin_unchunked",
+                                                         "pixel_window"])
+    p.add_argument("--time-budget", type=float, default=220.0,
+                   help="speed: seconds after which remaining configurations are skipped (and listed)")
+    p.add_argument("--min-left", type=float, default=15.0, help="speed: start no configuration with less left")
+    p.add_argument("--measure-s", type=float, default=3.0, help="speed: about this long timing each configuration")
+    p.add_argument("--skip-train-step", action="store_true")
+    p.add_argument("--windows", type=int, nargs=2, action="append", help="knn_recall: half windows (rows cols)")
+    p.add_argument("--depth-noise", type=float, nargs="+", default=[0.0, 0.01, 0.03])
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--data", type=Path)
     p.add_argument("--task", help="generate the multi-view data from this task's expert demos")
     p.add_argument("--demos", type=int, default=20)
     p.add_argument("--states", type=int, default=400)
+    p.add_argument("--scenes", type=int, default=4, help="knn_recall: synthetic scenes")
     p.add_argument("--arc-views", type=int, default=6)
     p.add_argument("--workdir", type=Path, default=Path("/tmp/gsrl_encoder_bench"))
     p.add_argument("--stage1-steps", type=int, default=5000)
@@ -196,7 +350,8 @@ def main():
     p.add_argument("--ablations", nargs="+", default=list(ABLATIONS), choices=list(ABLATIONS))
     args = p.parse_args()
     t0 = time.time()
-    res = bench_speed(args) if args.mode == "speed" else bench_train(args)
+    args.windows = args.windows or [[4, 1], [4, 2], [6, 2]]
+    res = {"speed": bench_speed, "train": bench_train, "knn_recall": bench_knn_recall}[args.mode](args)
     res.update({"mode": args.mode, "quick": args.quick, "device": str(jax.devices()[0]),
                 "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__,
                 "python": platform.python_version(), "wall_s": time.time() - t0,
