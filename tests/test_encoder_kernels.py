@@ -208,7 +208,7 @@ def test_stratified_indices_and_subsample_exact_n():
 
 
 def _float32_d2(pts):
-    """float32 squared distances summed x, y, z in order (as both KNN methods sum them)."""
+    """float32 squared distances (exact for the small-integer point sets below)."""
     p = pts.astype(np.float32)
     diff = p[:, None] - p[None]
     return (diff[..., 0] ** 2 + diff[..., 1] ** 2) + diff[..., 2] ** 2
@@ -225,6 +225,23 @@ def _point_sets():
     }
 
 
+def test_pass_selection_equals_top_k_on_the_same_distances():
+    # The selection itself, on given distances: bitwise top_k's order, ties to the lower column.
+    from gsrl_jax.encoder.knn import _k_smallest_passes
+
+    rng = np.random.default_rng(3)
+    for d2 in (rng.integers(0, 30, size=(64, 500)).astype(np.float32), rng.random((64, 500), np.float32)):
+        rows = jnp.arange(64, dtype=jnp.int32) * 7  # each row's own column, excluded like self
+        got, dist = _k_smallest_passes(lambda: jnp.asarray(d2), jnp.arange(500, dtype=jnp.int32), rows, 16)
+        masked = d2.copy()
+        masked[np.arange(64), np.asarray(rows)] = np.inf
+        vals, want = jax.lax.top_k(-jnp.asarray(masked), 16)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(dist, -vals)
+
+
+# Distances of these sets are exact in float32 (small integers) or have no near-ties, so the
+# methods' different float32 summation of x, y, z cannot reorder anything.
 @pytest.mark.parametrize("name", list(_point_sets()))
 @pytest.mark.parametrize("chunk", [None, 64, 7])
 def test_knn_argmin_equals_top_k_exactly_ties_included(name, chunk):
@@ -340,3 +357,24 @@ def test_pixel_window_recall_on_a_rendered_scene():
     assert recall((4, 1)) >= 0.975
     # Both views matter: the true neighbours mix them, so the own view alone misses many.
     assert recall((4, 2), own_view_only=True) < 0.8
+
+
+@pytest.mark.parametrize("redo_block", [512, 5])
+def test_knn_verified_is_exact_whatever_the_candidates(redo_block):
+    from gsrl_jax.encoder.knn import knn_verified, pixel_window_candidates
+    from gsrl_jax.encoder.model import gaussian_grid
+
+    # Scene candidates (a few rows wrong), then random ones (most rows wrong: many redo rounds).
+    pts, cams = _two_view_scene(32)
+    n = pts.shape[0] // 4
+    p = pts[stratified_indices(pts.shape[0], n)]
+    grid, stride = gaussian_grid(2, 32, 32, n)
+    cand = pixel_window_candidates(p, cams, grid, stride, (4, 1))
+    got = jax.jit(lambda a, c: knn_verified(a, c, 16, 100, redo_block))(p, cand)
+    np.testing.assert_array_equal(got, knn_indices(p, 16))
+    rng = np.random.default_rng(4)
+    q = rng.integers(0, 3, size=(2, 150, 3)).astype(np.float32)  # duplicates and ties
+    rand = np.stack([np.stack([np.sort(rng.choice(150, 24, replace=False)) for _ in range(150)]) for _ in range(2)])
+    got = jax.vmap(lambda a, c: knn_verified(a, c, 16, 64, redo_block))(jnp.asarray(q), jnp.asarray(rand))
+    for b in range(2):
+        np.testing.assert_array_equal(got[b], knn_indices(jnp.asarray(q[b]), 16))

@@ -170,24 +170,30 @@ def test_knn_methods_inside_user_jit_vmap_grad(params, data):
         return jnp.sum(g.colors * g.opacities) + 10.0 * jnp.sum(g.scales)
 
     outs, grads = {}, {}
-    for method in ("top_k", "argmin", "pixel_window"):
+    for method in ("top_k", "argmin", "pixel_window", "pixel_window_exact"):
         p = with_method(method)
         outs[method] = jax.jit(jax.vmap(lambda im, c: encode(p, im, c)))(images, cameras)
         grads[method] = jax.jit(jax.vmap(jax.grad(lambda im, c: user_feature(p, im, c))))(images, cameras)
         assert bool(jnp.all(jnp.isfinite(grads[method]))) and float(jnp.abs(grads[method]).max()) > 0
-    # argmin picks the very same neighbours, so the refined Gaussians and gradients are identical.
-    for a, b in zip(jax.tree.leaves(outs["argmin"]), jax.tree.leaves(outs["top_k"])):
-        np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(grads["argmin"], grads["top_k"])
+    # The exact methods pick the very same neighbours: identical Gaussians and gradients.
+    for method in ("argmin", "pixel_window_exact"):
+        for a, b in zip(jax.tree.leaves(outs[method]), jax.tree.leaves(outs["top_k"])):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(grads[method], grads["top_k"])
     # pixel_window: an approximate graph. The untrained depth gives smooth surfaces where it
     # finds every true neighbour, so compare on the real depth of the scene. Two graph layers
     # reach ~16 * 16 Gaussians, so a 0.2% neighbour miss rate changes ~12% of the outputs.
     depths = jnp.asarray(data.depth[:2, :2])
     real = {m: jax.jit(jax.vmap(lambda im, c, d, p=with_method(m): encode(p, im, c, depths=d)))(images, cameras, depths)
-            for m in ("top_k", "pixel_window")}
+            for m in ("top_k", "pixel_window", "pixel_window_exact")}
     np.testing.assert_array_equal(real["pixel_window"].means, real["top_k"].means)  # centres never move
     changed = np.mean(np.any(np.asarray(real["pixel_window"].colors != real["top_k"].colors), axis=-1))
     assert 0 < changed < 0.3
+    # Exact up to float32 rounding of near-equal distances (knn._squared_distances): a few
+    # rows here get the same neighbours in a swapped order, which changes sums in the last bit;
+    # one wrong neighbour would move outputs by ~0.1.
+    for a, b in zip(jax.tree.leaves(real["pixel_window_exact"]), jax.tree.leaves(real["top_k"])):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="knn_method"):
         EncoderConfig(knn_method="faiss")
     with pytest.raises(ValueError, match="knn_window"):

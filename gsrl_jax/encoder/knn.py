@@ -25,8 +25,10 @@ _NO_INDEX = np.iinfo(np.int32).max  # sorts after every real index
 
 
 def _squared_distances(q: jax.Array, p: jax.Array) -> jax.Array:
-    """|q - p|^2 summed x, y, z in that order, as refiner.knn_indices sums them, so equal
-    inputs give bitwise-equal distances (and so equal tie-breaking) in both methods."""
+    """|q - p|^2 as elementwise ops (no reduce over x, y, z), so XLA can fuse it into the
+    arg-min reduction. Same value as refiner.knn_indices' sum up to float32 rounding: XLA is
+    free to order that sum or use FMAs differently, so neighbours whose distances differ in
+    the last bit can swap order (or, at the k-th place, membership) between the methods."""
     dx = q[..., 0] - p[..., 0]
     dy = q[..., 1] - p[..., 1]
     dz = q[..., 2] - p[..., 2]
@@ -44,12 +46,14 @@ def _lexicographic_min(d2: jax.Array, ids: jax.Array) -> tuple[jax.Array, jax.Ar
     return jax.lax.reduce((d2, ids), init, pick, (d2.ndim - 1,))
 
 
-def _k_smallest_passes(distances_fn, ids: jax.Array, self_ids: jax.Array, k: int) -> jax.Array:
-    """(R, k) ids of the k lexicographically smallest (d2, id) per row, excluding `self_ids`.
+def _k_smallest_passes(distances_fn, ids: jax.Array, self_ids: jax.Array, k: int):
+    """((R, k) ids, (R, k) squared distances) of the k lexicographically smallest (d2, id) per
+    row, excluding `self_ids`.
 
     `distances_fn()` gives the (R, M) squared distances of the columns `ids` (R, M) or (M,).
-    It is called inside the loop body, so each pass recomputes the distances in the fused
-    reduction rather than reading a stored matrix. A scan keeps one compiled pass for any k.
+    It is called inside the loop body, so when it computes rather than reads the distances,
+    each pass recomputes them in the fused reduction instead of reading a stored matrix.
+    A scan keeps one compiled pass for any k.
     """
     ids = jnp.broadcast_to(ids, (self_ids.shape[0], ids.shape[-1]))
     not_self = ids != self_ids[:, None]
@@ -60,12 +64,12 @@ def _k_smallest_passes(distances_fn, ids: jax.Array, self_ids: jax.Array, k: int
         after = (d2 > prev_d[:, None]) | ((d2 == prev_d[:, None]) & (ids > prev_id[:, None]))
         keep = after & not_self
         best = _lexicographic_min(jnp.where(keep, d2, jnp.inf), jnp.where(keep, ids, _NO_INDEX))
-        return best, best[1]
+        return best, best
 
     rows = self_ids.shape[0]
     start = (jnp.full((rows,), -jnp.inf, jnp.float32), jnp.full((rows,), -1, jnp.int32))
-    _, picked = jax.lax.scan(one_pass, start, None, length=k)
-    return picked.T
+    _, (dists, picked) = jax.lax.scan(one_pass, start, None, length=k)
+    return picked.T, dists.T
 
 
 def _row_chunks(n: int, chunk: int | None) -> jax.Array:
@@ -86,32 +90,83 @@ def knn_argmin(points: jax.Array, k: int, chunk: int | None = 1024) -> jax.Array
     if not 0 < k < n:
         raise ValueError(f"knn needs 0 < k < number of points, got k={k}, N={n}")
     points = points.astype(jnp.float32)
-    all_ids = jnp.arange(n, dtype=jnp.int32)
     chunks = _row_chunks(n, chunk)
 
     def one_chunk(rows):
-        q = points[rows]
-        return _k_smallest_passes(lambda: _squared_distances(q[:, None, :], points[None, :, :]), all_ids, rows, k)
+        return _exact_rows(points, rows, k)[0]
 
     return jax.lax.map(one_chunk, chunks).reshape(-1, k)[:n]
+
+
+def _exact_rows(points: jax.Array, rows: jax.Array, k: int):
+    """The exact k nearest (ids, squared distances) of the query `rows` among all points."""
+    q = points[rows]
+    all_ids = jnp.arange(points.shape[0], dtype=jnp.int32)
+    return _k_smallest_passes(lambda: _squared_distances(q[:, None, :], points[None, :, :]), all_ids, rows, k)
 
 
 def knn_among_candidates(points: jax.Array, candidates: jax.Array, k: int, chunk: int | None = 1024) -> jax.Array:
     """(N, k) the k nearest of each point among its own (N, M) candidate ids, the point itself
     excluded, ties to the lower id. Candidate ids in a row must be distinct; M - 1 >= k."""
+    return _among_candidates(points, candidates, k, chunk)[0]
+
+
+def _among_candidates(points, candidates, k, chunk):
     n, m = candidates.shape
     if not 0 < k < m:
         raise ValueError(f"need 0 < k < number of candidates, got k={k}, M={m}")
     points = points.astype(jnp.float32)
     candidates = candidates.astype(jnp.int32)
-    chunks = _row_chunks(n, chunk)
 
     def one_chunk(rows):
         cand = candidates[rows]
-        q = points[rows]
-        return _k_smallest_passes(lambda: _squared_distances(q[:, None, :], points[cand]), cand, rows, k)
+        # M is small: distances once, read by every pass (a gather per pass would cost more).
+        d2 = _squared_distances(points[rows][:, None, :], points[cand])
+        return _k_smallest_passes(lambda: d2, cand, rows, k)
 
-    return jax.lax.map(one_chunk, chunks).reshape(-1, k)[:n]
+    ids, dists = jax.lax.map(one_chunk, _row_chunks(n, chunk))
+    return ids.reshape(-1, k)[:n], dists.reshape(-1, k)[:n]
+
+
+def knn_verified(
+    points: jax.Array, candidates: jax.Array, k: int, chunk: int | None = 1024, redo_block: int = 512,
+) -> jax.Array:
+    """(N, k) exact KNN (equal to knn_argmin and top_k, ties included) from a candidate guess.
+
+    The k nearest among the candidates are the true k nearest exactly when no other point comes
+    before the k-th found in (d2, id) order; one fused counting pass over all N checks that for
+    every row. Rows that fail (the candidates missed a neighbour) are redone by exact arg-min
+    passes, `redo_block` at a time until none is left, so the cost is about two all-pairs
+    passes plus the misses instead of k passes.
+    """
+    n = points.shape[0]
+    if not 0 < k < n:
+        raise ValueError(f"knn needs 0 < k < number of points, got k={k}, N={n}")
+    points = points.astype(jnp.float32)
+    guess, dists = _among_candidates(points, candidates, k, chunk)
+    kth_d, kth_id = dists[:, -1], guess[:, -1]
+    all_ids = jnp.arange(n, dtype=jnp.int32)
+
+    def count_before_kth(rows):
+        d2 = _squared_distances(points[rows][:, None, :], points[None, :, :])
+        before = (d2 < kth_d[rows][:, None]) | ((d2 == kth_d[rows][:, None]) & (all_ids <= kth_id[rows][:, None]))
+        return jnp.sum(before & (all_ids != rows[:, None]), axis=1, dtype=jnp.int32)
+
+    wrong = (jax.lax.map(count_before_kth, _row_chunks(n, chunk)).reshape(-1)[:n] != k)
+    # Queue the wrong rows' ids at the front (ascending), by scatter; no sort.
+    num_wrong = jnp.sum(wrong, dtype=jnp.int32)
+    slot = jnp.where(wrong, jnp.cumsum(wrong, dtype=jnp.int32) - 1, n + redo_block)
+    queue = jnp.zeros((n + redo_block,), jnp.int32).at[slot].set(all_ids, mode="drop")
+
+    def redo(state):
+        start, fixed = state
+        rows = jax.lax.dynamic_slice(queue, (start,), (redo_block,))
+        ids, _ = _exact_rows(points, rows, k)
+        target = jnp.where(start + jnp.arange(redo_block) < num_wrong, rows, n)  # n: dropped
+        return start + redo_block, fixed.at[target].set(ids, mode="drop")
+
+    _, fixed = jax.lax.while_loop(lambda s: s[0] < num_wrong, redo, (jnp.int32(0), guess))
+    return fixed
 
 
 def window_offsets(half_rows: int, half_cols: int) -> np.ndarray:

@@ -33,7 +33,7 @@ from gsrl_jax.types import Camera, Gaussians
 
 DEPTH_MODULES = ("extractor", "stereo", "mono", "hand_mono")  # stage 1 trains these
 GAUSSIAN_MODULES = ("regressor", "refiner")  # stage 2 trains these, depth frozen
-KNN_METHODS = ("top_k", "argmin", "pixel_window")
+KNN_METHODS = ("top_k", "argmin", "pixel_window", "pixel_window_exact")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +58,9 @@ class EncoderConfig:
     #   "top_k": lax.top_k over chunked N x N distances (the reference);
     #   "argmin": K fused arg-min passes, exactly top_k's result (ties included), no sort;
     #   "pixel_window": approximate; exact K nearest among the Gaussians in a pixel window
-    #     around each one in its own view and around its projection in every other view.
+    #     around each one in its own view and around its projection in every other view;
+    #   "pixel_window_exact": pixel_window's answer checked by one counting pass over all N
+    #     and redone by arg-min passes where wrong: exactly top_k's result.
     knn_method: str = "top_k"
     # pixel_window's half size in Gaussian-grid (rows, cols); a grid column spans
     # V*H*W / num_gaussians pixels (4 at the RL setting), so (4, 2) is ~9 x 20 pixels;
@@ -99,8 +101,7 @@ class GaussianEncoderNet(nn.Module):
         self.mono = MonoDepthNet(c.depth_min, c.depth_max)
         self.hand_mono = MonoDepthNet(c.depth_min, c.depth_max)  # paper: a separate hand-camera net
         self.regressor = GaussianRegressor(c.depth_min, c.depth_max, c.feat_inp)
-        method = "top_k" if c.knn_method == "pixel_window" else c.knn_method  # no layout: fall back
-        self.refiner = GaussianRefiner(c.knn_k, c.knn_chunk, c.knn_block, method=method)
+        self.refiner = GaussianRefiner(c.knn_k, c.knn_chunk, c.knn_block, method=c.knn_method)
 
     def features(self, images):
         return self.extractor(images)
@@ -155,7 +156,7 @@ class GaussianEncoderNet(nn.Module):
         if not c.refine:
             return flat, jnp.zeros((), flat.means.dtype)
         candidates = None
-        if c.knn_method == "pixel_window":
+        if c.knn_method in ("pixel_window", "pixel_window_exact"):
             grid, col_stride = gaussian_grid(v, h, w, n)
             candidates = pixel_window_candidates(jax.lax.stop_gradient(flat.means), cameras, grid, col_stride,
                                                  c.knn_window)

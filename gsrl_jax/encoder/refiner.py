@@ -14,7 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from gsrl_jax.encoder.knn import knn_among_candidates, knn_argmin
+from gsrl_jax.encoder.knn import knn_among_candidates, knn_argmin, knn_verified
 from gsrl_jax.types import Gaussians
 
 _COLOR_EPS = 1e-3  # colours are carried as logits; keep pure black/white finite
@@ -112,21 +112,23 @@ class GaussianRefiner(nn.Module):
     chunk: int = 1024
     block: int | None = None  # smallest_k_indices' block (None: one top-k per query)
     node_features: int = 128  # paper: 128-d node features
-    # "top_k" (knn_indices) or "argmin" (knn.knn_argmin, same result); with `candidates`
-    # given, the exact nearest among them (knn.knn_among_candidates) whatever the method.
+    # EncoderConfig.knn_method. The window methods need `candidates` (the pixel layout); called
+    # without them (init on every pixel) they fall back to the exact "top_k".
     method: str = "top_k"
 
     @nn.compact
     def __call__(self, g: Gaussians, candidates: jax.Array | None = None) -> tuple[Gaussians, jax.Array]:
         x = jax.lax.stop_gradient(g.means)  # the graph is built on fixed (frozen-depth) centres
-        if candidates is not None:
+        if self.method not in ("top_k", "argmin", "pixel_window", "pixel_window_exact"):
+            raise ValueError(f"unknown knn method {self.method!r}")
+        if candidates is not None and self.method == "pixel_window_exact":
+            nbrs = knn_verified(x, candidates, self.k, self.chunk)
+        elif candidates is not None and self.method == "pixel_window":
             nbrs = knn_among_candidates(x, candidates, self.k, self.chunk)
         elif self.method == "argmin":
             nbrs = knn_argmin(x, self.k, self.chunk)
-        elif self.method == "top_k":
-            nbrs = knn_indices(x, self.k, self.chunk, self.block)
         else:
-            raise ValueError(f"unknown knn method {self.method!r}; expected 'top_k' or 'argmin'")
+            nbrs = knn_indices(x, self.k, self.chunk, self.block)
         offsets = x[nbrs] - x[:, None, :]  # (N, K, 3)
         # Local length unit: mean neighbour distance, so the graph is scale-free.
         unit = jnp.mean(jnp.sqrt(jnp.sum(offsets * offsets, -1) + 1e-12), axis=1) + 1e-9
