@@ -88,26 +88,28 @@ def _scene_points(data: MultiViewData, batch: int, size: int, n: int):
 
 # (name, EncoderConfig overrides): the paper's encoder with each KNN method, and "w/o refine".
 # Fast ones first, so a time limit cuts the known-slow reference rather than the new methods.
+# (argmin's chunking is compared in the KNN micro-benchmark only, to keep the run short.)
 SPEED_CONFIGS = (
     ("no_refine", {"refine": False}),
     ("pixel_window", {"knn_method": "pixel_window"}),
+    ("pixel_window_exact", {"knn_method": "pixel_window_exact"}),
     ("argmin", {"knn_method": "argmin"}),
-    ("argmin_unchunked", {"knn_method": "argmin", "knn_chunk": 1 << 30}),
     ("top_k_block256", {"knn_method": "top_k", "knn_block": 256}),
     ("top_k", {"knn_method": "top_k"}),
 )
 
 
 def _knn_functions(k: int, window: tuple[int, int], grid, stride: int) -> dict:
-    from gsrl_jax.encoder.knn import knn_among_candidates, knn_argmin, pixel_window_candidates
+    from gsrl_jax.encoder.knn import knn_among_candidates, knn_argmin, knn_verified, pixel_window_candidates
     from gsrl_jax.encoder.refiner import knn_indices
 
-    return {
-        "top_k": lambda p, c: knn_indices(p, k, 1024),
-        "top_k_block256": lambda p, c: knn_indices(p, k, 1024, 256),
+    return {  # exact reference first (recall is measured against it), slow top_k last
         "argmin": lambda p, c: knn_argmin(p, k, 1024),
         "argmin_unchunked": lambda p, c: knn_argmin(p, k, None),
         "pixel_window": lambda p, c: knn_among_candidates(p, pixel_window_candidates(p, c, grid, stride, window), k),
+        "pixel_window_exact": lambda p, c: knn_verified(p, pixel_window_candidates(p, c, grid, stride, window), k),
+        "top_k_block256": lambda p, c: knn_indices(p, k, 1024, 256),
+        "top_k": lambda p, c: knn_indices(p, k, 1024),
     }
 
 
@@ -151,6 +153,8 @@ def bench_speed(args) -> dict:
                 exact[b] = idx
             if b in exact:
                 row["recall_vs_exact"] = _recall(idx, exact[b])
+                # Rows whose whole neighbour set is right: pixel_window_exact redoes the others.
+                row["rows_exact"] = float(np.mean(np.all(np.sort(idx, -1) == np.sort(exact[b], -1), -1)))
             record("knn", row)
     # 2. The whole encoder per configuration; one set of weights (the KNN method has none).
     params = init_params(jax.random.PRNGKey(0), base)
@@ -324,7 +328,7 @@ def main():
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--knn-batches", type=int, nargs="+", default=[1, 16], help="KNN micro-benchmark batches")
     p.add_argument("--knn-methods", nargs="+", default=["top_k", "top_k_block256", "argmin", "argmin_unchunked",
-                                                         "pixel_window"])
+                                                         "pixel_window", "pixel_window_exact"])
     p.add_argument("--time-budget", type=float, default=220.0,
                    help="speed: seconds after which remaining configurations are skipped (and listed)")
     p.add_argument("--min-left", type=float, default=15.0, help="speed: start no configuration with less left")

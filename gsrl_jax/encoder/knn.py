@@ -129,7 +129,7 @@ def _among_candidates(points, candidates, k, chunk):
 
 
 def knn_verified(
-    points: jax.Array, candidates: jax.Array, k: int, chunk: int | None = 1024, redo_block: int = 512,
+    points: jax.Array, candidates: jax.Array, k: int, chunk: int | None = 1024, redo_block: int | None = None,
 ) -> jax.Array:
     """(N, k) exact KNN (equal to knn_argmin and top_k, ties included) from a candidate guess.
 
@@ -137,11 +137,13 @@ def knn_verified(
     before the k-th found in (d2, id) order; one fused counting pass over all N checks that for
     every row. Rows that fail (the candidates missed a neighbour) are redone by exact arg-min
     passes, `redo_block` at a time until none is left, so the cost is about two all-pairs
-    passes plus the misses instead of k passes.
+    passes plus the misses instead of k passes. The default block, N/16 rows, costs one
+    all-pairs pass per round; the pixel windows miss whole rows at ~1-2% (benchmarks).
     """
     n = points.shape[0]
     if not 0 < k < n:
         raise ValueError(f"knn needs 0 < k < number of points, got k={k}, N={n}")
+    redo_block = max(k, n // 16) if redo_block is None else redo_block
     points = points.astype(jnp.float32)
     guess, dists = _among_candidates(points, candidates, k, chunk)
     kth_d, kth_id = dists[:, -1], guess[:, -1]
