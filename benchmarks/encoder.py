@@ -228,8 +228,11 @@ def bench_knn_recall(args) -> dict:
             half = (window[0], window[1])
             fn = jax.jit(jax.vmap(lambda p, c: knn_among_candidates(
                 p, pixel_window_candidates(p, c, grid, stride, half), 16)))
+            approx = np.asarray(fn(pts, cams))
             row = {"depth_noise": noise, "knn_window": list(half), "candidates": 2 * (2 * half[0] + 1) * (2 * half[1] + 1),
-                   "recall": _recall(np.asarray(fn(pts, cams)), exact)}
+                   "recall": _recall(approx, exact),
+                   # rows pixel_window_exact must redo: any of the k missed
+                   "rows_wrong": float(np.mean(np.any(np.sort(approx, -1) != np.sort(exact, -1), -1)))}
             results["rows"].append(row)
             print(json.dumps(row), flush=True)
             _write(args, results)

@@ -62,10 +62,12 @@ class EncoderConfig:
     #   "pixel_window_exact": pixel_window's answer checked by one counting pass over all N
     #     and redone by arg-min passes where wrong: exactly top_k's result.
     knn_method: str = "top_k"
-    # pixel_window's half size in Gaussian-grid (rows, cols); a grid column spans
-    # V*H*W / num_gaussians pixels (4 at the RL setting), so (4, 2) is ~9 x 20 pixels;
-    # recall 0.998 of the exact 16 on the synthetic scenes (benchmarks/encoder.py knn_recall).
-    knn_window: tuple[int, int] = (4, 2)
+    # The pixel windows' half size in Gaussian-grid (rows, cols); a grid column spans
+    # V*H*W / num_gaussians pixels (4 at the RL setting), so (6, 2) is ~13 x 20 pixels, 130
+    # candidates for 2 views. Recall of the exact 16 on synthetic 128x128 scenes (benchmarks/
+    # encoder.py knn_recall): 0.9997 on true depth, 0.994 with 3% per-pixel depth noise
+    # ((4, 2): 0.998 / 0.94), so pixel_window_exact redoes 0.3% / 5% of the rows.
+    knn_window: tuple[int, int] = (6, 2)
     num_gaussians: int | None = 8192  # paper's RL setting (Table II); None keeps every pixel
 
     def __post_init__(self):
