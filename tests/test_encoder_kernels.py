@@ -232,7 +232,7 @@ def test_pass_selection_equals_top_k_on_the_same_distances():
     rng = np.random.default_rng(3)
     for d2 in (rng.integers(0, 30, size=(64, 500)).astype(np.float32), rng.random((64, 500), np.float32)):
         rows = jnp.arange(64, dtype=jnp.int32) * 7  # each row's own column, excluded like self
-        got, dist = _k_smallest_passes(lambda: jnp.asarray(d2), jnp.arange(500, dtype=jnp.int32), rows, 16)
+        got, dist = _k_smallest_passes(lambda d: d, jnp.asarray(d2), jnp.arange(500, dtype=jnp.int32), rows, 16)
         masked = d2.copy()
         masked[np.arange(64), np.asarray(rows)] = np.inf
         vals, want = jax.lax.top_k(-jnp.asarray(masked), 16)
@@ -378,3 +378,14 @@ def test_knn_verified_is_exact_whatever_the_candidates(redo_block):
     got = jax.vmap(lambda a, c: knn_verified(a, c, 16, 64, redo_block))(jnp.asarray(q), jnp.asarray(rand))
     for b in range(2):
         np.testing.assert_array_equal(got[b], knn_indices(jnp.asarray(q[b]), 16))
+
+
+def test_knn_argmin_stores_no_distance_matrix():
+    # The compiled program (XLA CPU) holds no (rows, N) array: the distances live only inside
+    # each pass's fused reduction, not hoisted out of the loop.
+    from gsrl_jax.encoder.knn import knn_argmin
+
+    n = 1536
+    hlo = jax.jit(lambda p: knn_argmin(p, 16, None)).lower(jnp.zeros((n, 3))).compile().as_text()
+    assert f"[{n},{n}]" not in hlo
+    assert f"[{n},{n}]" in jax.jit(lambda p: knn_indices(p, 16, n)).lower(jnp.zeros((n, 3))).compile().as_text()

@@ -46,28 +46,31 @@ def _lexicographic_min(d2: jax.Array, ids: jax.Array) -> tuple[jax.Array, jax.Ar
     return jax.lax.reduce((d2, ids), init, pick, (d2.ndim - 1,))
 
 
-def _k_smallest_passes(distances_fn, ids: jax.Array, self_ids: jax.Array, k: int):
+def _k_smallest_passes(distances_fn, operand, ids: jax.Array, self_ids: jax.Array, k: int):
     """((R, k) ids, (R, k) squared distances) of the k lexicographically smallest (d2, id) per
     row, excluding `self_ids`.
 
-    `distances_fn()` gives the (R, M) squared distances of the columns `ids` (R, M) or (M,).
-    It is called inside the loop body, so when it computes rather than reads the distances,
-    each pass recomputes them in the fused reduction instead of reading a stored matrix.
-    A scan keeps one compiled pass for any k.
+    `distances_fn(operand)` gives the (R, M) squared distances of the columns `ids` (R, M) or
+    (M,). It is evaluated inside every pass on `operand` carried through the loop behind an
+    optimization barrier: XLA then cannot hoist the distances out of the loop as an invariant
+    (which would store them as an (R, M) array, read back by every pass), so it fuses their
+    computation into each pass's reduction. A scan keeps one compiled pass for any k.
     """
-    ids = jnp.broadcast_to(ids, (self_ids.shape[0], ids.shape[-1]))
-    not_self = ids != self_ids[:, None]
-
-    def one_pass(prev, _):
-        prev_d, prev_id = prev
-        d2 = distances_fn()
-        after = (d2 > prev_d[:, None]) | ((d2 == prev_d[:, None]) & (ids > prev_id[:, None]))
-        keep = after & not_self
-        best = _lexicographic_min(jnp.where(keep, d2, jnp.inf), jnp.where(keep, ids, _NO_INDEX))
-        return best, best
-
     rows = self_ids.shape[0]
-    start = (jnp.full((rows,), -jnp.inf, jnp.float32), jnp.full((rows,), -1, jnp.int32))
+
+    def one_pass(carry, _):
+        opaque, prev_d, prev_id = carry
+        opaque = jax.lax.optimization_barrier(opaque)
+        operand, me = opaque
+        d2 = distances_fn(operand)
+        # The self mask comes from the barrier too, or it would be hoisted and stored the same way.
+        col = jnp.broadcast_to(ids, (rows, ids.shape[-1]))
+        after = (d2 > prev_d[:, None]) | ((d2 == prev_d[:, None]) & (col > prev_id[:, None]))
+        keep = after & (col != me[:, None])
+        best = _lexicographic_min(jnp.where(keep, d2, jnp.inf), jnp.where(keep, col, _NO_INDEX))
+        return (opaque, *best), best
+
+    start = ((operand, self_ids), jnp.full((rows,), -jnp.inf, jnp.float32), jnp.full((rows,), -1, jnp.int32))
     _, (dists, picked) = jax.lax.scan(one_pass, start, None, length=k)
     return picked.T, dists.T
 
@@ -100,9 +103,9 @@ def knn_argmin(points: jax.Array, k: int, chunk: int | None = 1024) -> jax.Array
 
 def _exact_rows(points: jax.Array, rows: jax.Array, k: int):
     """The exact k nearest (ids, squared distances) of the query `rows` among all points."""
-    q = points[rows]
-    all_ids = jnp.arange(points.shape[0], dtype=jnp.int32)
-    return _k_smallest_passes(lambda: _squared_distances(q[:, None, :], points[None, :, :]), all_ids, rows, k)
+    all_ids = jax.lax.iota(jnp.int32, points.shape[0])
+    return _k_smallest_passes(lambda q: _squared_distances(q[:, None, :], points[None, :, :]), points[rows],
+                              all_ids, rows, k)
 
 
 def knn_among_candidates(points: jax.Array, candidates: jax.Array, k: int, chunk: int | None = 1024) -> jax.Array:
@@ -122,7 +125,7 @@ def _among_candidates(points, candidates, k, chunk):
         cand = candidates[rows]
         # M is small: distances once, read by every pass (a gather per pass would cost more).
         d2 = _squared_distances(points[rows][:, None, :], points[cand])
-        return _k_smallest_passes(lambda: d2, cand, rows, k)
+        return _k_smallest_passes(lambda d: d, d2, cand, rows, k)
 
     ids, dists = jax.lax.map(one_chunk, _row_chunks(n, chunk))
     return ids.reshape(-1, k)[:n], dists.reshape(-1, k)[:n]

@@ -79,6 +79,7 @@ class EncoderConfig:
             raise ValueError(f"num_gaussians={self.num_gaussians} must exceed knn_k={self.knn_k}")
         if self.knn_method not in KNN_METHODS:
             raise ValueError(f"knn_method must be one of {KNN_METHODS}, got {self.knn_method!r}")
+        object.__setattr__(self, "knn_window", tuple(self.knn_window))  # config.json gives a list
         half_r, half_c = self.knn_window
         if half_r < 0 or half_c < 0 or (2 * half_r + 1) * (2 * half_c + 1) - 1 < self.knn_k:
             raise ValueError(f"knn_window={self.knn_window} must hold at least knn_k={self.knn_k} "
