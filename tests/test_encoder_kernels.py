@@ -380,12 +380,23 @@ def test_knn_verified_is_exact_whatever_the_candidates(redo_block):
         np.testing.assert_array_equal(got[b], knn_indices(jnp.asarray(q[b]), 16))
 
 
+def _unfused_hlo_lines(hlo: str) -> list[str]:
+    """Instructions outside fusion bodies: the ones whose results are stored buffers."""
+    lines, fused = [], False
+    for line in hlo.splitlines():
+        if line and not line[0].isspace() and line.rstrip().endswith("{"):  # a computation header
+            fused = "fused_computation" in line.split("(")[0]
+        elif not fused:
+            lines.append(line)
+    return lines
+
+
 def test_knn_argmin_stores_no_distance_matrix():
-    # The compiled program (XLA CPU) holds no (rows, N) array: the distances live only inside
-    # each pass's fused reduction, not hoisted out of the loop.
+    # The compiled program (XLA CPU) stores no (rows, N) array: the distances live only inside
+    # each pass's fused reduction, not hoisted out of the loop. top_k's path does store them.
     from gsrl_jax.encoder.knn import knn_argmin
 
     n = 1536
-    hlo = jax.jit(lambda p: knn_argmin(p, 16, None)).lower(jnp.zeros((n, 3))).compile().as_text()
-    assert f"[{n},{n}]" not in hlo
-    assert f"[{n},{n}]" in jax.jit(lambda p: knn_indices(p, 16, n)).lower(jnp.zeros((n, 3))).compile().as_text()
+    compiled = lambda f: _unfused_hlo_lines(jax.jit(f).lower(jnp.zeros((n, 3))).compile().as_text())  # noqa: E731
+    assert not [line for line in compiled(lambda p: knn_argmin(p, 16, None)) if f"[{n},{n}]" in line]
+    assert [line for line in compiled(lambda p: knn_indices(p, 16, n)) if f"[{n},{n}]" in line]
