@@ -10,6 +10,8 @@ Two methods besides the refiner's `lax.top_k` (refiner.knn_indices):
   pixels, so each one's neighbours are looked for only in a pixel window around it in its own
   view and around its projection in every other view, then selected exactly (same passes) among
   those few candidates.
+* `knn_verified` (exact): the candidates' answer, checked for every row by one fused counting
+  pass over all N, and redone by arg-min passes only for the rows it got wrong.
 """
 
 from __future__ import annotations

@@ -56,11 +56,13 @@ class EncoderConfig:
     knn_block: int | None = None
     # How the refiner finds the K neighbours (refiner.py, knn.py):
     #   "top_k": lax.top_k over chunked N x N distances (the reference);
-    #   "argmin": K fused arg-min passes, exactly top_k's result (ties included), no sort;
+    #   "argmin": K fused arg-min passes, top_k's result (ties to the lower index), no sort;
     #   "pixel_window": approximate; exact K nearest among the Gaussians in a pixel window
     #     around each one in its own view and around its projection in every other view;
     #   "pixel_window_exact": pixel_window's answer checked by one counting pass over all N
-    #     and redone by arg-min passes where wrong: exactly top_k's result.
+    #     and redone by arg-min passes where wrong: top_k's result.
+    # The exact methods match top_k up to float32 rounding of near-equal distances (XLA sums
+    # x, y, z differently in each program; knn._squared_distances), which can swap their order.
     knn_method: str = "top_k"
     # The pixel windows' half size in Gaussian-grid (rows, cols); a grid column spans
     # V*H*W / num_gaussians pixels (4 at the RL setting), so (6, 2) is ~13 x 20 pixels, 130
