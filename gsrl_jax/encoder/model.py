@@ -26,12 +26,14 @@ from flax import struct
 
 from gsrl_jax.encoder.backbone import FeatureExtractor
 from gsrl_jax.encoder.depth import MonoDepthNet, StereoDepthNet, depth_from_logit
+from gsrl_jax.encoder.knn import pixel_window_candidates
 from gsrl_jax.encoder.refiner import GaussianRefiner
 from gsrl_jax.encoder.regressor import GaussianRegressor, pixel_gaussians
 from gsrl_jax.types import Camera, Gaussians
 
 DEPTH_MODULES = ("extractor", "stereo", "mono", "hand_mono")  # stage 1 trains these
 GAUSSIAN_MODULES = ("regressor", "refiner")  # stage 2 trains these, depth frozen
+KNN_METHODS = ("top_k", "argmin", "pixel_window", "pixel_window_exact")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +54,22 @@ class EncoderConfig:
     # first, then among their candidates (exact, refiner.smallest_k_indices): 2x slower on the
     # CPU; on the GPU, where top-k over 8192 columns dominates `encode`, it has not been timed.
     knn_block: int | None = None
+    # How the refiner finds the K neighbours (refiner.py, knn.py):
+    #   "top_k": lax.top_k over chunked N x N distances (the reference);
+    #   "argmin": K fused arg-min passes, top_k's result (ties to the lower index), no sort;
+    #   "pixel_window": approximate; exact K nearest among the Gaussians in a pixel window
+    #     around each one in its own view and around its projection in every other view;
+    #   "pixel_window_exact": pixel_window's answer checked by one counting pass over all N
+    #     and redone by arg-min passes where wrong: top_k's result.
+    # The exact methods match top_k up to float32 rounding of near-equal distances (XLA sums
+    # x, y, z differently in each program; knn._squared_distances), which can swap their order.
+    knn_method: str = "top_k"
+    # The pixel windows' half size in Gaussian-grid (rows, cols); a grid column spans
+    # V*H*W / num_gaussians pixels (4 at the RL setting), so (6, 2) is ~13 x 20 pixels, 130
+    # candidates for 2 views. Recall of the exact 16 on synthetic 128x128 scenes (benchmarks/
+    # encoder.py knn_recall): 0.9997 on true depth, 0.994 with 3% per-pixel depth noise
+    # ((4, 2): 0.998 / 0.94), so pixel_window_exact redoes 0.3% / 5% of the rows.
+    knn_window: tuple[int, int] = (6, 2)
     num_gaussians: int | None = 8192  # paper's RL setting (Table II); None keeps every pixel
 
     def __post_init__(self):
@@ -61,6 +79,13 @@ class EncoderConfig:
             raise ValueError(f"need 0 < depth_min < depth_max, got {self.depth_min}, {self.depth_max}")
         if self.num_gaussians is not None and self.num_gaussians <= self.knn_k:
             raise ValueError(f"num_gaussians={self.num_gaussians} must exceed knn_k={self.knn_k}")
+        if self.knn_method not in KNN_METHODS:
+            raise ValueError(f"knn_method must be one of {KNN_METHODS}, got {self.knn_method!r}")
+        object.__setattr__(self, "knn_window", tuple(self.knn_window))  # config.json gives a list
+        half_r, half_c = self.knn_window
+        if half_r < 0 or half_c < 0 or (2 * half_r + 1) * (2 * half_c + 1) - 1 < self.knn_k:
+            raise ValueError(f"knn_window={self.knn_window} must hold at least knn_k={self.knn_k} "
+                             "Gaussians besides the centre")
 
 
 @struct.dataclass
@@ -81,7 +106,7 @@ class GaussianEncoderNet(nn.Module):
         self.mono = MonoDepthNet(c.depth_min, c.depth_max)
         self.hand_mono = MonoDepthNet(c.depth_min, c.depth_max)  # paper: a separate hand-camera net
         self.regressor = GaussianRegressor(c.depth_min, c.depth_max, c.feat_inp)
-        self.refiner = GaussianRefiner(c.knn_k, c.knn_chunk, c.knn_block)
+        self.refiner = GaussianRefiner(c.knn_k, c.knn_chunk, c.knn_block, method=c.knn_method)
 
     def features(self, images):
         return self.extractor(images)
@@ -135,7 +160,12 @@ class GaussianEncoderNet(nn.Module):
             flat = jax.tree.map(lambda a: a[stratified_indices(total, n)], flat)
         if not c.refine:
             return flat, jnp.zeros((), flat.means.dtype)
-        return self.refiner(flat)
+        candidates = None
+        if c.knn_method in ("pixel_window", "pixel_window_exact"):
+            grid, col_stride = gaussian_grid(v, h, w, n)
+            candidates = pixel_window_candidates(jax.lax.stop_gradient(flat.means), cameras, grid, col_stride,
+                                                 c.knn_window)
+        return self.refiner(flat, candidates)
 
     def __call__(self, images, cameras: Camera, is_hand: tuple[bool, ...], depths=None, mono_only: bool = False):
         feats = self.features(images)
@@ -175,6 +205,20 @@ def nearest_other_view(cameras: Camera) -> jax.Array:
     cost = dist + jnp.mean(dist) * angle
     cost = jnp.where(jnp.eye(pos.shape[0], dtype=bool), jnp.inf, cost)
     return jnp.argmin(cost, axis=1)
+
+
+def gaussian_grid(views: int, height: int, width: int, n: int) -> tuple[tuple[int, int, int], int]:
+    """((views, rows, cols), pixels per grid column) of the n Gaussians `gaussians` keeps.
+
+    With n = V*H*W / s and s dividing W, stratified_indices keeps one Gaussian per run of s
+    pixels of an image row, so the kept ones, in order, form a (V, H, W / s) grid.
+    """
+    total = views * height * width
+    stride = total // n
+    if total % n or width % stride:
+        raise ValueError(f"knn_method='pixel_window' needs every image row to keep the same number of "
+                         f"Gaussians: V*H*W / num_gaussians = {total}/{n} must be an integer dividing W={width}")
+    return (views, height, width // stride), stride
 
 
 @functools.lru_cache(maxsize=64)
