@@ -7,6 +7,11 @@ Speed (default mode), per task:
   * --cones pyramidal: the same with the friction cone swapped (TASK@CONE rows; also crosscheck);
   * robosuite single-env steps/s on the CPU (same control step), when robosuite is importable.
 
+Demo replay (--replay N), per task: the scripted expert runs closed-loop in robosuite until
+success (as a robomimic demo is recorded); its actions are replayed open-loop in the port from
+the same flat initial state. Reported: whether the port reproduces success, and the object
+position error at the demo's last step.
+
 Cross-check (--crosscheck), per task: robosuite runs a closed-loop scripted reach-grasp-lift
 from its own reset; the port replays the same actions from the same flat state. Reported per
 control step: eef and object position divergence (m) and success agreement.
@@ -209,6 +214,80 @@ def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: 
     }
 
 
+# ----------------------------------------------------------------------------- demo replay
+def record_robosuite_demos(task: str, episodes: int, seed: int = 0) -> list[dict]:
+    """Closed-loop expert episodes in robosuite, kept as robomimic keeps demos: the flat initial
+    state and the actions, ending at the first successful step."""
+    from gsrl_jax.data.experts import make_expert
+    from gsrl_jax.data.experts.robosuite_rollout import HORIZONS, _to_jax
+
+    rs = build.make_robosuite_env(task, seed=seed)
+    expert = make_expert(task)
+    init, act = jax.jit(expert.init), jax.jit(expert.act)
+    key = jax.random.PRNGKey(seed)
+    demos = []
+    for ep in range(episodes):
+        obs = rs.reset()
+        flat0 = rs.sim.get_state().flatten()
+        key, k_init = jax.random.split(key)
+        state = init(k_init, _to_jax(obs))
+        actions, success = [], False
+        for _ in range(HORIZONS[task]):
+            key, k_act = jax.random.split(key)
+            a, state = act(state, _to_jax(obs), k_act)
+            a = np.asarray(a, np.float64)
+            obs, _, _, _ = rs.step(a)
+            actions.append(a)
+            if rs._check_success():
+                success = True
+                break
+        keys = (OBJECT_KEY[task],) + EXTRA_OBJECT_KEYS.get(task, ())
+        demos.append({"flat0": flat0, "actions": np.stack(actions), "success": success,
+                      "final_objects": np.stack([obs[k] for k in keys])})
+        print(f"  robosuite {task} ep{ep}: success {success} after {len(actions)} steps", flush=True)
+    rs.close()
+    return demos
+
+
+def replay_in_port(task: str, demos: list[dict], extra_steps: int = 10) -> dict:
+    """Open-loop replay of robosuite's demos in the port, all episodes in one vmapped scan; the
+    last action is held `extra_steps` more steps (robomimic counts success at any step)."""
+    env = make_env(task)
+    length = max(len(d["actions"]) for d in demos) + extra_steps
+    acts = np.stack([np.concatenate([d["actions"], np.repeat(d["actions"][-1:], length - len(d["actions"]), 0)])
+                     for d in demos]).astype(np.float32)
+    keys = (OBJECT_KEY[task],) + EXTRA_OBJECT_KEYS.get(task, ())
+
+    @jax.jit
+    def replay(flat0, actions):
+        states = jax.vmap(env.state_from_flat)(flat0)
+
+        def body(s, a):
+            s = jax.vmap(env.step)(s, a)
+            return s, (s.success, jnp.stack([s.obs[k] for k in keys], 1))
+        return jax.lax.scan(body, states, jnp.swapaxes(actions, 0, 1))
+
+    flat0 = jnp.asarray(np.stack([d["flat0"] for d in demos]), jnp.float32)
+    t0 = time.perf_counter()
+    final, (success, objects) = jax.block_until_ready(replay(flat0, jnp.asarray(acts)))
+    wall = time.perf_counter() - t0
+    success, objects = np.asarray(success), np.asarray(objects)
+    per = []
+    for i, d in enumerate(demos):
+        n = len(d["actions"])
+        err = float(np.linalg.norm(objects[n - 1, i] - d["final_objects"], axis=-1).max())
+        per.append({"steps": n, "robosuite_success": d["success"], "port_success_any": bool(success[:, i].any()),
+                    "port_success_within_demo": bool(success[:n, i].any()), "object_err_at_demo_end_m": err,
+                    "unstable": bool(np.asarray(final.info["unstable"])[i])})
+        print(f"  port {task} ep{i}: success {per[-1]['port_success_any']} (within demo "
+              f"{per[-1]['port_success_within_demo']}), object err at demo end {err * 1000:.1f} mm", flush=True)
+    ok = [p for p in per if p["robosuite_success"]]
+    return {"episodes": per, "replay_wall_s_incl_compile": wall, "object_keys": list(keys),
+            "robosuite_successes": len(ok),
+            "port_reproduces_success": sum(p["port_success_any"] for p in ok),
+            "success_agreement": float(np.mean([p["robosuite_success"] == p["port_success_any"] for p in per]))}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", default=",".join(build.TASKS))
@@ -216,6 +295,8 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=20, help="control steps per timed rollout")
     p.add_argument("--robosuite-steps", type=int, default=200)
     p.add_argument("--crosscheck", action="store_true", help="trajectory divergence instead of speed")
+    p.add_argument("--replay", type=int, default=0, metavar="N", help="record N robosuite expert demos "
+                   "per task and replay their actions open-loop in the port (success agreement)")
     p.add_argument("--crosscheck-steps", type=int, default=100)
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--iterations", type=int, default=None, help="use this many solver (and line-search) iterations instead of the model's")
@@ -236,7 +317,7 @@ def main(argv=None):
         "jax": jax.__version__,
         "versions": build.versions(),
         "solver_iterations": [build.SOLVER_ITERATIONS, build.LS_ITERATIONS],
-        "mode": "crosscheck" if args.crosscheck else "speed",
+        "mode": "replay" if args.replay else "crosscheck" if args.crosscheck else "speed",
         "tasks": {},
     }
     runs = [(t, None) for t in tasks] + [(t, c) for t in tasks for c in args.cones.split(",") if c]
@@ -244,6 +325,11 @@ def main(argv=None):
         label = task if cone is None else f"{task}@{cone}"
         print(f"== {label}", flush=True)
         entry = results["tasks"].setdefault(label, {})
+        if args.replay:
+            if cone is None:
+                entry["replay"] = replay_in_port(task, record_robosuite_demos(task, args.replay))
+                _write(args.out, results)
+            continue
         if args.crosscheck:
             entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes, iterations=args.iterations, cone=cone)
             entry["crosscheck"]["solver_iterations"] = args.iterations or build.SOLVER_ITERATIONS
