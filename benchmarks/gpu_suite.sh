@@ -38,7 +38,7 @@ has splat && part "${SPLAT_CAP:-140}" python3 benchmarks/splat.py --time-budget-
 # modalities are timed afterwards, ours only.
 has learners && part "${LEARNERS_CAP:-180}" python3 benchmarks/learners.py --steps 20 --algos bcq,iql \
      --modalities image --out "$OUT/learners_image.json"
-has encoder && part "${ENCODER_CAP:-200}" python3 benchmarks/encoder.py speed --batches 1 16 64 --repeats 10 \
+has encoder && part "${ENCODER_CAP:-200}" python3 benchmarks/encoder.py speed --batches 1 16 64 --repeats 10 ${ENCODER_ARGS:-} \
      --out "$OUT/encoder.json"
 has learners && part "${LEARNERS2_CAP:-200}" python3 benchmarks/learners.py --steps 20 --algos bcq,iql,iris \
      --modalities gaussians,points,voxels --no-torch --out "$OUT/learners_sets.json"
