@@ -141,6 +141,24 @@ class Rollout:
         zeros = jnp.zeros((B, self.horizon, self.env.action_dim), jnp.float32)
         return self._run(k_run, flat0, zeros, jnp.zeros((B,), bool))
 
+    def compile_expert(self, batch_size: int):
+        """`run_expert` for `batch_size` envs, compiled ahead of time (benchmarks time the
+        compile apart from the run). Returns (fn(keys) -> run_expert's outputs, compile seconds)."""
+        t0 = time.perf_counter()
+        keys = jax.random.split(jax.random.PRNGKey(0), batch_size)
+        k_reset, k_run = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
+        flat0 = jax.block_until_ready(self._reset(k_reset))  # compiles the reset too
+        zeros = jnp.zeros((batch_size, self.horizon, self.env.action_dim), jnp.float32)
+        no_replay = jnp.zeros((batch_size,), bool)
+        run = self._run.lower(k_run, flat0, zeros, no_replay).compile()
+        seconds = time.perf_counter() - t0
+
+        def fn(keys):
+            k_reset, k_run = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
+            return run(k_run, self._reset(k_reset), zeros, no_replay)
+
+        return fn, seconds
+
     def replay(self, flat0, actions):
         """Stored actions (B, T, A) from stored first states (B, S); zeros after T."""
         flat0 = jnp.asarray(flat0, jnp.float32)

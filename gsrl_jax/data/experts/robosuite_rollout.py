@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,16 +13,29 @@ from gsrl_jax.data.experts import make_expert
 
 
 def robosuite_success_rate(task: str, num_episodes: int, seed: int = 0, horizon: int | None = None,
-                           progress: bool = True) -> dict:
-    """Closed-loop success of the task's expert in robosuite; success = task success at any step."""
+                           progress: bool = True, on_episode=None, time_limit_s: float | None = None
+                           ) -> dict:
+    """Closed-loop success of the task's expert in robosuite; success = task success at any step.
+
+    `on_episode(i, success, length, seconds)` is called after each episode; with `time_limit_s`
+    no new episode starts once that much wall time has passed (`episodes` then counts the ones
+    that ran). `seconds` is the episodes' wall time (the expert's jit compiles in the first one),
+    `setup_s` building the environment.
+    """
+    t_setup = time.perf_counter()
     env = make_robosuite_task(task, seed)
+    setup_s = time.perf_counter() - t_setup
     horizon = horizon or HORIZONS[task]
     expert = make_expert(task)
     init = jax.jit(expert.init)
     act = jax.jit(expert.act)
     key = jax.random.PRNGKey(seed)
-    successes, lengths = [], []
-    for _ in tqdm(range(num_episodes), desc=f"robosuite {task}", disable=not progress):
+    successes, lengths, steps = [], [], 0
+    t_start = time.perf_counter()
+    for i in tqdm(range(num_episodes), desc=f"robosuite {task}", disable=not progress):
+        if time_limit_s is not None and time.perf_counter() - t_start > time_limit_s:
+            break
+        t_ep = time.perf_counter()
         obs = env.reset()
         key, k_init = jax.random.split(key)
         state = init(k_init, _to_jax(obs))
@@ -34,9 +49,19 @@ def robosuite_success_rate(task: str, num_episodes: int, seed: int = 0, horizon:
                 break
         successes.append(done_at is not None)
         lengths.append(done_at or horizon)
+        steps += lengths[-1]
+        if on_episode is not None:
+            on_episode(i, done_at is not None, lengths[-1], time.perf_counter() - t_ep)
+    seconds = time.perf_counter() - t_start
     env.close()
-    return {"task": task, "episodes": num_episodes, "success_rate": float(np.mean(successes)),
-            "mean_length": float(np.mean(lengths)), "backend": "robosuite"}
+    ok = [n for n, s in zip(lengths, successes) if s]
+    return {"task": task, "episodes": len(successes), "successes": int(sum(successes)),
+            "success_rate": float(np.mean(successes)) if successes else float("nan"),
+            "mean_length": float(np.mean(lengths)) if lengths else float("nan"),
+            "mean_success_length": float(np.mean(ok)) if ok else None,
+            "median_success_length": float(np.median(ok)) if ok else None,
+            "lengths": lengths, "success": successes, "env_steps": steps, "seconds": seconds,
+            "setup_s": setup_s, "horizon": horizon, "seed": seed, "backend": "robosuite"}
 
 
 # robomimic's env names and rollout horizons for the image datasets.
