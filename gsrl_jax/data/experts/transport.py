@@ -60,6 +60,11 @@ class TransportExpert:
             lid_xy=_u(k[6], jnp.array([-0.24, -0.47]), jnp.array([-0.16, -0.43]), (2,)),
             # hammer: grip positions along the handle (robot 0 on its side, robot 1 on the other)
             grip_s=_u(k[7], jnp.array([0.05, 0.055]), jnp.array([0.065, 0.07]), (2,)),
+            # robot 1 on the head's half grips nearer the middle: its hand, pitched towards
+            # robot 0, leans its housing towards the head, and gripping 6.4 cm out it struck the
+            # head (robosuite), pushed the hammer about and never closed. fold_in keeps every
+            # other draw of an episode as it was.
+            grip_s1_head=_u(jax.random.fold_in(k[7], 1), 0.045, 0.056),
             hammer_dz=_u(k[8], 0.002, 0.007, (2,)),
             # where the handle's middle is held out. The bases are 1.62 m apart: a hand pointing
             # down 0.75 m out straightens the elbow into its joint limit (a singularity the OSC
@@ -100,7 +105,9 @@ class TransportExpert:
         # robot 0 takes the handle half nearer to itself (-y), robot 1 the other half; latched
         # before robot 0 grips, so that turning the hammer cannot swap the halves
         side = jnp.where(ph[0] <= H_DESCEND, jnp.sign(axis[1] + 1e-6), mem["side"])
-        grip = [hammer + axis * (-side * p["grip_s"][0]), hammer + axis * (side * p["grip_s"][1])]
+        # the head lies along +axis: with side > 0 robot 1 takes the head's half
+        grip_s = jnp.stack([p["grip_s"][0], jnp.where(side > 0, p["grip_s1_head"], p["grip_s"][1])])
+        grip = [hammer + axis * (-side * grip_s[0]), hammer + axis * (side * grip_s[1])]
         # robot 1's fingers are closed around its half of the handle
         taken = (gap[1] > MISSED_GAP["hammer"]) & (jnp.linalg.norm(eef[1] - grip[1]) < 0.03)
         lid = obs["lid_handle_pos"]
@@ -126,7 +133,7 @@ class TransportExpert:
         h0_yaw = base.nearest_symmetric_yaw(axis_yaw, hand_yaw[0], jnp.pi)
         # at the hand-over the handle points along y, so robot 1 reaches its half from above
         give_yaw = base.nearest_symmetric_yaw(jnp.pi / 2 + p["handover_yaw"], hand_yaw[0], jnp.pi)
-        handover0 = p["handover"] - jnp.array([0.0, p["grip_s"][0] + p["grip_s"][1], 0.0])
+        handover0 = p["handover"] - jnp.array([0.0, grip_s[0] + grip_s[1], 0.0])
         targets0 = jnp.stack([
             lid_grasp.at[2].add(p["hover"][0]),                                   # L_HOVER
             base.descend_target(e0, lid_grasp),                                   # L_DESCEND
@@ -154,7 +161,11 @@ class TransportExpert:
         err0 = targets0[ph[0]] - e0
         yaw_err0 = jnp.abs(base.wrap(yaws0[ph[0]] - hand_yaw[0]))
         lid_missed = (gap[0] < MISSED_GAP["lid"]) | (jnp.linalg.norm(lid_hold) > 0.05)
-        hammer_missed0 = (gap[0] < MISSED_GAP["hammer"]) | (jnp.linalg.norm(e0 - grip[0]) > 0.05)
+        # once lifted, the hammer may slide or turn in the fingers (robot 1 bumps it on taking
+        # it): only closed fingers or a hammer far off mean it is gone. A false alarm here opened
+        # the hand over the gap and dropped the hammer on the floor (MJX).
+        slip0 = jnp.where(ph[0] == H_LIFT, 0.05, 0.1)
+        hammer_missed0 = (gap[0] < MISSED_GAP["hammer"]) | (jnp.linalg.norm(e0 - grip[0]) > slip0)
         lid_held = (ph[0] == L_LIFT) | (ph[0] == L_MOVE) | (ph[0] == L_LOWER)
         hammer_held0 = (ph[0] == H_LIFT) | (ph[0] == H_CARRY) | (ph[0] == H_WAIT)
         n0 = jnp.linalg.norm(err0)
@@ -236,7 +247,9 @@ class TransportExpert:
         yaw_err1 = jnp.abs(base.wrap(yaws1[ph[1]] - hand_yaw[1]))
         n1 = jnp.linalg.norm(err1)
         trash_missed = (gap[1] < MISSED_GAP["trash"]) | (jnp.linalg.norm(trash_hold) > 0.05)
-        hammer_missed1 = (gap[1] < MISSED_GAP["hammer"]) | (jnp.linalg.norm(e1 - grip[1]) > 0.06)
+        # carrying, the head (the heavy end) may turn the hammer about the grip; as for robot 0
+        slip1 = jnp.where(ph[1] == G_HOLD, 0.06, 0.1)
+        hammer_missed1 = (gap[1] < MISSED_GAP["hammer"]) | (jnp.linalg.norm(e1 - grip[1]) > slip1)
         trash_held = (ph[1] == T_LIFT) | (ph[1] == T_CARRY) | (ph[1] == T_LOWER)
         hammer_held1 = (ph[1] == G_HOLD) | (ph[1] == G_CARRY) | (ph[1] == G_LOWER)
         # robot 0 holds the hammer out, still: robot 1 may come for it
