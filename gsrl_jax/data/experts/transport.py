@@ -36,6 +36,10 @@ TABLE_Z = 0.8
 HEAD_S = 0.116
 # Fingers closer than these hold nothing: lid handle 0.02 wide, hammer handle 0.03, trash 0.04.
 MISSED_GAP = {"lid": 0.008, "hammer": 0.016, "trash": 0.024}
+# Parallel pads on the 3 cm handle read a gap of ~0.030. Robot 1 has taken the hammer only above
+# this: at 0.024 it had caught the handle with its fingertips' edge (robosuite), robot 0 let go
+# and the hammer fell; below it robot 1 opens and comes in again while robot 0 still holds on.
+TAKEN_GAP = 0.026
 
 
 def _u(key, lo, hi, shape=()):
@@ -109,7 +113,7 @@ class TransportExpert:
         grip_s = jnp.stack([p["grip_s"][0], jnp.where(side > 0, p["grip_s1_head"], p["grip_s"][1])])
         grip = [hammer + axis * (-side * grip_s[0]), hammer + axis * (side * grip_s[1])]
         # robot 1's fingers are closed around its half of the handle
-        taken = (gap[1] > MISSED_GAP["hammer"]) & (jnp.linalg.norm(eef[1] - grip[1]) < 0.03)
+        taken = (gap[1] > TAKEN_GAP) & (jnp.linalg.norm(eef[1] - grip[1]) < 0.03)
         lid = obs["lid_handle_pos"]
         lid_long = base.quat_xyzw_to_mat(obs["lid_handle_quat"])[:, 1]  # the handle's long axis
         lid_yaw = base.nearest_symmetric_yaw(jnp.arctan2(lid_long[1], lid_long[0]), hand_yaw[0], jnp.pi)
@@ -187,7 +191,7 @@ class TransportExpert:
                 (ph[0] == H_LIFT) & ((err0[2] < 0.02) | (t[0] > 60)),
                 (ph[0] == H_CARRY) & (((n0 < 0.015) & (yaw_err0 < 0.1)) | (t[0] > 120)),
                 # let go once robot 1 has closed on its half
-                (ph[0] == H_WAIT) & (ph[1] == G_HOLD) & (t[1] >= 3) & taken,
+                (ph[0] == H_WAIT) & (ph[1] == G_HOLD) & (t[1] >= 6) & taken,
                 (ph[0] == H_RELEASE) & (t[0] > 8),
                 (ph[0] == H_RETREAT) & ((jnp.abs(err0[2]) < 0.02) | (t[0] > 30)),
             ],
@@ -249,7 +253,8 @@ class TransportExpert:
         trash_missed = (gap[1] < MISSED_GAP["trash"]) | (jnp.linalg.norm(trash_hold) > 0.05)
         # carrying, the head (the heavy end) may turn the hammer about the grip; as for robot 0
         slip1 = jnp.where(ph[1] == G_HOLD, 0.06, 0.1)
-        hammer_missed1 = (gap[1] < MISSED_GAP["hammer"]) | (jnp.linalg.norm(e1 - grip[1]) > slip1)
+        hammer_missed1 = (gap[1] < jnp.where(ph[1] == G_HOLD, TAKEN_GAP, MISSED_GAP["hammer"])) | (
+            jnp.linalg.norm(e1 - grip[1]) > slip1)
         trash_held = (ph[1] == T_LIFT) | (ph[1] == T_CARRY) | (ph[1] == T_LOWER)
         hammer_held1 = (ph[1] == G_HOLD) | (ph[1] == G_CARRY) | (ph[1] == G_LOWER)
         # robot 0 holds the hammer out, still: robot 1 may come for it
