@@ -62,13 +62,10 @@ class TransportExpert:
             # lid: grip height on the handle, where it is set down on table 0's free half
             lid_dz=_u(k[5], 0.002, 0.006),
             lid_xy=_u(k[6], jnp.array([-0.24, -0.47]), jnp.array([-0.16, -0.43]), (2,)),
-            # hammer: grip positions along the handle (robot 0 on its side, robot 1 on the other)
-            grip_s=_u(k[7], jnp.array([0.05, 0.055]), jnp.array([0.065, 0.07]), (2,)),
-            # robot 1 on the head's half grips nearer the middle: its hand, pitched towards
-            # robot 0, leans its housing towards the head, and gripping 6.4 cm out it struck the
-            # head (robosuite), pushed the hammer about and never closed. fold_in keeps every
-            # other draw of an episode as it was.
-            grip_s1_head=_u(jax.random.fold_in(k[7], 1), 0.045, 0.056),
+            # hammer: grip positions along the handle, robot 0 on the head's half about the
+            # centre of mass (0.054 towards the head, the port's model of robosuite's hammer),
+            # robot 1 on the other half
+            grip_s=_u(k[7], jnp.array([0.045, 0.055]), jnp.array([0.06, 0.07]), (2,)),
             hammer_dz=_u(k[8], 0.002, 0.007, (2,)),
             # where the handle's middle is held out. The bases are 1.62 m apart: a hand pointing
             # down 0.75 m out straightens the elbow into its joint limit (a singularity the OSC
@@ -89,7 +86,7 @@ class TransportExpert:
             home0=_u(k[17], jnp.array([-0.05, -0.4, 1.05]), jnp.array([0.05, -0.3, 1.15]), (3,)),
             grasp_hover=_u(k[18], 0.035, 0.06),  # robot 1 above the held-out handle
         )
-        memory = {"integral": jnp.zeros((2, 3)), "side": jnp.ones(())}
+        memory = {"integral": jnp.zeros((2, 3)), "turn": jnp.ones(())}
         return base.ExpertState(phase=jnp.zeros(2, jnp.int32), timer=jnp.zeros(2, jnp.int32),
                                 params=params, memory=memory)
 
@@ -106,12 +103,11 @@ class TransportExpert:
         hammer = obs["payload_pos"]
         axis = base.quat_xyzw_to_mat(obs["payload_quat"])[:, 2]  # along the handle, towards the head
         axis_yaw = jnp.arctan2(axis[1], axis[0])
-        # robot 0 takes the handle half nearer to itself (-y), robot 1 the other half; latched
-        # before robot 0 grips, so that turning the hammer cannot swap the halves
-        side = jnp.where(ph[0] <= H_DESCEND, jnp.sign(axis[1] + 1e-6), mem["side"])
-        # the head lies along +axis: with side > 0 robot 1 takes the head's half
-        grip_s = jnp.stack([p["grip_s"][0], jnp.where(side > 0, p["grip_s1_head"], p["grip_s"][1])])
-        grip = [hammer + axis * (-side * grip_s[0]), hammer + axis * (side * grip_s[1])]
+        # robot 0 takes the head's half, about the centre of mass; robot 1 the other half. Held
+        # by the far end of the other half, the head's weight turned the hammer in robot 0's
+        # fingers, up to hanging head down (robosuite), and robot 1 could not take it.
+        grip_s = p["grip_s"]
+        grip = [hammer + axis * grip_s[0], hammer - axis * grip_s[1]]
         # robot 1's fingers are closed around its half of the handle
         taken = (gap[1] > TAKEN_GAP) & (jnp.linalg.norm(eef[1] - grip[1]) < 0.03)
         lid = obs["lid_handle_pos"]
@@ -135,8 +131,22 @@ class TransportExpert:
         lid_place = jnp.concatenate([p["lid_xy"], jnp.array([TABLE_Z + 0.05])]) + lid_hold
         h0_grasp = grip[0] + jnp.array([0.0, 0.0, p["hammer_dz"][0]])
         h0_yaw = base.nearest_symmetric_yaw(axis_yaw, hand_yaw[0], jnp.pi)
-        # at the hand-over the handle points along y, so robot 1 reaches its half from above
-        give_yaw = base.nearest_symmetric_yaw(jnp.pi / 2 + p["handover_yaw"], hand_yaw[0], jnp.pi)
+        # at the hand-over the handle points along y with the head towards robot 0, so robot 1
+        # reaches its half from above: robot 0 turns the hammer round (up to pi) on the way, at
+        # most 1 rad of target ahead of the hand (rotation_log is ill-conditioned near pi)
+        held_rel = base.wrap(hand_yaw[0] - axis_yaw)  # the hand's heading on the handle, ~0 or ~pi
+        give_full = -jnp.pi / 2 + p["handover_yaw"] + held_rel
+        # A turn near pi can go either way; the wrong way ran the last joint (+-2.90 rad; a world
+        # yaw of +d turns it by about -d, robosuite) into its limit, and robot 0 stalled. The way
+        # that leaves it more room is chosen before the carry and kept.
+        turn = base.wrap(give_full - hand_yaw[0])
+        other = turn - 2 * jnp.pi * jnp.sign(turn)
+        q7 = obs["robot0_joint_pos"][6]
+        way = jnp.where(ph[0] < H_CARRY,
+                        jnp.sign(jnp.where(jnp.abs(q7 - turn) <= jnp.abs(q7 - other), turn, other)),
+                        mem["turn"])
+        turn = jnp.where((jnp.sign(turn) != way) & (jnp.abs(turn) > 0.5), other, turn)
+        give_yaw = hand_yaw[0] + jnp.clip(turn, -1.0, 1.0)
         handover0 = p["handover"] - jnp.array([0.0, grip_s[0] + grip_s[1], 0.0])
         targets0 = jnp.stack([
             lid_grasp.at[2].add(p["hover"][0]),                                   # L_HOVER
@@ -303,7 +313,7 @@ class TransportExpert:
             free_motion = jnp.isin(ph[i], jnp.array(_FREE_MOTION[i]))
             actions.append(base.add_noise(k_i, a, p["noise"][i] * free_motion))
             integrals.append(base.integrate(mem["integral"][i], err, ([next0, next1][i] != ph[i])))
-        memory = {"integral": jnp.stack(integrals), "side": side}
+        memory = {"integral": jnp.stack(integrals), "turn": way}
         return jnp.concatenate(actions), base.advance(state, jnp.stack([next0, next1]), memory)
 
 
