@@ -36,12 +36,18 @@ def log(msg: str) -> None:
     print(f"[experts {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
+def summary(res: dict, leave_out: tuple[str, ...]) -> str:
+    """One log line of a side's results, without its per-episode lists."""
+    return json.dumps({k: v for k, v in res.items() if k not in leave_out}, default=str)
+
+
 def length_stats(lengths: list[int]) -> dict:
     return {"mean_success_length": float(np.mean(lengths)) if lengths else None,
             "median_success_length": float(np.median(lengths)) if lengths else None}
 
 
-def mjx_side(task: str, num_envs: int, batches: int, seed: int, save_dir: Path | None = None) -> dict:
+def mjx_side(task: str, num_envs: int, batches: int, seed: int,
+             save_dir: Path | None = None) -> dict:
     """Success and throughput of `batches` batches of `num_envs` vmapped expert episodes."""
     from gsrl_jax.data.generate import Rollout
     from gsrl_jax.sim.env import make_env
@@ -51,7 +57,8 @@ def mjx_side(task: str, num_envs: int, batches: int, seed: int, save_dir: Path |
     # stop_after=0: a batch ends at the step where its last env succeeds (or at the horizon)
     rollout = Rollout(env, make_expert(task), env.horizon, stop_after=0)
     setup_s = time.perf_counter() - t0
-    log(f"{task} mjx: env built in {setup_s:.1f} s, compiling {num_envs} envs x {env.horizon} steps")
+    log(f"{task} mjx: env built in {setup_s:.1f} s, "
+        f"compiling {num_envs} envs x {env.horizon} steps")
     run, compile_s = rollout.compile_expert(num_envs)
     log(f"{task} mjx: compiled in {compile_s:.1f} s")
     success, unstable, ok_lengths, run_s, steps_run = [], [], [], [], []
@@ -77,7 +84,8 @@ def mjx_side(task: str, num_envs: int, batches: int, seed: int, save_dir: Path |
             unstable.append(bool(u))
             if ok:
                 ok_lengths.append(int(hit[0] + 1))
-        log(f"{task} mjx: batch {i + 1}/{batches}: {int(np.sum(success))}/{len(success)} succeeded, "
+        log(f"{task} mjx: batch {i + 1}/{batches}: "
+            f"{int(np.sum(success))}/{len(success)} succeeded, "
             f"{steps_run[-1]} steps in {run_s[-1]:.1f} s")
     n_ok, total_run = len(ok_lengths), float(np.sum(run_s))
     return {
@@ -164,7 +172,7 @@ def main(argv=None) -> int:
             except Exception as e:  # keep the other tasks' numbers
                 res["mjx"] = {"error": f"{type(e).__name__}: {e}"}
             res["mjx"]["wall_s"] = time.perf_counter() - t0
-            log(f"{task} mjx: {json.dumps({k: v for k, v in res['mjx'].items() if k not in ('success_lengths', 'run_s', 'steps_run')}, default=str)}")
+            log(f"{task} mjx: {summary(res['mjx'], ('success_lengths', 'run_s', 'steps_run'))}")
             save()
         if args.robosuite_episodes:
             try:
@@ -172,7 +180,7 @@ def main(argv=None) -> int:
                                                   args.robosuite_time_limit_s)
             except Exception as e:
                 res["robosuite"] = {"error": f"{type(e).__name__}: {e}"}
-            log(f"{task} robosuite: {json.dumps({k: v for k, v in res['robosuite'].items() if k not in ('lengths', 'success')}, default=str)}")
+            log(f"{task} robosuite: {summary(res['robosuite'], ('lengths', 'success'))}")
             save()
     results["complete"] = True
     save()

@@ -16,7 +16,8 @@ SEEDS = (0, 1)
 
 @pytest.fixture(scope="module")
 def transport_episodes():
-    return {seed: robosuite_success_rate("transport", 1, seed=seed, progress=False) for seed in SEEDS}
+    return {seed: robosuite_success_rate("transport", 1, seed=seed, progress=False)
+            for seed in SEEDS}
 
 
 @pytest.mark.parametrize("seed", SEEDS)
