@@ -2,8 +2,8 @@
 picks the hammer out of it by the head's half and holds it out over the gap between the tables,
 head towards itself; robot 1 meanwhile moves the trash cube from the target bin into the trash
 bin, then takes the hammer from robot 0 by the other half of its handle and drops it into the
-target bin. Each arm runs its own phase
-machine; the hand-over is synchronised through the two phases. Misses are retried.
+target bin. Each arm runs its own phase machine; the hand-over is synchronised through the two
+phases. Misses are retried.
 
 Success (robosuite): the hammer touches the target bin's floor and the trash the trash bin's
 floor, at the same step.
