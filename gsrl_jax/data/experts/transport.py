@@ -1,8 +1,9 @@
 """Transport (TwoArmTransport, two opposed Pandas): robot 0 takes the lid off the start bin,
-picks the hammer out of it and holds it out over the gap between the tables; robot 1 meanwhile
-moves the trash cube from the target bin into the trash bin, then takes the hammer from robot 0
-by the other end of its handle and drops it into the target bin. Each arm runs its own phase
-machine; the hand-over is synchronised through the two phases. Misses are retried.
+picks the hammer out of it by the head's half and holds it out over the gap between the tables,
+head towards itself; robot 1 meanwhile moves the trash cube from the target bin into the trash
+bin, then takes the hammer from robot 0 by the other half of its handle and drops it into the
+target bin. Each arm runs its own phase machine; the hand-over is synchronised through the two
+phases. Misses are retried.
 
 Success (robosuite): the hammer touches the target bin's floor and the trash the trash bin's
 floor, at the same step.
@@ -36,6 +37,10 @@ TABLE_Z = 0.8
 HEAD_S = 0.116
 # Fingers closer than these hold nothing: lid handle 0.02 wide, hammer handle 0.03, trash 0.04.
 MISSED_GAP = {"lid": 0.008, "hammer": 0.016, "trash": 0.024}
+# Parallel pads on the 3 cm handle read a gap of ~0.030. Robot 1 has taken the hammer only above
+# this: at 0.024 it had caught the handle with its fingertips' edge (robosuite), robot 0 let go
+# and the hammer fell; below it robot 1 opens and comes in again while robot 0 still holds on.
+TAKEN_GAP = 0.026
 
 
 def _u(key, lo, hi, shape=()):
@@ -58,8 +63,10 @@ class TransportExpert:
             # lid: grip height on the handle, where it is set down on table 0's free half
             lid_dz=_u(k[5], 0.002, 0.006),
             lid_xy=_u(k[6], jnp.array([-0.24, -0.47]), jnp.array([-0.16, -0.43]), (2,)),
-            # hammer: grip positions along the handle (robot 0 on its side, robot 1 on the other)
-            grip_s=_u(k[7], jnp.array([0.05, 0.055]), jnp.array([0.065, 0.07]), (2,)),
+            # hammer: grip positions along the handle, robot 0 on the head's half about the
+            # centre of mass (0.054 towards the head, the port's model of robosuite's hammer),
+            # robot 1 on the other half
+            grip_s=_u(k[7], jnp.array([0.045, 0.055]), jnp.array([0.06, 0.07]), (2,)),
             hammer_dz=_u(k[8], 0.002, 0.007, (2,)),
             # where the handle's middle is held out. The bases are 1.62 m apart: a hand pointing
             # down 0.75 m out straightens the elbow into its joint limit (a singularity the OSC
@@ -80,7 +87,7 @@ class TransportExpert:
             home0=_u(k[17], jnp.array([-0.05, -0.4, 1.05]), jnp.array([0.05, -0.3, 1.15]), (3,)),
             grasp_hover=_u(k[18], 0.035, 0.06),  # robot 1 above the held-out handle
         )
-        memory = {"integral": jnp.zeros((2, 3)), "side": jnp.ones(())}
+        memory = {"integral": jnp.zeros((2, 3)), "turn": jnp.ones(())}
         return base.ExpertState(phase=jnp.zeros(2, jnp.int32), timer=jnp.zeros(2, jnp.int32),
                                 params=params, memory=memory)
 
@@ -97,12 +104,13 @@ class TransportExpert:
         hammer = obs["payload_pos"]
         axis = base.quat_xyzw_to_mat(obs["payload_quat"])[:, 2]  # along the handle, towards the head
         axis_yaw = jnp.arctan2(axis[1], axis[0])
-        # robot 0 takes the handle half nearer to itself (-y), robot 1 the other half; latched
-        # before robot 0 grips, so that turning the hammer cannot swap the halves
-        side = jnp.where(ph[0] <= H_DESCEND, jnp.sign(axis[1] + 1e-6), mem["side"])
-        grip = [hammer + axis * (-side * p["grip_s"][0]), hammer + axis * (side * p["grip_s"][1])]
+        # robot 0 takes the head's half, about the centre of mass; robot 1 the other half. Held
+        # by the far end of the other half, the head's weight turned the hammer in robot 0's
+        # fingers, up to hanging head down (robosuite), and robot 1 could not take it.
+        grip_s = p["grip_s"]
+        grip = [hammer + axis * grip_s[0], hammer - axis * grip_s[1]]
         # robot 1's fingers are closed around its half of the handle
-        taken = (gap[1] > MISSED_GAP["hammer"]) & (jnp.linalg.norm(eef[1] - grip[1]) < 0.03)
+        taken = (gap[1] > TAKEN_GAP) & (jnp.linalg.norm(eef[1] - grip[1]) < 0.03)
         lid = obs["lid_handle_pos"]
         lid_long = base.quat_xyzw_to_mat(obs["lid_handle_quat"])[:, 1]  # the handle's long axis
         lid_yaw = base.nearest_symmetric_yaw(jnp.arctan2(lid_long[1], lid_long[0]), hand_yaw[0], jnp.pi)
@@ -124,9 +132,23 @@ class TransportExpert:
         lid_place = jnp.concatenate([p["lid_xy"], jnp.array([TABLE_Z + 0.05])]) + lid_hold
         h0_grasp = grip[0] + jnp.array([0.0, 0.0, p["hammer_dz"][0]])
         h0_yaw = base.nearest_symmetric_yaw(axis_yaw, hand_yaw[0], jnp.pi)
-        # at the hand-over the handle points along y, so robot 1 reaches its half from above
-        give_yaw = base.nearest_symmetric_yaw(jnp.pi / 2 + p["handover_yaw"], hand_yaw[0], jnp.pi)
-        handover0 = p["handover"] - jnp.array([0.0, p["grip_s"][0] + p["grip_s"][1], 0.0])
+        # at the hand-over the handle points along y with the head towards robot 0, so robot 1
+        # reaches its half from above: robot 0 turns the hammer round (up to pi) on the way, at
+        # most 1 rad of target ahead of the hand (rotation_log is ill-conditioned near pi)
+        held_rel = base.wrap(hand_yaw[0] - axis_yaw)  # the hand's heading on the handle, ~0 or ~pi
+        give_full = -jnp.pi / 2 + p["handover_yaw"] + held_rel
+        # A turn near pi can go either way; the wrong way ran the last joint (+-2.90 rad; a world
+        # yaw of +d turns it by about -d, robosuite) into its limit, and robot 0 stalled. The way
+        # that leaves it more room is chosen before the carry and kept.
+        turn = base.wrap(give_full - hand_yaw[0])
+        other = turn - 2 * jnp.pi * jnp.sign(turn)
+        q7 = obs["robot0_joint_pos"][6]
+        way = jnp.where(ph[0] < H_CARRY,
+                        jnp.sign(jnp.where(jnp.abs(q7 - turn) <= jnp.abs(q7 - other), turn, other)),
+                        mem["turn"])
+        turn = jnp.where((jnp.sign(turn) != way) & (jnp.abs(turn) > 0.5), other, turn)
+        give_yaw = hand_yaw[0] + jnp.clip(turn, -1.0, 1.0)
+        handover0 = p["handover"] - jnp.array([0.0, grip_s[0] + grip_s[1], 0.0])
         targets0 = jnp.stack([
             lid_grasp.at[2].add(p["hover"][0]),                                   # L_HOVER
             base.descend_target(e0, lid_grasp),                                   # L_DESCEND
@@ -154,7 +176,11 @@ class TransportExpert:
         err0 = targets0[ph[0]] - e0
         yaw_err0 = jnp.abs(base.wrap(yaws0[ph[0]] - hand_yaw[0]))
         lid_missed = (gap[0] < MISSED_GAP["lid"]) | (jnp.linalg.norm(lid_hold) > 0.05)
-        hammer_missed0 = (gap[0] < MISSED_GAP["hammer"]) | (jnp.linalg.norm(e0 - grip[0]) > 0.05)
+        # once lifted, the hammer may slide or turn in the fingers (robot 1 bumps it on taking
+        # it): only closed fingers or a hammer far off mean it is gone. A false alarm here opened
+        # the hand over the gap and dropped the hammer on the floor (MJX).
+        slip0 = jnp.where(ph[0] == H_LIFT, 0.05, 0.1)
+        hammer_missed0 = (gap[0] < MISSED_GAP["hammer"]) | (jnp.linalg.norm(e0 - grip[0]) > slip0)
         lid_held = (ph[0] == L_LIFT) | (ph[0] == L_MOVE) | (ph[0] == L_LOWER)
         hammer_held0 = (ph[0] == H_LIFT) | (ph[0] == H_CARRY) | (ph[0] == H_WAIT)
         n0 = jnp.linalg.norm(err0)
@@ -176,7 +202,7 @@ class TransportExpert:
                 (ph[0] == H_LIFT) & ((err0[2] < 0.02) | (t[0] > 60)),
                 (ph[0] == H_CARRY) & (((n0 < 0.015) & (yaw_err0 < 0.1)) | (t[0] > 120)),
                 # let go once robot 1 has closed on its half
-                (ph[0] == H_WAIT) & (ph[1] == G_HOLD) & (t[1] >= 3) & taken,
+                (ph[0] == H_WAIT) & (ph[1] == G_HOLD) & (t[1] >= 6) & taken,
                 (ph[0] == H_RELEASE) & (t[0] > 8),
                 (ph[0] == H_RETREAT) & ((jnp.abs(err0[2]) < 0.02) | (t[0] > 30)),
             ],
@@ -236,7 +262,10 @@ class TransportExpert:
         yaw_err1 = jnp.abs(base.wrap(yaws1[ph[1]] - hand_yaw[1]))
         n1 = jnp.linalg.norm(err1)
         trash_missed = (gap[1] < MISSED_GAP["trash"]) | (jnp.linalg.norm(trash_hold) > 0.05)
-        hammer_missed1 = (gap[1] < MISSED_GAP["hammer"]) | (jnp.linalg.norm(e1 - grip[1]) > 0.06)
+        # carrying, the head (the heavy end) may turn the hammer about the grip; as for robot 0
+        slip1 = jnp.where(ph[1] == G_HOLD, 0.06, 0.1)
+        hammer_missed1 = (gap[1] < jnp.where(ph[1] == G_HOLD, TAKEN_GAP, MISSED_GAP["hammer"])) | (
+            jnp.linalg.norm(e1 - grip[1]) > slip1)
         trash_held = (ph[1] == T_LIFT) | (ph[1] == T_CARRY) | (ph[1] == T_LOWER)
         hammer_held1 = (ph[1] == G_HOLD) | (ph[1] == G_CARRY) | (ph[1] == G_LOWER)
         # robot 0 holds the hammer out, still: robot 1 may come for it
@@ -285,7 +314,7 @@ class TransportExpert:
             free_motion = jnp.isin(ph[i], jnp.array(_FREE_MOTION[i]))
             actions.append(base.add_noise(k_i, a, p["noise"][i] * free_motion))
             integrals.append(base.integrate(mem["integral"][i], err, ([next0, next1][i] != ph[i])))
-        memory = {"integral": jnp.stack(integrals), "side": side}
+        memory = {"integral": jnp.stack(integrals), "turn": way}
         return jnp.concatenate(actions), base.advance(state, jnp.stack([next0, next1]), memory)
 
 
