@@ -253,7 +253,29 @@ def learner_module(algo: str):
     return importlib.import_module(f"gsrl_jax.rl.{algo}")
 
 
+def _raise_learning_rates(config, floor: float):
+    """Every `*_lr` field of a learner config (nested configs included) raised to >= floor."""
+    changes = {}
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        if field.name.endswith("_lr") and isinstance(value, float):
+            changes[field.name] = max(value, floor)
+        elif dataclasses.is_dataclass(value) and any(f.name.endswith("_lr") for f in dataclasses.fields(value)):
+            changes[field.name] = _raise_learning_rates(value, floor)
+    return dataclasses.replace(config, **changes)
+
+
 def learner_config(algo: str, preset: Preset):
+    config = _network_config(algo, preset)
+    if preset.learner_lr_floor > 0:
+        config = _raise_learning_rates(config, preset.learner_lr_floor)
+    if algo == "iris":
+        config = dataclasses.replace(config, planner_vae=dataclasses.replace(
+            config.planner_vae, kl_weight=preset.planner_kl_weight))
+    return config
+
+
+def _network_config(algo: str, preset: Preset):
     module = learner_module(algo)
     config = module.Config()
     if not preset.small_networks:

@@ -33,6 +33,13 @@ class Preset:
     batch_size: int
     voxel_batch_size: int
     small_networks: bool  # EncoderConfig.small() and narrow heads (CPU only)
+    # Every learner learning rate is raised to at least this (0: the algorithms' own rates).
+    # robomimic's 1e-4 rates assume 10^5 steps; a few thousand steps need larger ones.
+    learner_lr_floor: float
+    # KL weight of IRIS's subgoal cVAE (the paper: 5e-4). With its unconditioned GMM prior a
+    # weak KL lets the posteriors drift from the prior, so prior samples decode to subgoals
+    # far from any data; that takes many steps and much data to close.
+    planner_kl_weight: float
     # evaluation (robomimic: 50 rollouts, the task's horizon)
     num_rollouts: int
     horizon: int | None  # None: the task's robomimic horizon
@@ -58,6 +65,8 @@ GPU = Preset(
     batch_size=100,  # paper Sec. V-A
     voxel_batch_size=32,  # paper Sec. V-A
     small_networks=False,
+    learner_lr_floor=0.0,  # robomimic's rates
+    planner_kl_weight=5e-4,  # the paper (= gsrl_jax.rl.iris.Config)
     num_rollouts=50,  # robomimic
     horizon=None,
     video_envs=4,
@@ -77,12 +86,14 @@ CPU = Preset(
     encoder_render_steps=150,
     num_gaussians=512,
     num_points=512,
-    learner_steps=1500,
-    eval_every=750,
+    learner_steps=3000,  # IRIS on Lift state learns by 1500-3000 steps at these rates (BENCHMARKS)
+    eval_every=1000,
     batch_size=32,
     voxel_batch_size=8,
     small_networks=True,
-    num_rollouts=4,
+    learner_lr_floor=1e-3,  # IRIS on Lift state, 9 demos, 3000 steps: actor MSE 0.044 at 1e-4 vs 0.006
+    planner_kl_weight=1.0,  # robomimic GLConfig default; 5e-4 here: planned subgoals 15-18 cm off
+    num_rollouts=12,  # 4 rollouts cannot tell 25% from 0%; 12 in one batched unroll
     horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
     video_envs=1,
     checkpoint_every=250,

@@ -1,0 +1,151 @@
+"""Diagnose the cpu preset by stage: train a learner on a dataset's low-dim state (proprio +
+robosuite's object state, no rendering) or on a pre-encoded Gaussians dataset, then score it
+with batched MJX rollouts. State-based runs separate "does the learner learn from this data at
+this scale" from "is the observation informative".
+
+    python benchmarks/cpu_preset_diag.py --dataset D.hdf5 --algo iris --modality object \
+        --steps 1500 --rollouts 16 --horizon 120 [--set actor_lr=1e-3] [--set value.critic_lr=...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+
+import gsrl_jax  # noqa: E402,F401
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from gsrl_jax import evaluate  # noqa: E402
+from gsrl_jax.data import modalities  # noqa: E402
+from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig  # noqa: E402
+
+
+def override(config, item: str):
+    path, _, text = item.partition("=")
+    names = path.split(".")
+    if len(names) > 1:
+        inner = override(getattr(config, names[0]), ".".join(names[1:]) + "=" + text)
+        return dataclasses.replace(config, **{names[0]: inner})
+    current = getattr(config, names[0])
+    value = type(current)(eval(text)) if isinstance(current, tuple) else type(current)(text)
+    return dataclasses.replace(config, **{names[0]: value})
+
+
+def probe(state, sampler, algo, key):
+    """Actor MSE to the data's actions with the true subgoal, the planned subgoal and a zero
+    subgoal; planned-vs-true subgoal distance (first 3 features: eef_pos for object runs)."""
+    import jax.numpy as jnp
+    from gsrl_jax.rl import bcq, iris
+
+    batch = sampler.sample(256)
+    obs = {k: jnp.asarray(v, jnp.float32) for k, v in batch.obs.items()}
+    nxt = {k: jnp.asarray(v, jnp.float32) for k, v in batch.next_obs.items()}
+    c = state.config
+    h = c.subgoal_horizon
+    o0 = jax.tree.map(lambda x: x[:, 0], obs)
+    true_goal = bcq.encode_shared(state.value, jax.tree.map(lambda x: x[:, h - 1], nxt), target=True)
+    planned = iris.plan(state, o0, key)
+    fdim = true_goal.shape[-1]
+    from gsrl_jax.rl.vae import ConditionalVAE
+    _, planner, _ = iris._nets(c, state.obs_info, state.action_dim, fdim)
+    z_now = bcq.encode_shared(state.value, o0, target=True)
+    cond = jnp.broadcast_to(z_now[:, None], (z_now.shape[0], 100, fdim))
+    samples = planner.apply({"params": state.planner.params}, cond, key, method=ConditionalVAE.sample)
+    err = jnp.linalg.norm(samples[..., :3] - true_goal[:, None, :3], axis=-1)  # (B, 100)
+    print("PROBE_SAMPLES", json.dumps({"one_sample_err_m": float(err[:, 0].mean()),
+                                       "best_of_100_err_m": float(err.min(1).mean()),
+                                       "median_err_m": float(jnp.median(err))}), flush=True)
+    mean_goal = samples.mean(1)
+    encoder, _, actor = iris._nets(c, state.obs_info, state.action_dim, fdim)
+    feats = encoder.apply({"params": state.actor.params["encoder"]}, obs)
+    out = {}
+    for name, goal in (("true", true_goal), ("planned", planned), ("zero", jnp.zeros_like(true_goal)), ("sample", samples[:, 0]), ("mean", mean_goal)):
+        g = jnp.broadcast_to(goal[:, None], feats.shape[:2] + (fdim,))
+        pred, _ = actor.apply({"params": state.actor.params["head"]}, jnp.concatenate([feats, g], -1),
+                              actor.initial_carry(feats.shape[:1]))
+        out[f"actor_mse_{name}"] = float(jnp.mean((pred - batch.actions) ** 2))
+        out[f"actor_mse_{name}_t0"] = float(jnp.mean((pred[:, 0] - batch.actions[:, 0]) ** 2))
+    out["goal_err_eef_m"] = float(jnp.mean(jnp.linalg.norm(planned[:, :3] - true_goal[:, :3], axis=-1)))
+    out["goal_err_feat_rms"] = float(jnp.sqrt(jnp.mean((planned - true_goal) ** 2)))
+    out["true_goal_move_m"] = float(jnp.mean(jnp.linalg.norm(true_goal[:, :3] - feats[:, 0, :3], axis=-1)))
+    print("PROBE", json.dumps(out), flush=True)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--dataset", type=Path, required=True)
+    p.add_argument("--algo", default="iris")
+    p.add_argument("--modality", default="object", choices=("object",))
+    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--eval-every", type=int, default=0)
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--rollouts", type=int, default=16)
+    p.add_argument("--horizon", type=int, default=120)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--filter", default="train")
+    p.add_argument("--set", dest="sets", action="append", default=[])
+    p.add_argument("--probe", action="store_true", help="IRIS: offline checks of planner and actor")
+    args = p.parse_args()
+    from gsrl_jax.io_utils import cache_dir
+
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir("xla")))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+    import pipeline
+    from presets import CPU
+    from gsrl_jax.sim.env import EnvConfig, make_env
+
+    algo = pipeline.learner_module(args.algo)
+    config = pipeline.learner_config(args.algo, CPU)
+    for item in args.sets:
+        config = override(config, item)
+    seq = pipeline.sequence_length(args.algo, config)
+    keys = modalities.proprio_keys_for("lift") + ("object",)
+    sampler = OfflineSampler(args.dataset, keys, SamplerConfig(batch_size=args.batch, seq_length=seq,
+                                                               seed=args.seed,
+                                                               filter_key=None if args.filter == "none" else args.filter))
+    example = jax.tree.map(lambda x: x[0, 0] if seq > 1 else x[0], sampler.sample(2).obs)
+    spec = {k: jax.ShapeDtypeStruct(v.shape, np.float32) for k, v in example.items()}
+    key = jax.random.PRNGKey(args.seed)
+    state = algo.init(key, spec, 7, config)
+    env = make_env("lift", EnvConfig(horizon=args.horizon))
+
+    def observe(env_state, k):
+        del k
+        return {kk: env_state.obs[kk].astype(np.float32) for kk in keys}
+
+    rollout = evaluate.make_rollout(env, observe, algo.policy_step, algo.initial_policy_state,
+                                    evaluate.EvalConfig(num_rollouts=max(args.rollouts, 1), horizon=args.horizon))
+    t0 = time.time()
+    log = []
+    every = args.eval_every or args.steps
+    for step in range(1, args.steps + 1):
+        batch = sampler.sample()
+        batch = batch.replace(obs={k: np.asarray(v, np.float32) for k, v in batch.obs.items()},
+                              next_obs={k: np.asarray(v, np.float32) for k, v in batch.next_obs.items()})
+        state, metrics = algo.update(state, batch)
+        if step % 250 == 0:
+            print(step, {k: round(float(v), 4) for k, v in metrics.items()}, f"{time.time() - t0:.0f}s", flush=True)
+        if step % every == 0 and args.probe:
+            probe(state, sampler, algo, key)
+        if step % every == 0 and args.rollouts:
+            t1 = time.time()
+            res = evaluate.summarize(rollout(state, jax.random.fold_in(key, step)))
+            res.update(step=step, eval_s=time.time() - t1)
+            log.append(res)
+            print("EVAL", json.dumps(res), flush=True)
+    print("RESULT", json.dumps({"args": vars(args) | {"dataset": str(args.dataset)}, "evals": log,
+                                "train_s": time.time() - t0}, default=str))
+
+
+if __name__ == "__main__":
+    main()
