@@ -114,3 +114,24 @@ def test_encoder_hand_flags_follow_the_task_cameras():
     assert pipeline.encoder_is_hand("lift") == (False, True)
     # Transport's four cameras: two shoulder views, then both eye-in-hand views
     assert pipeline.encoder_is_hand("transport") == (False, False, True, True)
+
+
+def test_cpu_preset_learner_rates_and_planner_kl():
+    """The cpu preset raises every learner rate to its floor (nested configs too) and sets
+    IRIS's subgoal-cVAE KL; the gpu preset keeps the algorithms' own (paper) configs."""
+    from presets import GPU
+
+    from gsrl_jax.rl import bcq, iql, iris
+
+    cpu_iris = pipeline.learner_config("iris", CPU)
+    assert cpu_iris.actor_lr == cpu_iris.planner_lr == CPU.learner_lr_floor
+    assert cpu_iris.value.vae_lr == cpu_iris.value.critic_lr == CPU.learner_lr_floor
+    assert cpu_iris.planner_vae.kl_weight == CPU.planner_kl_weight
+    cpu_iql = pipeline.learner_config("iql", CPU)
+    assert cpu_iql.actor_lr == cpu_iql.critic_lr == cpu_iql.vf_lr == CPU.learner_lr_floor
+    # a rate above the floor is kept
+    high = dataclasses.replace(CPU, learner_lr_floor=1e-5)
+    assert pipeline.learner_config("bcq", high).critic_lr == bcq.Config().critic_lr
+    assert pipeline.learner_config("iris", GPU) == iris.Config()
+    assert pipeline.learner_config("iql", GPU) == iql.Config()
+    assert pipeline.learner_config("bcq", GPU) == bcq.Config()
