@@ -41,8 +41,10 @@ def override(config, item: str):
 
 
 def probe(state, sampler, algo, key):
-    """Actor MSE to the data's actions with the true subgoal, the planned subgoal and a zero
-    subgoal; planned-vs-true subgoal distance (first 3 features: eef_pos for object runs)."""
+    """IRIS offline checks on a data batch: the actor's MSE to the data's actions given the true
+    10-step-ahead subgoal, the planner's pick (best of 100 by BCQ value), one cVAE sample, the
+    mean of 100 samples, and zeros; and how far (first 3 features = eef_pos for state runs) the
+    planned and sampled subgoals are from the true one."""
     import jax.numpy as jnp
     from gsrl_jax.rl import bcq, iris
 
@@ -68,7 +70,9 @@ def probe(state, sampler, algo, key):
     encoder, _, actor = iris._nets(c, state.obs_info, state.action_dim, fdim)
     feats = encoder.apply({"params": state.actor.params["encoder"]}, obs)
     out = {}
-    for name, goal in (("true", true_goal), ("planned", planned), ("zero", jnp.zeros_like(true_goal)), ("sample", samples[:, 0]), ("mean", mean_goal)):
+    goals = {"true": true_goal, "planned": planned, "zero": jnp.zeros_like(true_goal),
+             "sample": samples[:, 0], "mean": mean_goal}
+    for name, goal in goals.items():
         g = jnp.broadcast_to(goal[:, None], feats.shape[:2] + (fdim,))
         pred, _ = actor.apply({"params": state.actor.params["head"]}, jnp.concatenate([feats, g], -1),
                               actor.initial_carry(feats.shape[:1]))
@@ -110,9 +114,9 @@ def main():
         config = override(config, item)
     seq = pipeline.sequence_length(args.algo, config)
     keys = modalities.proprio_keys_for("lift") + ("object",)
+    filter_key = None if args.filter == "none" else args.filter
     sampler = OfflineSampler(args.dataset, keys, SamplerConfig(batch_size=args.batch, seq_length=seq,
-                                                               seed=args.seed,
-                                                               filter_key=None if args.filter == "none" else args.filter))
+                                                               seed=args.seed, filter_key=filter_key))
     example = jax.tree.map(lambda x: x[0, 0] if seq > 1 else x[0], sampler.sample(2).obs)
     spec = {k: jax.ShapeDtypeStruct(v.shape, np.float32) for k, v in example.items()}
     key = jax.random.PRNGKey(args.seed)
