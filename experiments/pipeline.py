@@ -136,8 +136,12 @@ def ensure_dataset(args, preset: Preset, size: int) -> Path:
         return args.dataset
     from gsrl_jax.data.generate import GenerateConfig, generate
 
+    from gsrl_jax.sim.render import RENDER_VERSION
+
     tag = "" if preset.demo_horizon is None else f"_h{preset.demo_horizon}"
-    path = args.out / "cache" / "datasets" / f"{args.task}_{preset.num_demos}demos_{size}px{tag}_seed{args.seed}.hdf5"
+    # the renderer's version is in the name: images from an older renderer are never reused
+    name = f"{args.task}_{preset.num_demos}demos_{size}px{tag}_r{RENDER_VERSION}_seed{args.seed}.hdf5"
+    path = args.out / "cache" / "datasets" / name
     stats = generate(GenerateConfig(task=args.task, num_demos=preset.num_demos, image_size=size,
                                     batch_size=preset.demo_batch_size, seed=args.seed,
                                     horizon=preset.demo_horizon), path)
