@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite as one device call (see BENCHMARKS.md for what each part measures).
 #   bash benchmarks/gpu_suite.sh OUT_DIR
-# Installs the carried wheels (.whl: jax-side stack; .devpkgs: robosuite code+assets, gsplat,
+# Installs the carried wheels (made by benchmarks/device_bundle.sh; .whl: jax-side stack; .devpkgs: robosuite code+assets, gsplat,
 # robomimic), then runs each benchmark under its own time cap, sequentially, so no two of them
 # share the GPU while timing. gsplat's CUDA build (CPU-only nvcc work) overlaps the first parts.
 set -u
