@@ -55,7 +55,12 @@ def main(argv: list[str]) -> int:
         # file's module-scoped fixtures (compiled envs, learners) stay in one worker.
         default = ["-q", "-n", "2", "--dist", "loadfile", "tests"]
         return subprocess.call([py, "-m", "pytest", *(rest or default)], cwd=ROOT, env=env)
-    args = rest or ["--task", "lift", "--algo", "iris", "--preset", "cpu"]
+    # The README's first command: Lift with IRIS on the cpu preset; any of these three that the
+    # user does not give keeps its default, so `run --out DIR` still runs that.
+    args = list(rest)
+    for flag, value in (("--task", "lift"), ("--algo", "iris"), ("--preset", "cpu")):
+        if not any(a == flag or a.startswith(flag + "=") for a in args) and "-h" not in args and "--help" not in args:
+            args += [flag, value]
     return subprocess.call([py, str(ROOT / "experiments" / "run.py"), *args], cwd=ROOT, env=env)
 
 
