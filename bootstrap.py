@@ -42,6 +42,18 @@ def ensure_venv() -> Path:
     return venv_python()
 
 
+def run_arguments(rest: list[str]) -> list[str]:
+    """run.py's arguments: the README's first command (Lift, IRIS, cpu preset), where each of
+    these three flags the user leaves out keeps its default, so `run --out DIR` still runs it."""
+    args = list(rest)
+    if "-h" in args or "--help" in args:
+        return args
+    for flag, value in (("--task", "lift"), ("--algo", "iris"), ("--preset", "cpu")):
+        if not any(a == flag or a.startswith(flag + "=") for a in args):
+            args += [flag, value]
+    return args
+
+
 def main(argv: list[str]) -> int:
     if not argv or argv[0] not in ("run", "test"):
         print(__doc__)
@@ -55,12 +67,7 @@ def main(argv: list[str]) -> int:
         # file's module-scoped fixtures (compiled envs, learners) stay in one worker.
         default = ["-q", "-n", "2", "--dist", "loadfile", "tests"]
         return subprocess.call([py, "-m", "pytest", *(rest or default)], cwd=ROOT, env=env)
-    # The README's first command: Lift with IRIS on the cpu preset; any of these three that the
-    # user does not give keeps its default, so `run --out DIR` still runs that.
-    args = list(rest)
-    for flag, value in (("--task", "lift"), ("--algo", "iris"), ("--preset", "cpu")):
-        if not any(a == flag or a.startswith(flag + "=") for a in args) and "-h" not in args and "--help" not in args:
-            args += [flag, value]
+    args = run_arguments(rest)
     return subprocess.call([py, str(ROOT / "experiments" / "run.py"), *args], cwd=ROOT, env=env)
 
 

@@ -114,3 +114,17 @@ def test_cli_names_the_missing_stage(monkeypatch, capsys):
     assert run.main(["--task", "lift", "--algo", "iris"]) == 3
     err = capsys.readouterr().err
     assert "stage 'sim (MJX task)' is not implemented yet" in err and "nothing was run" in err
+
+
+def test_bootstrap_run_keeps_the_readme_defaults():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bootstrap", Path(__file__).resolve().parents[1] / "bootstrap.py")
+    bootstrap = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bootstrap)
+    assert bootstrap.run_arguments([]) == ["--task", "lift", "--algo", "iris", "--preset", "cpu"]
+    args = bootstrap.run_arguments(["--out", "runs", "--algo=bcq"])
+    assert args == ["--out", "runs", "--algo=bcq", "--task", "lift", "--preset", "cpu"]
+    assert bootstrap.run_arguments(["--task", "can", "--preset", "gpu", "--algo", "iql"]) == \
+        ["--task", "can", "--preset", "gpu", "--algo", "iql"]
+    assert bootstrap.run_arguments(["--help"]) == ["--help"]
