@@ -219,32 +219,20 @@ def record_robosuite_demos(task: str, episodes: int, seed: int = 0) -> list[dict
     """Closed-loop expert episodes in robosuite, kept as robomimic keeps demos: the flat initial
     state and the actions, ending at the first successful step."""
     from gsrl_jax.data.experts import make_expert
-    from gsrl_jax.data.experts.robosuite_rollout import HORIZONS, _to_jax
+    from gsrl_jax.data.experts.robosuite_rollout import HORIZONS, run_robosuite_episode
 
     rs = build.make_robosuite_env(task, seed=seed)
     expert = make_expert(task)
     init, act = jax.jit(expert.init), jax.jit(expert.act)
     key = jax.random.PRNGKey(seed)
+    keys = (OBJECT_KEY[task],) + EXTRA_OBJECT_KEYS.get(task, ())
     demos = []
     for ep in range(episodes):
-        obs = rs.reset()
-        flat0 = rs.sim.get_state().flatten()
-        key, k_init = jax.random.split(key)
-        state = init(k_init, _to_jax(obs))
-        actions, success = [], False
-        for _ in range(HORIZONS[task]):
-            key, k_act = jax.random.split(key)
-            a, state = act(state, _to_jax(obs), k_act)
-            a = np.asarray(a, np.float64)
-            obs, _, _, _ = rs.step(a)
-            actions.append(a)
-            if rs._check_success():
-                success = True
-                break
-        keys = (OBJECT_KEY[task],) + EXTRA_OBJECT_KEYS.get(task, ())
-        demos.append({"flat0": flat0, "actions": np.stack(actions), "success": success,
-                      "final_objects": np.stack([obs[k] for k in keys])})
-        print(f"  robosuite {task} ep{ep}: success {success} after {len(actions)} steps", flush=True)
+        key, episode = run_robosuite_episode(rs, init, act, key, HORIZONS[task])
+        episode["final_objects"] = np.stack([episode.pop("last_obs")[k] for k in keys])
+        demos.append(episode)
+        print(f"  robosuite {task} ep{ep}: success {episode['success']} after {len(episode['actions'])} steps",
+              flush=True)
     rs.close()
     return demos
 

@@ -135,7 +135,6 @@ def ensure_dataset(args, preset: Preset, size: int) -> Path:
             require_obs(ds, [camera_keys(c)["image"] for c in task_cameras(args.task)], "obs")
         return args.dataset
     from gsrl_jax.data.generate import GenerateConfig, generate
-
     from gsrl_jax.sim.render import RENDER_VERSION
 
     tag = "" if preset.demo_horizon is None else f"_h{preset.demo_horizon}"

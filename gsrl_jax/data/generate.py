@@ -47,6 +47,10 @@ from gsrl_jax.io_utils import atomic_path
 from gsrl_jax.sim.render import RENDERER
 
 
+def _split_per_env(keys):
+    """(B, 2) keys -> two (B, 2) key arrays: each env's key split in two."""
+    return jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
+
 
 @dataclass(frozen=True)
 class GenerateConfig:
@@ -94,7 +98,7 @@ class Rollout:
         env, expert, horizon, stop_after = self.env, self.expert, self.horizon, self.stop_after
         B = keys.shape[0]
         s = jax.vmap(env.state_from_flat)(flat0)  # == env.reset(k) for flat0 = reset_flats(k)
-        k_style, k_loop = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
+        k_style, k_loop = _split_per_env(keys)
         es = jax.vmap(expert.init)(k_style, s.obs)
         bufs = {
             "flats": jnp.zeros((B, horizon + 1, flat0.shape[-1]), flat0.dtype).at[:, 0].set(flat0),
@@ -135,7 +139,7 @@ class Rollout:
 
     def run_expert(self, keys):
         """Closed-loop expert episodes from robosuite-distributed resets drawn with `keys`."""
-        k_reset, k_run = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
+        k_reset, k_run = _split_per_env(keys)
         flat0 = self._reset(k_reset)
         B = keys.shape[0]
         zeros = jnp.zeros((B, self.horizon, self.env.action_dim), jnp.float32)
@@ -146,7 +150,7 @@ class Rollout:
         compile apart from the run). Returns (fn(keys) -> run_expert's outputs, compile seconds)."""
         t0 = time.perf_counter()
         keys = jax.random.split(jax.random.PRNGKey(0), batch_size)
-        k_reset, k_run = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
+        k_reset, k_run = _split_per_env(keys)
         flat0 = jax.block_until_ready(self._reset(k_reset))  # compiles the reset too
         zeros = jnp.zeros((batch_size, self.horizon, self.env.action_dim), jnp.float32)
         no_replay = jnp.zeros((batch_size,), bool)
@@ -154,7 +158,7 @@ class Rollout:
         seconds = time.perf_counter() - t0
 
         def fn(keys):
-            k_reset, k_run = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
+            k_reset, k_run = _split_per_env(keys)
             return run(k_run, self._reset(k_reset), zeros, no_replay)
 
         return fn, seconds

@@ -36,22 +36,12 @@ def robosuite_success_rate(task: str, num_episodes: int, seed: int = 0, horizon:
         if time_limit_s is not None and time.perf_counter() - t_start > time_limit_s:
             break
         t_ep = time.perf_counter()
-        obs = env.reset()
-        key, k_init = jax.random.split(key)
-        state = init(k_init, _to_jax(obs))
-        done_at = None
-        for t in range(horizon):
-            key, k_act = jax.random.split(key)
-            action, state = act(state, _to_jax(obs), k_act)
-            obs, _, _, _ = env.step(np.asarray(action, np.float64))
-            if env._check_success():
-                done_at = t + 1
-                break
-        successes.append(done_at is not None)
-        lengths.append(done_at or horizon)
+        key, episode = run_robosuite_episode(env, init, act, key, horizon)
+        successes.append(episode["success"])
+        lengths.append(len(episode["actions"]))
         steps += lengths[-1]
         if on_episode is not None:
-            on_episode(i, done_at is not None, lengths[-1], time.perf_counter() - t_ep)
+            on_episode(i, successes[-1], lengths[-1], time.perf_counter() - t_ep)
     seconds = time.perf_counter() - t_start
     env.close()
     ok = [n for n, s in zip(lengths, successes) if s]
@@ -62,6 +52,26 @@ def robosuite_success_rate(task: str, num_episodes: int, seed: int = 0, horizon:
             "median_success_length": float(np.median(ok)) if ok else None,
             "lengths": lengths, "success": successes, "env_steps": steps, "seconds": seconds,
             "setup_s": setup_s, "horizon": horizon, "seed": seed, "backend": "robosuite"}
+
+
+def run_robosuite_episode(env, init, act, key, horizon: int) -> tuple[jax.Array, dict]:
+    """One closed-loop expert episode from `env.reset()`, ended at the first successful step (as
+    a robomimic demo is recorded). `init`/`act` are the expert's jitted functions; returns the
+    advanced key and the flat initial state, the actions, success and the last observations."""
+    obs = env.reset()
+    flat0 = env.sim.get_state().flatten()
+    key, k_init = jax.random.split(key)
+    state = init(k_init, _to_jax(obs))
+    actions, success = [], False
+    for _ in range(horizon):
+        key, k_act = jax.random.split(key)
+        action, state = act(state, _to_jax(obs), k_act)
+        actions.append(np.asarray(action, np.float64))
+        obs, _, _, _ = env.step(actions[-1])
+        if env._check_success():
+            success = True
+            break
+    return key, {"flat0": flat0, "actions": np.stack(actions), "success": success, "last_obs": obs}
 
 
 # robomimic's env names and rollout horizons for the image datasets.
