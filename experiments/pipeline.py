@@ -51,8 +51,22 @@ def task_cameras(task: str) -> tuple[str, ...]:
 
 # ------------------------------------------------------------------------------------ helpers
 class Timer:
+    """Seconds per stage, this process's and (after a resume) those of the earlier processes."""
+
     def __init__(self):
         self.seconds: dict[str, float] = {}
+        self.t0 = time.time()
+        self.previous: dict[str, float] = {}  # progress.json's record of the processes before
+
+    def totals(self, running: dict[str, float] | None = None) -> dict[str, float]:
+        """Every process's seconds summed per stage, `total` and the number of `processes`.
+        `running` adds stages still in progress (the learner's loop at a checkpoint)."""
+        now = {**self.seconds, **(running or {}), "total": time.time() - self.t0}
+        out = {k: v for k, v in self.previous.items() if k != "processes"}
+        for k, v in now.items():
+            out[k] = out.get(k, 0.0) + v
+        out["processes"] = int(self.previous.get("processes", 0)) + 1
+        return out
 
     def stage(self, name: str):
         timer = self
@@ -368,6 +382,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
             state = checkpoint.restore(ckpt_dir, state, last)
             sampler._rng.bit_generator.state = progress["sampler_rng"]
             start, evaluations = last, progress["evaluations"]
+            timer.previous = progress.get("timings_s", {})
             print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
 
     observer = make_observer(env, cams, size, size, depth=args.modality in ("points", "voxels"))
@@ -383,7 +398,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
                                       video_envs=video_envs)
     rollout = evaluate.make_rollout(env, observe, algo.policy_step, algo.initial_policy_state, eval_config,
                                     frame_fn=frame if video_envs else None, mesh=mesh)
-    last_frames = {}
+    video_path = workdir / "rollouts.gif"
 
     def run_eval(step: int):
         t0 = time.time()
@@ -395,7 +410,9 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         record["env_steps_per_s"] = preset.num_rollouts * (preset.horizon or env.horizon) / record["seconds"]
         evaluations.append(record)
         if result.frames is not None:
-            last_frames["frames"] = np.asarray(result.frames)
+            # written with its evaluation, before the checkpoint of this step, so a process that
+            # resumes after the last evaluation still has the video
+            write_video(video_path, np.asarray(result.frames))
         print(f"[run] eval @ {step}: success {record['success_rate']:.2f} "
               f"({record['num_rollouts']} rollouts, {record['seconds']:.1f}s)", flush=True)
 
@@ -432,15 +449,14 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
             checkpoint.save(ckpt_dir, step, state)
             atomic_write_text(progress_path, json.dumps({
                 "step": step, "sampler_rng": sampler._rng.bit_generator.state, "evaluations": evaluations,
-                "run_key": key}))
+                "run_key": key, "timings_s": timer.totals(
+                    {"learner_train": timer.seconds.get("learner_train", 0.0) + time.time() - t_train})}))
     bar.close()
     csv_file.close()
     tb.close()
     timer.seconds["learner_train"] = timer.seconds.get("learner_train", 0.0) + time.time() - t_train
 
-    video = None
-    if last_frames:
-        video = write_video(workdir / "rollouts.gif", last_frames["frames"])
+    video = str(video_path) if video_envs and video_path.exists() else None
     return evaluations, {"obs_spec": {k: list(v.shape) for k, v in obs_spec.items()}, "batch_size": batch_size,
                          "seq_length": seq_len, "learner_config": repr(config), "video": video}
 
@@ -487,7 +503,6 @@ def run(args: argparse.Namespace) -> int:
                   f"-> {done} (delete it to rerun)", flush=True)
             return 0
     timer = Timer()
-    t0 = time.time()
     size = obs_image_size(args.modality, preset)
     with timer.stage("dataset"):
         dataset = ensure_dataset(args, preset, size)
@@ -512,7 +527,8 @@ def run(args: argparse.Namespace) -> int:
         "config": {"preset": dataclasses.asdict(preset), "dataset_arg": run_key(args, preset)["dataset"],
                    **{k: v for k, v in info.items() if k != "video"}},
         "versions": versions(),
-        "timings_s": {**timer.seconds, "total": time.time() - t0},
+        # summed over the processes of a resumed run (each process's stages up to its last checkpoint)
+        "timings_s": timer.totals(),
         "artifacts": {"video": info["video"], "curve": str(workdir / "learning_curve.png"),
                       "metrics_csv": str(workdir / "metrics.csv"), "tensorboard": str(workdir / "tb")},
     }

@@ -134,6 +134,23 @@ def test_save_load_roundtrip(params, tmp_path):
         load_encoder(tmp_path / "missing")
 
 
+def test_cached_encoder_reports_its_psnr_curve(params, data, tmp_path):
+    """A cached (or resumed) encoder gives back the whole held-out curve from its eval log: one
+    entry per step (the later of a repeated step), a line cut short by a kill skipped."""
+    import json
+
+    from gsrl_jax.encoder.train import TrainConfig, save_encoder, train_encoder
+
+    save_encoder(tmp_path / "encoder", params)
+    rows = [{"stage": "eval", "step": 50, "psnr": 12.0, "ssim": 0.3},
+            {"stage": "eval", "step": 100, "psnr": 14.0, "ssim": 0.4},
+            {"stage": "eval", "step": 50, "psnr": 12.5, "ssim": 0.31}]
+    (tmp_path / "eval_log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"stage": "ev')
+    back, curve = train_encoder(data, params.config, TrainConfig(), tmp_path)
+    assert curve == [{"step": 50, "psnr": 12.5, "ssim": 0.31}, {"step": 100, "psnr": 14.0, "ssim": 0.4}]
+    jax.tree.map(np.testing.assert_array_equal, back.variables, params.variables)
+
+
 def test_lpips_vgg_loads_offline():
     from gsrl_jax.encoder.metrics import lpips_vgg, psnr
 

@@ -66,6 +66,16 @@ def test_rerun_resumes_from_checkpoint(runs):
     assert "'reused': True" in second.stdout or '"reused": true' in second.stdout
 
 
+def test_resumed_run_keeps_timings_and_video(runs):
+    """A process that resumes sums the earlier processes' stage times into results.json."""
+    out, _, _ = runs
+    results = json.loads((out / "lift_bcq_points_seed0_tiny" / "results.json").read_text())
+    timings = results["timings_s"]
+    assert timings["processes"] == 2
+    assert timings["total"] >= timings["dataset"] + timings["learner_train"] > 0
+    assert Path(results["artifacts"]["video"]).read_bytes()[:3] == b"GIF"
+
+
 def test_table_reads_the_results(runs):
     out, _, _ = runs
     table = subprocess.run([sys.executable, str(ROOT / "experiments" / "table.py"), str(out), "--table", "1"],
@@ -85,3 +95,20 @@ def test_dataset_that_is_not_robomimic(tmp_path):
 def test_bad_preset_override(tmp_path):
     out = _run(BASE + ["--set", "learner_stepz=3"], tmp_path)
     assert out.returncode == 2 and "expected FIELD=VALUE" in out.stderr
+
+
+def test_process_resuming_after_the_last_evaluation(runs):
+    """Killed after its final checkpoint but before results.json: the next process evaluates
+    nothing, yet reports every evaluation, the video of the last one and all the time spent."""
+    out, _, _ = runs
+    workdir = out / "lift_bcq_points_seed0_tiny"
+    before = json.loads((workdir / "results.json").read_text())
+    (workdir / "results.json").unlink()
+    third = _run(BASE + ["--set", "learner_steps=4"], out)
+    assert third.returncode == 0, third.stderr[-4000:]
+    assert "eval @" not in third.stdout
+    results = json.loads((workdir / "results.json").read_text())
+    assert results["evaluations"] == before["evaluations"]
+    assert results["artifacts"]["video"] == before["artifacts"]["video"] is not None
+    assert results["timings_s"]["processes"] == 3
+    assert results["timings_s"]["learner_train"] >= 0.9 * before["timings_s"]["learner_train"]

@@ -398,9 +398,28 @@ def train_encoder(
     """Both stages, resumable; writes the final encoder to `<workdir>/encoder`."""
     workdir = Path(workdir)
     if (workdir / "encoder" / "config.json").exists():
-        return load_encoder(workdir / "encoder"), []
-    curve: list = []
+        return load_encoder(workdir / "encoder"), read_curve(workdir)
     params = train_stage1(data, config, train, workdir)
-    params = train_stage2(params, data, train, workdir, heldout, curve)
+    params = train_stage2(params, data, train, workdir, heldout, [])
     save_encoder(workdir / "encoder", params)
-    return params, curve
+    return params, read_curve(workdir)
+
+
+def read_curve(workdir: str | Path) -> list:
+    """The held-out PSNR curve from `<workdir>/eval_log.jsonl`, one entry per step in step order.
+
+    Read from the log rather than kept in memory, so that a resumed or cached run reports the
+    whole curve; a step evaluated twice (a run stopped after its evaluation but before its
+    checkpoint) keeps the later value."""
+    path = Path(workdir) / "eval_log.jsonl"
+    if not path.exists():
+        return []
+    by_step = {}
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:  # a line cut short by a killed process
+            continue
+        if "step" in row:
+            by_step[int(row["step"])] = {k: row[k] for k in ("step", "psnr", "ssim") if k in row}
+    return [by_step[s] for s in sorted(by_step)]
