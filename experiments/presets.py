@@ -86,7 +86,9 @@ CPU = Preset(
     encoder_render_steps=150,
     num_gaussians=512,
     num_points=512,
-    learner_steps=2000,  # IRIS on Lift Gaussians: 4/12 at 1000 steps, 5/12 at 2000 (BENCHMARKS)
+    # IRIS on Lift Gaussians, seed 0: 4/12 at 1000 steps, 5/12 at 2000; seeds 1-2: 0-1/12.
+    # 4000 steps scored less than 2000 (7 -> 2 of 12 at batch 16). BENCHMARKS, 2026-12-16.
+    learner_steps=2000,
     eval_every=1000,
     batch_size=32,
     voxel_batch_size=8,
