@@ -425,6 +425,10 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     writer = None
     bar = tqdm(total=preset.learner_steps, initial=start, desc=f"{args.algo}/{args.modality}", unit="step")
     t_train = time.time()
+
+    def learner_seconds():  # this process's training loop so far, on top of earlier calls
+        return timer.seconds.get("learner_train", 0.0) + time.time() - t_train
+
     for step in range(start + 1, preset.learner_steps + 1):
         raw = sampler.sample()
         batch = prepare(raw, jax.random.fold_in(data_key, step))
@@ -449,12 +453,11 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
             checkpoint.save(ckpt_dir, step, state)
             atomic_write_text(progress_path, json.dumps({
                 "step": step, "sampler_rng": sampler._rng.bit_generator.state, "evaluations": evaluations,
-                "run_key": key, "timings_s": timer.totals(
-                    {"learner_train": timer.seconds.get("learner_train", 0.0) + time.time() - t_train})}))
+                "run_key": key, "timings_s": timer.totals({"learner_train": learner_seconds()})}))
     bar.close()
     csv_file.close()
     tb.close()
-    timer.seconds["learner_train"] = timer.seconds.get("learner_train", 0.0) + time.time() - t_train
+    timer.seconds["learner_train"] = learner_seconds()
 
     video = str(video_path) if video_envs and video_path.exists() else None
     return evaluations, {"obs_spec": {k: list(v.shape) for k, v in obs_spec.items()}, "batch_size": batch_size,

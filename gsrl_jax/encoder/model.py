@@ -26,14 +26,13 @@ from flax import struct
 
 from gsrl_jax.encoder.backbone import FeatureExtractor
 from gsrl_jax.encoder.depth import MonoDepthNet, StereoDepthNet, depth_from_logit
-from gsrl_jax.encoder.knn import pixel_window_candidates
+from gsrl_jax.encoder.knn import KNN_METHODS, pixel_window_candidates
 from gsrl_jax.encoder.refiner import GaussianRefiner
 from gsrl_jax.encoder.regressor import GaussianRegressor, pixel_gaussians
 from gsrl_jax.types import Camera, Gaussians
 
 DEPTH_MODULES = ("extractor", "stereo", "mono", "hand_mono")  # stage 1 trains these
 GAUSSIAN_MODULES = ("regressor", "refiner")  # stage 2 trains these, depth frozen
-KNN_METHODS = ("top_k", "argmin", "pixel_window", "pixel_window_exact")
 
 
 @dataclasses.dataclass(frozen=True)

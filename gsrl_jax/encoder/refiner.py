@@ -14,7 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from gsrl_jax.encoder.knn import knn_among_candidates, knn_argmin, knn_verified
+from gsrl_jax.encoder.knn import KNN_METHODS, knn_among_candidates, knn_argmin, knn_verified
 from gsrl_jax.types import Gaussians
 
 _COLOR_EPS = 1e-3  # colours are carried as logits; keep pure black/white finite
@@ -119,7 +119,7 @@ class GaussianRefiner(nn.Module):
     @nn.compact
     def __call__(self, g: Gaussians, candidates: jax.Array | None = None) -> tuple[Gaussians, jax.Array]:
         x = jax.lax.stop_gradient(g.means)  # the graph is built on fixed (frozen-depth) centres
-        if self.method not in ("top_k", "argmin", "pixel_window", "pixel_window_exact"):
+        if self.method not in KNN_METHODS:
             raise ValueError(f"unknown knn method {self.method!r}")
         if candidates is not None and self.method == "pixel_window_exact":
             nbrs = knn_verified(x, candidates, self.k, self.chunk)
