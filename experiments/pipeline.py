@@ -111,10 +111,23 @@ def fingerprint(value) -> str:
     return hashlib.sha1(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
+@functools.lru_cache(maxsize=8)
+def _content_fingerprint(path: str, size: int, mtime_ns: int) -> str:
+    with RobomimicDataset(path) as ds:
+        return ds.content_fingerprint()
+
+
+def dataset_fingerprint(path) -> str:
+    """What a dataset holds (RobomimicDataset.content_fingerprint), so caches keyed by it survive
+    copying or moving a --out folder or the dataset; memoized per file version."""
+    stat = Path(path).stat()
+    return _content_fingerprint(str(Path(path).resolve()), stat.st_size, stat.st_mtime_ns)
+
+
 def run_key(args, preset: Preset) -> dict:
     """What a run folder's learner was trained with: the preset bar its schedule, the dataset."""
     fields = {k: v for k, v in dataclasses.asdict(preset).items() if k not in SCHEDULE_FIELDS}
-    return {"preset": fields, "dataset": None if args.dataset is None else str(Path(args.dataset).resolve())}
+    return {"preset": fields, "dataset": None if args.dataset is None else dataset_fingerprint(args.dataset)}
 
 
 def check_resumable(old: dict, new: dict, workdir: Path) -> None:
@@ -166,7 +179,7 @@ def ensure_dataset(args, preset: Preset, size: int) -> Path:
 def encoder_dir(args, preset: Preset, dataset: Path, size: int) -> Path:
     """Keyed by what the encoder is trained with, so another preset's (or --set's) encoder is
     never loaded in its place."""
-    key = fingerprint({**{k: getattr(preset, k) for k in ENCODER_FIELDS}, "dataset": str(Path(dataset).resolve())})
+    key = fingerprint({**{k: getattr(preset, k) for k in ENCODER_FIELDS}, "dataset": dataset_fingerprint(dataset)})
     return args.out / "cache" / "encoders" / f"{args.task}_{size}px_seed{args.seed}_{preset.name}-{key}"
 
 
@@ -211,11 +224,15 @@ def encode_dataset(dataset: Path, out: Path, task: str, encode_fn, num_gaussians
     The encoder is frozen, so its output for a dataset step never changes: computing it once
     here (rather than inside every gradient step) is exact and makes training as cheap as for
     point clouds. Evaluation runs the encoder live, inside the rollout's jit. An existing `out`
-    is reused only if it was made from the same dataset, encoder (`encoder_id`) and Gaussian
-    count; otherwise it is encoded again.
+    is reused only if it was made from the same dataset, encoder (`encoder_id`), Gaussian
+    count and workspace crop; otherwise it is encoded again.
     """
-    made_from = {"source": str(Path(dataset).resolve()), "encoder_id": encoder_id, "num_gaussians": num_gaussians,
-                 "seed": seed}
+    mod = modalities.ModalityConfig(modality="gaussians", camera_names=task_cameras(task),
+                                    proprio_keys=modalities.proprio_keys_for(task), num_points=num_gaussians,
+                                    workspace=modalities.WORKSPACES[task])
+    crop = [list(mod.workspace.low), list(mod.workspace.high)] if mod.crop_gaussians else None
+    made_from = {"source": dataset_fingerprint(dataset), "encoder_id": encoder_id, "num_gaussians": num_gaussians,
+                 "seed": seed, "cropped_to": crop}
     if out.exists():
         import h5py
 
@@ -224,10 +241,6 @@ def encode_dataset(dataset: Path, out: Path, task: str, encode_fn, num_gaussians
         if previous is not None and json.loads(previous) == made_from:
             return out
         print(f"[run] {out} was encoded from other inputs; encoding again", flush=True)
-    cams = task_cameras(task)
-    mod = modalities.ModalityConfig(modality="gaussians", camera_names=cams,
-                                    proprio_keys=modalities.proprio_keys_for(task), num_points=num_gaussians,
-                                    workspace=modalities.WORKSPACES[task])
     features = jax.jit(jax.vmap(lambda o, k: modalities.gaussian_features(o, k, mod, encode_fn)))
     raw_keys = [k for k in modalities.required_obs_keys(mod) if k not in mod.proprio_keys]
     key = jax.random.PRNGKey(seed)

@@ -167,7 +167,7 @@ def test_transforms_under_vmap_and_jit(modality):
     def fake_encode(images, cameras):  # stands in for the frozen encoder: one Gaussian per pixel
         v = images.shape[0]
         n = v * H * W
-        return Gaussians(means=jnp.zeros((n, 3)) + cameras.position[:, None].mean(0),
+        return Gaussians(means=jnp.zeros((n, 3)) + jnp.array([0.0, 0.0, 1.0]),  # inside BOX
                          quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (n, 1)),
                          scales=jnp.full((n, 3), 0.01), colors=images.reshape(n, 3),
                          opacities=jnp.linspace(0.0, 1.0, n)[:, None])
@@ -189,3 +189,29 @@ def test_transforms_under_vmap_and_jit(modality):
         jax.tree.map(lambda x: x[0], batch), jax.random.split(jax.random.PRNGKey(0), 2)[0])
     np.testing.assert_allclose(np.asarray(single[modality], np.float32),
                                np.asarray(out[modality][0], np.float32), atol=1e-5)
+
+
+@pytest.mark.parametrize("crop", [True, False])
+def test_gaussians_cropped_to_workspace(crop):
+    """Only Gaussians centred in the workspace box (and with opacity > 0) are drawn when cropping."""
+    obs = synthetic_obs(0.0)
+    n = 2 * H * W
+
+    def line_encode(images, cameras):  # centres on a line through BOX, x from -1 to 1 m
+        x = jnp.linspace(-1.0, 1.0, n)
+        means = jnp.stack([x, jnp.zeros(n), jnp.full(n, 1.0)], -1)
+        opacity = jnp.where(jnp.arange(n) % 7 == 0, 0.0, 0.5)[:, None]
+        return Gaussians(means=means, quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (n, 1)),
+                         scales=jnp.full((n, 3), 0.01), colors=images.reshape(n, 3), opacities=opacity)
+
+    cfg = ModalityConfig(modality="gaussians", camera_names=CAMS, num_points=128, workspace=BOX,
+                         crop_gaussians=crop)
+    out = np.asarray(jax.jit(make_transform(cfg, line_encode))(obs, jax.random.PRNGKey(3))["gaussians"])
+    x = out[:, 0]
+    assert np.all(out[:, -1] > 0)
+    inside = (x >= BOX.low[0]) & (x <= BOX.high[0])
+    if crop:
+        assert inside.all()
+        assert len(np.unique(x)) == 128  # drawn without replacement: 30% of 1536 are inside
+    else:
+        assert not inside.all()  # uniform over [-1, 1]: ~30% inside

@@ -6,9 +6,11 @@ No physics or encoder is compiled here: the datasets are tiny hand-written robom
 
 import argparse
 import dataclasses
+import shutil
 import sys
 from pathlib import Path
 
+import h5py
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -48,7 +50,7 @@ def _toy_encoder(offset: float):
     def encode(images, cameras):
         del cameras
         level = jnp.mean(images) + offset
-        return Gaussians(means=jnp.zeros((N, 3)), quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (N, 1)),
+        return Gaussians(means=jnp.tile(jnp.array([0.0, 0.0, 1.0]), (N, 1)), quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (N, 1)),
                          scales=jnp.ones((N, 3)), colors=jnp.full((N, 3), level), opacities=jnp.ones((N, 1)))
     return encode
 
@@ -97,17 +99,40 @@ def test_resume_refuses_a_learner_trained_with_other_settings(tmp_path):
         pipeline.check_resumable(key, {**pipeline.run_key(args, bigger), "encoder_id": "e"}, tmp_path)
     with pytest.raises(pipeline.StaleRunError, match="encoder_id"):
         pipeline.check_resumable(key, {**pipeline.run_key(args, CPU), "encoder_id": "f"}, tmp_path)
-    other_data = {**pipeline.run_key(_args(tmp_path, tmp_path / "mine.hdf5"), CPU), "encoder_id": "e"}
+    mine = _tiny_dataset(tmp_path / "mine.hdf5", 40)
+    other_data = {**pipeline.run_key(_args(tmp_path, mine), CPU), "encoder_id": "e"}
     with pytest.raises(pipeline.StaleRunError, match="dataset"):
         pipeline.check_resumable(key, other_data, tmp_path)
 
 
 def test_encoder_cache_is_keyed_by_its_training_settings(tmp_path):
-    args, data = _args(tmp_path), tmp_path / "d.hdf5"
+    args, data = _args(tmp_path), _tiny_dataset(tmp_path / "d.hdf5", 40)
     base = pipeline.encoder_dir(args, CPU, data, 32)
     assert pipeline.encoder_dir(args, dataclasses.replace(CPU, learner_steps=9), data, 32) == base
     assert pipeline.encoder_dir(args, dataclasses.replace(CPU, encoder_render_steps=9), data, 32) != base
-    assert pipeline.encoder_dir(args, CPU, tmp_path / "other.hdf5", 32) != base
+    assert pipeline.encoder_dir(args, CPU, _tiny_dataset(tmp_path / "other.hdf5", 200), 32) != base
+
+
+def test_caches_follow_dataset_content_not_its_path(tmp_path):
+    """A copied or moved dataset keeps its encoder and encoded dataset; one changed state does not."""
+    args, data = _args(tmp_path), _tiny_dataset(tmp_path / "d.hdf5", 40)
+    moved = tmp_path / "elsewhere" / "renamed.hdf5"
+    moved.parent.mkdir()
+    shutil.copy(data, moved)
+    assert pipeline.encoder_dir(args, CPU, moved, 32) == pipeline.encoder_dir(args, CPU, data, 32)
+    assert pipeline.run_key(_args(tmp_path, moved), CPU) == pipeline.run_key(_args(tmp_path, data), CPU)
+    out = tmp_path / "encoded.hdf5"
+    pipeline.encode_dataset(data, out, "lift", _toy_encoder(0.0), N, 0, chunk=4, encoder_id="enc0")
+    stamp = out.stat().st_mtime_ns
+    pipeline.encode_dataset(moved, out, "lift", _toy_encoder(0.0), N, 0, chunk=4, encoder_id="enc0")
+    assert out.stat().st_mtime_ns == stamp
+    with h5py.File(moved, "r+") as f:
+        f["data/demo_1/states"][2, 0] += 1e-3
+    assert pipeline.encoder_dir(args, CPU, moved, 32) != pipeline.encoder_dir(args, CPU, data, 32)
+    with h5py.File(moved, "r+") as f:  # same states, another last image (as from another renderer)
+        f["data/demo_1/states"][2, 0] -= 1e-3
+        f["data/demo_1/obs/agentview_image"][2] = 7
+    assert pipeline.dataset_fingerprint(moved) != pipeline.dataset_fingerprint(data)
 
 
 def test_encoder_hand_flags_follow_the_task_cameras():

@@ -59,6 +59,10 @@ class ModalityConfig:
     voxel_resolution: int = 64  # paper Sec. V-A: V in R^{64^3}
     workspace: WorkspaceBox = WORKSPACES["lift"]
     max_depth: float = 5.0  # beyond this the ray hit nothing useful (sky / far plane)
+    # Keep only Gaussians whose centre lies in `workspace`, as the point-cloud baseline does.
+    # The paper does not say; uncropped, a quarter of Lift's Gaussians are floor, walls and the
+    # robot base, and fewer samples land on the cube (seed-1 cpu data: 10-18 of 512 within 3.5 cm).
+    crop_gaussians: bool = True
 
     def __post_init__(self):
         if self.modality not in MODALITIES:
@@ -199,13 +203,18 @@ def gaussian_features(obs: Mapping[str, Any], key: jax.Array, config: ModalityCo
     `encode_fn(images (V, H, W, 3) float32 in [0, 1], cameras: Camera with V leading) ->
     Gaussians (M leading)` is the user's closure over frozen parameters, e.g.
     `functools.partial(gsrl_jax.encoder.model.encode, params)`; only it knows the encoder.
-    Gaussians with zero opacity are treated as empty slots.
+    Gaussians with zero opacity are treated as empty slots, and with `config.crop_gaussians`
+    so are those outside the workspace box; with none left the rows are zeros.
     """
     images = jnp.stack([jnp.asarray(_require(obs, camera_keys(c)["image"]))
                         for c in config.camera_names]).astype(jnp.float32) / 255.0
     gaussians = encode_fn(images, cameras_from_obs(obs, config.camera_names))
     features = gaussians.features().reshape(-1, 14)
     mask = features[:, -1] > 0.0
+    if config.crop_gaussians:
+        low, high = jnp.asarray(config.workspace.low), jnp.asarray(config.workspace.high)
+        xyz = features[:, :3]
+        mask &= jnp.all((xyz >= low) & (xyz <= high), axis=-1)
     sampled, _ = masked_sample(key, features, mask, config.num_points)
     return sampled
 

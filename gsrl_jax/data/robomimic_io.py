@@ -368,6 +368,29 @@ class RobomimicDataset:
     def attrs(self, name: str) -> dict:
         return dict(self._file["data"][name].attrs)
 
+    def content_fingerprint(self) -> str:
+        """A hash of what the file holds, not where it is: a copied or moved file keeps it.
+
+        It covers the `data` attributes (env_args, renderer), every demo's states and actions in
+        full, each observation's shape, and the first and last frame of every observation, which
+        tells images of the same states apart (another renderer or size) without reading them all.
+        """
+        import hashlib
+
+        digest = hashlib.sha1(json.dumps(self.data_attrs, sort_keys=True, default=str).encode())
+        for name, info in self.demos.items():
+            digest.update(name.encode())
+            grp = self._file["data"][name]
+            for key in ("states", "actions"):
+                if key in grp:
+                    digest.update(np.ascontiguousarray(self.read(name, key)).tobytes())
+            for key in info.obs_keys:
+                dset = self._dataset(name, f"obs/{key}")
+                digest.update(f"{key}{dset.shape}{dset.dtype}".encode())
+                for index in (0, dset.shape[0] - 1):
+                    digest.update(np.ascontiguousarray(self.read(name, f"obs/{key}", index)).tobytes())
+        return digest.hexdigest()[:16]
+
     def read_demo(self, name: str, obs_keys: Sequence[str] | None = None) -> dict:
         """Everything of one demo as numpy: states, actions, rewards, dones, obs{}, next_obs{}."""
         info = self.demos.get(name)
