@@ -97,3 +97,17 @@ def test_blown_up_env_is_flagged_from_its_first_step(lift_rollouts):
     *_, unstable = lift_rollouts
     assert unstable[2].all()
     assert not unstable[:2].any()
+
+
+def test_tracing_a_step_raises_no_numpy_warning(lift_rollouts):
+    """MJX's convex collision casts float64 max to float32 at trace time; env.step1 silences that
+    one warning, so a trace under warnings-as-errors must succeed (and others still surface)."""
+    import warnings
+
+    from gsrl_jax.sim.env import step1
+
+    env = lift_rollouts[0]
+    state = env.reset(jax.random.PRNGKey(0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        jax.eval_shape(lambda d: step1(env.mjx_model, d), state.data)

@@ -14,6 +14,7 @@ as robosuite's observables do. The mjx Model is closed over, not passed, so jit 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any
 
 import jax
@@ -207,7 +208,13 @@ def _is_sane(d: mjx.Data) -> jax.Array:
 
 def step1(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     """mj_step1 without sensors: positions (incl. collision), then velocities."""
-    return mjx.fwd_velocity(m, mjx.fwd_position(m, d))
+    with warnings.catch_warnings():
+        # mujoco-mjx 3.9.0 collision_convex.py writes `jp.finfo(float).max` (float64) into a
+        # float32 array: numpy warns "overflow encountered in cast" once per trace. The value
+        # becomes inf where it was inf already, so it is harmless; it is silenced here only.
+        warnings.filterwarnings("ignore", "overflow encountered in cast", RuntimeWarning)
+        d = mjx.fwd_position(m, d)
+    return mjx.fwd_velocity(m, d)
 
 
 def step2(m: mjx.Model, d: mjx.Data) -> mjx.Data:
