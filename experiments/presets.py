@@ -86,16 +86,16 @@ CPU = Preset(
     encoder_render_steps=150,
     num_gaussians=512,
     num_points=512,
-    # IRIS on Lift Gaussians, seed 0: 4/12 at 1000 steps, 5/12 at 2000; seeds 1-2: 0-1/12.
-    # 4000 steps scored less than 2000 (7 -> 2 of 12 at batch 16). BENCHMARKS, 2026-12-16.
-    learner_steps=2000,
-    eval_every=1000,
+    # IRIS on Lift Gaussians cropped to the workspace, seeds 0/1/2: 4/2/3 of 12 at 1000 steps,
+    # 1/1/0 at 2000; longer training overfits (BENCHMARKS, cpu preset, 2026-12-16, session 5).
+    learner_steps=1000,
+    eval_every=500,
     batch_size=32,
     voxel_batch_size=8,
     small_networks=True,
     learner_lr_floor=1e-3,  # IRIS on Lift state, 9 demos, 1500 steps: actor MSE 0.044 at 1e-4, 0.014 at 1e-3
     planner_kl_weight=1.0,  # robomimic GLConfig default; 5e-4 here: planned subgoals 15-18 cm off
-    num_rollouts=12,  # 4 rollouts cannot tell 25% from 0%; 12 in one batched unroll
+    num_rollouts=24,  # 12 could not tell 1/12 from 3/12 across seeds; 24 in one batched unroll
     horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
     video_envs=1,
     checkpoint_every=250,
