@@ -16,6 +16,7 @@ import pytest
 from mujoco import mjx
 
 from gsrl_jax.sim import build
+from gsrl_jax.sim.env import quiet_convex_collision
 from gsrl_jax.sim.tasks import make_task
 
 SUBSTEPS = 500  # 1 s of physics (20 control steps)
@@ -66,7 +67,8 @@ def rest_trajectories():
         d = mjx.make_data(m).replace(qpos=q)
         return jax.lax.scan(lambda d, _: (mjx.step(mx, d), None), d, None, length=SUBSTEPS)[0].qpos
 
-    ours = np.asarray(jax.jit(jax.vmap(rollout))(jnp.asarray(qpos0, jnp.float32)))
+    with quiet_convex_collision():
+        ours = np.asarray(jax.jit(jax.vmap(rollout))(jnp.asarray(qpos0, jnp.float32)))
     return joints, qpos0, np.array(reference), ours
 
 

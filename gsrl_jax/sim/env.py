@@ -13,6 +13,7 @@ as robosuite's observables do. The mjx Model is closed over, not passed, so jit 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import warnings
 from typing import Any
@@ -128,7 +129,8 @@ class Env:
         # the renderer and camera_params read them.
         d = mjx.camlight(self.mjx_model, mjx.com_pos(self.mjx_model, d))
         if contacts and getattr(self.task_logic, "needs_contacts", False):
-            d = mjx.collision(self.mjx_model, d)
+            with quiet_convex_collision():
+                d = mjx.collision(self.mjx_model, d)
         return self._state(d, self._initial_info(d, step))
 
     def state_from_flat(self, flat_state: jax.Array) -> State:
@@ -206,13 +208,22 @@ def _is_sane(d: mjx.Data) -> jax.Array:
     return finite & (jnp.abs(d.qvel).max() < MAX_QVEL)
 
 
+@contextlib.contextmanager
+def quiet_convex_collision():
+    """Trace MJX collision code without its one harmless numpy warning.
+
+    mujoco-mjx 3.9.0 collision_convex.py writes `jp.finfo(float).max` (float64) into a float32
+    array, so numpy warns "overflow encountered in cast" once per trace. The value becomes inf
+    where it was inf already. Only that warning is silenced, and only inside this block.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "overflow encountered in cast", RuntimeWarning)
+        yield
+
+
 def step1(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     """mj_step1 without sensors: positions (incl. collision), then velocities."""
-    with warnings.catch_warnings():
-        # mujoco-mjx 3.9.0 collision_convex.py writes `jp.finfo(float).max` (float64) into a
-        # float32 array: numpy warns "overflow encountered in cast" once per trace. The value
-        # becomes inf where it was inf already, so it is harmless; it is silenced here only.
-        warnings.filterwarnings("ignore", "overflow encountered in cast", RuntimeWarning)
+    with quiet_convex_collision():
         d = mjx.fwd_position(m, d)
     return mjx.fwd_velocity(m, d)
 
