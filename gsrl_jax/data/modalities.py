@@ -121,9 +121,14 @@ def fused_points(obs: Mapping[str, Any], camera_names: Sequence[str], workspace:
         rgb.append(col)
         valid.append(ok)
     xyz, rgb, valid = (jnp.concatenate(a, axis=0) for a in (xyz, rgb, valid))
-    low, high = jnp.asarray(workspace.low), jnp.asarray(workspace.high)
-    inside = jnp.all((xyz >= low) & (xyz <= high), axis=-1)
+    inside = in_workspace(xyz, workspace)
     return jnp.concatenate([xyz, rgb], axis=-1), valid & inside & jnp.all(jnp.isfinite(xyz), -1)
+
+
+def in_workspace(xyz: jax.Array, workspace: WorkspaceBox) -> jax.Array:
+    """(..., 3) world points -> (...) bool: inside the box, bounds included."""
+    low, high = jnp.asarray(workspace.low), jnp.asarray(workspace.high)
+    return jnp.all((xyz >= low) & (xyz <= high), axis=-1)
 
 
 def masked_sample(key: jax.Array, values: jax.Array, mask: jax.Array, num: int
@@ -212,9 +217,7 @@ def gaussian_features(obs: Mapping[str, Any], key: jax.Array, config: ModalityCo
     features = gaussians.features().reshape(-1, 14)
     mask = features[:, -1] > 0.0
     if config.crop_gaussians:
-        low, high = jnp.asarray(config.workspace.low), jnp.asarray(config.workspace.high)
-        xyz = features[:, :3]
-        mask &= jnp.all((xyz >= low) & (xyz <= high), axis=-1)
+        mask &= in_workspace(features[:, :3], config.workspace)
     sampled, _ = masked_sample(key, features, mask, config.num_points)
     return sampled
 

@@ -27,6 +27,7 @@ reader accepts a trailing singleton channel on depth.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -375,8 +376,6 @@ class RobomimicDataset:
         full, each observation's shape, and the first and last frame of every observation, which
         tells images of the same states apart (another renderer or size) without reading them all.
         """
-        import hashlib
-
         digest = hashlib.sha1(json.dumps(self.data_attrs, sort_keys=True, default=str).encode())
         for name, info in self.demos.items():
             digest.update(name.encode())
