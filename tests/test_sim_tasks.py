@@ -174,3 +174,29 @@ def test_reset_distribution_matches_robosuite_samplers(task_pair):
         np.testing.assert_allclose(cube[:, 4:6], 0.0, atol=1e-7)
         angles = 2 * np.arctan2(cube[:, 6], cube[:, 3]) % (2 * np.pi)
         assert angles.min() < 0.3 and angles.max() > 2 * np.pi - 0.3
+
+
+def test_colliding_shapes_are_robosuites(task_pair):
+    """Every geom the port keeps in collision has robosuite's shape: same type and size, except the
+    cylinders MJX cannot pair (build.CYLINDERS_TO_BOXES), and for meshes the same convex hull
+    (a hull cap once set the can down 2.5 mm off robosuite's pose)."""
+    import mujoco
+
+    task, rs, env, _ = task_pair
+    ours, theirs = env.mj_model, rs.sim.model._model
+    boxed = set(build.CYLINDERS_TO_BOXES[task])
+    checked_meshes = 0
+    for g in range(ours.ngeom):
+        name = mujoco.mj_id2name(ours, mujoco.mjtObj.mjOBJ_GEOM, g)
+        if not name or not (ours.geom_contype[g] or ours.geom_conaffinity[g]) or name in boxed:
+            continue
+        t = mujoco.mj_name2id(theirs, mujoco.mjtObj.mjOBJ_GEOM, name)
+        assert t >= 0, name
+        assert ours.geom_type[g] == theirs.geom_type[t], name
+        np.testing.assert_allclose(ours.geom_size[g], theirs.geom_size[t], err_msg=name)
+        if ours.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            m_ours, m_theirs = ours.geom_dataid[g], theirs.geom_dataid[t]
+            hull = [int(m.mesh_graph[m.mesh_graphadr[i]]) for m, i in ((ours, m_ours), (theirs, m_theirs))]
+            assert hull[0] == hull[1], f"{name}: hull of {hull[0]} vertices, robosuite's {hull[1]}"
+            checked_meshes += 1
+    assert checked_meshes > 0  # the gripper's finger meshes at least

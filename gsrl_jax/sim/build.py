@@ -15,7 +15,8 @@ cameras, masses, joints and actuators are untouched):
      Transport lid (the gripper passes through them).
   2. Colliding cylinders MJX cannot pair with boxes/meshes become boxes with the same
      half-extents (`CYLINDERS_TO_BOXES`: Square's round peg, the hammer's neck and face).
-  3. Colliding object meshes keep at most `OBJECT_MAX_HULL_VERT` convex-hull vertices (the can).
+  3. Colliding object meshes keep MuJoCo's full convex hull unless `OBJECT_MAX_HULL_VERT` caps it
+     (it does not: build 9's cap of 64 moved the can off robosuite's pose).
   4. Objects robosuite parks far away in single-object modes (Can: milk, bread, cereal;
      Square: round nut) are out of collision and gravity-compensated, so they stay parked.
   5. Body pairs that cannot meet in the task are excluded (`TaskSpec.unreachable`, Transport).
@@ -46,7 +47,7 @@ TASKS = ("lift", "can", "square", "transport")
 ROBOSUITE_VERSION = "1.5.1"  # the robosuite the tasks are ported from
 
 # Bump when any patch below changes, so stale cached models are rebuilt.
-BUILD_VERSION = 9
+BUILD_VERSION = 10
 
 # Solver iterations for MJX (robosuite: 100 / 50). 10 measured sufficient in ../shared/DESIGN.md.
 SOLVER_ITERATIONS = 10
@@ -75,9 +76,12 @@ def category_bits(category: str) -> tuple[int, int]:
     return _BIT[category], affinity
 
 
-# Colliding object meshes get at most this many convex-hull vertices (MJX collision cost
-# grows with hull size; MuJoCo's default is unlimited). Visual meshes are untouched.
-OBJECT_MAX_HULL_VERT = 64
+# None: colliding object meshes keep MuJoCo's full convex hull, the shape robosuite collides
+# with (only the can is a colliding mesh; its hull has 96 vertices). An int caps the hull for
+# speed. Build 9 capped it at 64, which set the can down 2.5 mm off robosuite's at reset and
+# halved the demos that replayed to success (Can, 8 robosuite demos on the CPU, session 6:
+# 4/8 at 64 vs 6/8 full; 10-17% slower per CPU step at B=8, BENCHMARKS.md).
+OBJECT_MAX_HULL_VERT: int | None = None
 
 # Gripper collision geoms robosuite's Panda gripper defines (finger meshes, fingertip pads, hand).
 _GRIPPER_GEOMS = [r"gripper\d_right_(hand|finger1|finger2|finger1_pad|finger2_pad)_collision"]
@@ -297,7 +301,7 @@ def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
                 geom.type = mujoco.mjtGeom.mjGEOM_BOX
                 geom.size = [radius, radius, half_height]
                 matched.add(label)
-            if category == "object" and geom.type == mujoco.mjtGeom.mjGEOM_MESH:
+            if OBJECT_MAX_HULL_VERT is not None and category == "object" and geom.type == mujoco.mjtGeom.mjGEOM_MESH:
                 mesh = meshes[geom.meshname]
                 if mesh.maxhullvert < 0 or mesh.maxhullvert > OBJECT_MAX_HULL_VERT:
                     mesh.maxhullvert = OBJECT_MAX_HULL_VERT
