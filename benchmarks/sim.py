@@ -130,10 +130,20 @@ def bench_robosuite(task: str, steps: int) -> dict:
 
 
 # ----------------------------------------------------------------------------- cross-check
-def scripted_action(task: str, obs: dict, t: int, steps: int) -> np.ndarray:
-    """Reach the object with the gripper open, close, lift (robosuite observations)."""
+def scripted_action(task: str, obs: dict, t: int, steps: int, memory: dict | None = None) -> np.ndarray:
+    """Reach the object with the gripper open, close, lift (robosuite observations).
 
-    def arm(eef, target, grip, t_close):
+    Transport's arms latch in `memory` (one dict per episode) the step at which they reached
+    their grasp point, and close from then on: robot 1 closing on a fixed step while still
+    coming down took the trash by its top edge, which held in robosuite and slipped in the
+    port (a marginal grasp, not the physics).
+    """
+
+    def arm(eef, target, grip, t_close, latch=None):
+        if latch is not None:  # close on arrival (within 1 cm) at or after t_close
+            if latch not in memory and t >= t_close and np.linalg.norm(target - eef) < 0.01:
+                memory[latch] = t
+            t_close = memory.get(latch, steps)
         a = np.zeros(7)
         phase_lift = t >= t_close + 8
         goal = target + (np.array([0.0, 0.0, 0.15]) if phase_lift else 0.0)
@@ -143,24 +153,45 @@ def scripted_action(task: str, obs: dict, t: int, steps: int) -> np.ndarray:
 
     t_close = int(0.4 * steps)
     if task == "transport":
-        # the trash lies in a bin: come down from above its walls (top at z 0.951), which
-        # robosuite's gripper collides with and the port's passes through
+        from gsrl_jax.data.experts import base
+
+        if memory is None:
+            raise ValueError("scripted_action('transport', ...) needs a per-episode memory dict")
+
+        # come down from above: the trash lies in a bin whose walls (top at z 0.951)
+        # robosuite's gripper collides with and the port's passes through; a slanted approach
+        # swept robot 0's open fingers into the side of the lid handle
         def over(eef, target):
             far = np.linalg.norm(target[:2] - eef[:2]) > 0.01
             return target + np.array([0.0, 0.0, 0.13]) if far and t < t_close else target
 
-        a0 = arm(obs["robot0_eef_pos"], obs["lid_handle_pos"], None, t_close)
-        a1 = arm(obs["robot1_eef_pos"], over(obs["robot1_eef_pos"], obs["trash_pos"]), None, t_close)
+        def turn_to(eef_quat, yaw_of_target, period):
+            # Without it robot 0's fingers came down on top of the lid handle (its long axis
+            # lay along the closing direction), an edge contact on which robosuite and the port
+            # parted by 25 mm. World-frame axis-angle, proportional, like the position part.
+            R = np.asarray(base.quat_xyzw_to_mat(eef_quat))
+            yaw = base.nearest_symmetric_yaw(yaw_of_target, base.yaw_of(R), period)
+            err = np.asarray(base.rotation_log(np.asarray(base.rot_z(yaw) @ base.DOWN) @ R.T))
+            return np.clip(err / base.MAX_DROT, -1.0, 1.0)
+
+        lid_long = np.asarray(base.quat_xyzw_to_mat(obs["lid_handle_quat"]))[:, 1]
+        trash_yaw = base.yaw_of(base.quat_xyzw_to_mat(obs["trash_quat"]))
+        lid_grasp = obs["lid_handle_pos"] + np.array([0.0, 0.0, 0.004])  # the expert's lid_dz range
+        a0 = arm(obs["robot0_eef_pos"], over(obs["robot0_eef_pos"], lid_grasp), None, t_close, latch="robot0")
+        a0[3:6] = turn_to(obs["robot0_eef_quat"], np.arctan2(lid_long[1], lid_long[0]), np.pi)
+        a1 = arm(obs["robot1_eef_pos"], over(obs["robot1_eef_pos"], obs["trash_pos"]), None, t_close, latch="robot1")
+        a1[3:6] = turn_to(obs["robot1_eef_quat"], trash_yaw, np.pi / 2)
         return np.concatenate([a0, a1])
     return arm(obs["robot0_eef_pos"], obs[OBJECT_KEY[task]], None, t_close)
 
 
 def _base_frame_actions(rs, a: np.ndarray) -> np.ndarray:
-    """World-frame position deltas -> each robot's base frame (OSC input_ref_frame="base")."""
+    """World-frame position and rotation deltas -> each robot's base frame (OSC input_ref_frame="base")."""
     out = a.copy()
     for i, robot in enumerate(rs.robots):
         base = rs.sim.data.get_site_xmat(f"{robot.robot_model.naming_prefix}right_center").reshape(3, 3)
         out[7 * i : 7 * i + 3] = base.T @ a[7 * i : 7 * i + 3]
+        out[7 * i + 3 : 7 * i + 6] = base.T @ a[7 * i + 3 : 7 * i + 6]
     return out
 
 
@@ -176,8 +207,9 @@ def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: 
         obs = rs.reset()
         state = from_flat(jnp.asarray(rs.sim.get_state().flatten(), jnp.float32))
         eef_err, obj_err, agree, rs_success, port_success = [], [], [], [], []
+        memory = {}
         for t in range(steps):
-            a = _base_frame_actions(rs, scripted_action(task, obs, t, steps))
+            a = _base_frame_actions(rs, scripted_action(task, obs, t, steps, memory))
             obs, _, _, _ = rs.step(a)
             state = step(state, jnp.asarray(a, jnp.float32))
             s_rs, s_port = bool(rs._check_success()), bool(state.success)

@@ -78,9 +78,9 @@ def category_bits(category: str) -> tuple[int, int]:
 
 # None: colliding object meshes keep MuJoCo's full convex hull, the shape robosuite collides
 # with (only the can is a colliding mesh; its hull has 96 vertices). An int caps the hull for
-# speed. Build 9 capped it at 64, which set the can down 2.5 mm off robosuite's at reset and
-# halved the demos that replayed to success (Can, 8 robosuite demos on the CPU, session 6:
-# 4/8 at 64 vs 6/8 full; 10-17% slower per CPU step at B=8, BENCHMARKS.md).
+# speed. Build 9 capped it at 64, which set the can down 2.5 mm off robosuite's pose at reset
+# (full hull: 0.01 mm) and doubled the scripted cross-check's divergence; the full hull costs
+# 10-17% per CPU step at B=8 (BENCHMARKS.md, sim, session 6).
 OBJECT_MAX_HULL_VERT: int | None = None
 
 # Gripper collision geoms robosuite's Panda gripper defines (finger meshes, fingertip pads, hand).
