@@ -261,7 +261,8 @@ def record_robosuite_demos(task: str, episodes: int, seed: int = 0) -> list[dict
     demos = []
     for ep in range(episodes):
         key, episode = run_robosuite_episode(rs, init, act, key, HORIZONS[task])
-        episode["final_objects"] = np.stack([episode.pop("last_obs")[k] for k in keys])
+        last_obs = episode.pop("last_obs")
+        episode["final_objects"] = np.stack([last_obs[k] for k in keys])
         demos.append(episode)
         print(f"  robosuite {task} ep{ep}: success {episode['success']} after {len(episode['actions'])} steps",
               flush=True)
