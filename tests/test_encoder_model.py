@@ -215,3 +215,36 @@ def test_knn_methods_inside_user_jit_vmap_grad(params, data):
         EncoderConfig(knn_method="faiss")
     with pytest.raises(ValueError, match="knn_window"):
         EncoderConfig(knn_window=(1, 1))
+
+
+def test_training_warns_when_tiles_overflow():
+    """A render whose tiles hold more Gaussians than RasterConfig.capacity drops the farther ones;
+    training on such renders must say so (it once left PSNR flat at ~15 without a word)."""
+    import warnings
+
+    from gsrl_jax.camera import intrinsics_from_fovy, look_at
+    from gsrl_jax.encoder.train import warn_if_tiles_overflowed
+    from gsrl_jax.splat import RasterConfig, render
+    from gsrl_jax.types import Camera, Gaussians
+
+    rng = np.random.default_rng(0)
+    n = 300
+    g = Gaussians(means=jnp.asarray(rng.normal(size=(n, 3)) * 0.3, jnp.float32),
+                  quats=jnp.asarray(rng.normal(size=(n, 4)), jnp.float32),
+                  scales=jnp.full((n, 3), 0.05, jnp.float32),
+                  colors=jnp.asarray(rng.uniform(size=(n, 3)), jnp.float32),
+                  opacities=jnp.full((n, 1), 0.5, jnp.float32))
+    cam = Camera(K=jnp.asarray(intrinsics_from_fovy(50.0, 32, 32), jnp.float32),
+                 world_to_cam=look_at(jnp.array([3.0, 0.0, 0.5]), jnp.zeros(3)).astype(jnp.float32),
+                 height=32, width=32)
+    for capacity, overflowing in ((8, True), (1024, False)):
+        raster = RasterConfig(capacity=capacity)
+        tiles = float(render(g, cam, jnp.zeros(3), raster).num_overflow_tiles)
+        assert (tiles > 0) == overflowing, (capacity, tiles)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert warn_if_tiles_overflowed("stage2", 50, tiles, raster) == overflowing
+        messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+        assert len(messages) == int(overflowing)
+        if overflowing:
+            assert f"capacity={capacity}" in messages[0] and "stage2 step 50" in messages[0]

@@ -16,6 +16,7 @@ import dataclasses
 import functools
 import json
 import time
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -205,6 +206,25 @@ def save_png(path: Path, panels: list[np.ndarray]):
         iio.imwrite(tmp, np.concatenate(panels, axis=1), extension=".png")
 
 
+def warn_if_tiles_overflowed(stage: str, step: int, overflow_tiles: float, raster: RasterConfig) -> bool:
+    """Warn (and return True) when renders in training dropped Gaussians at full tiles.
+
+    A tile keeps only its `raster.capacity` nearest Gaussians, so an overflowing tile renders
+    without the rest, and the loss trains against those renders. Measured (CPU, 64x64, two
+    4096-Gaussian sources, capacity 256): every tile overflowed, the renders were a grey blur,
+    and held-out PSNR stayed at ~15 for 600 steps; with capacity 1024 nothing overflowed and
+    PSNR rose.
+    """
+    if overflow_tiles <= 0:
+        return False
+    warnings.warn(
+        f"encoder {stage} step {step}: {overflow_tiles:.1f} tiles per render overflowed "
+        f"RasterConfig.capacity={raster.capacity} (tile_size={raster.tile_size}); their farther "
+        "Gaussians were dropped. Raise TrainConfig.raster.capacity or use fewer Gaussians per view.",
+        RuntimeWarning, stacklevel=2)
+    return True
+
+
 def _run_stage(name, steps, trainable, frozen, loss_fns, data, sample, train, workdir, on_log):
     """Generic resumable loop: orbax checkpoint of (trainable, opt_state) every ckpt_every steps.
 
@@ -229,6 +249,7 @@ def _run_stage(name, steps, trainable, frozen, loss_fns, data, sample, train, wo
     logger = _Logger(workdir, f"{name}_log")
     bar = tqdm(range(start, steps), desc=name, disable=not train.progress, initial=start, total=steps)
     t0 = time.time()
+    warned_overflow = False
     for step in bar:
         # Batches come from (seed, stage, step): a resumed run sees the same data it would have.
         rng = np.random.default_rng([train.seed, 1 if name == "stage1" else 2, step])
@@ -241,6 +262,8 @@ def _run_stage(name, steps, trainable, frozen, loss_fns, data, sample, train, wo
                    **{k: float(v) for k, v in losses.items()}}
             logger.write(row)
             bar.set_postfix(loss=f"{row['loss']:.4g}")
+            if not warned_overflow:  # once per stage: the log's overflow column has the rest
+                warned_overflow = warn_if_tiles_overflowed(name, done, row.get("overflow", 0.0), train.raster)
         on_log(done, trainable, batch, extra)
         if done % train.ckpt_every == 0 or done == steps:
             mngr.save(done, args=ocp.args.StandardSave({"trainable": trainable, "opt_state": opt_state}))
