@@ -52,7 +52,9 @@ def value_and_grad_fn():
     return jax.jit(jax.value_and_grad(_loss, argnums=(0, 1), has_aux=True), static_argnums=2)
 
 
-SPECIAL = [0.0, -0.0, 1e-30, -1e-30, 1e30, -1e30, 1e8, np.nan, np.inf, -np.inf]
+# Rounded to float32 first: hypothesis rejects a sampled value the float32 array cannot hold
+# exactly (1e-30 becomes 1.0000000031710769e-30), which failed the test at random.
+SPECIAL = [float(np.float32(v)) for v in (0.0, -0.0, 1e-30, -1e-30, 1e30, -1e30, 1e8, np.nan, np.inf, -np.inf)]
 
 
 def field(shape, lo, hi):
