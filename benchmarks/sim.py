@@ -166,9 +166,8 @@ def scripted_action(task: str, obs: dict, t: int, steps: int, memory: dict | Non
             return target + np.array([0.0, 0.0, 0.13]) if far and t < t_close else target
 
         def turn_to(eef_quat, yaw_of_target, period):
-            # Without it robot 0's fingers came down on top of the lid handle (its long axis
-            # lay along the closing direction), an edge contact on which robosuite and the port
-            # parted by 25 mm. World-frame axis-angle, proportional, like the position part.
+            # fingers across the handle / the trash's sides whatever their yaw, as the experts
+            # take them. World-frame axis-angle, proportional, like the position part.
             R = np.asarray(base.quat_xyzw_to_mat(eef_quat))
             yaw = base.nearest_symmetric_yaw(yaw_of_target, base.yaw_of(R), period)
             err = np.asarray(base.rotation_log(np.asarray(base.rot_z(yaw) @ base.DOWN) @ R.T))
