@@ -168,10 +168,8 @@ def scripted_action(task: str, obs: dict, t: int, steps: int, memory: dict | Non
         def turn_to(eef_quat, yaw_of_target, period):
             # fingers across the handle / the trash's sides whatever their yaw, as the experts
             # take them. World-frame axis-angle, proportional, like the position part.
-            R = np.asarray(base.quat_xyzw_to_mat(eef_quat))
-            yaw = base.nearest_symmetric_yaw(yaw_of_target, base.yaw_of(R), period)
-            err = np.asarray(base.rotation_log(np.asarray(base.rot_z(yaw) @ base.DOWN) @ R.T))
-            return np.clip(err / base.MAX_DROT, -1.0, 1.0)
+            yaw = base.nearest_symmetric_yaw(yaw_of_target, base.yaw_of(base.quat_xyzw_to_mat(eef_quat)), period)
+            return np.asarray(base.rotation_action(eef_quat, yaw, 1.0, 1.0))
 
         lid_long = np.asarray(base.quat_xyzw_to_mat(obs["lid_handle_quat"]))[:, 1]
         trash_yaw = base.yaw_of(base.quat_xyzw_to_mat(obs["trash_quat"]))

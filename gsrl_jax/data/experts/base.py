@@ -78,6 +78,20 @@ def nearest_symmetric_yaw(target: jax.Array, current: jax.Array, period: float) 
     return target + k * period
 
 
+def rotation_action(eef_quat: jax.Array, target_yaw: jax.Array, rot_gain, rot_speed,
+                    tilt: jax.Array | None = None) -> jax.Array:
+    """Axis-angle OSC delta (world frame, controller units) turning the hand to point down at
+    `target_yaw`, `tilt` turning that target about the world x axis (radians); a proportional
+    step scaled by `rot_gain`, capped at `rot_speed` of the controller's range."""
+    R = quat_xyzw_to_mat(eef_quat)
+    R_target = rot_z(target_yaw) @ DOWN
+    if tilt is not None:
+        c, s_ = jnp.cos(tilt), jnp.sin(tilt)
+        R_target = jnp.array([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]]) @ R_target
+    drot = rotation_log(R_target @ R.T) * rot_gain / MAX_DROT
+    return jnp.clip(drot, -rot_speed, rot_speed)
+
+
 def pose_action(eef_pos: jax.Array, eef_quat: jax.Array, target_pos: jax.Array,
                 target_yaw: jax.Array, gripper: jax.Array, params: dict[str, jax.Array],
                 integral: jax.Array | None = None, base_rot: jax.Array | None = None,
@@ -89,19 +103,13 @@ def pose_action(eef_pos: jax.Array, eef_quat: jax.Array, target_pos: jax.Array,
     controller's range; `base_rot` (world <- base) rotates world deltas into the base frame;
     `tilt` turns the down-pointing target about the world x axis (radians).
     """
-    R = quat_xyzw_to_mat(eef_quat)
     err = target_pos - eef_pos
     if integral is not None:
         err = err + params["ki"] * integral
     dpos = err * params["gain"] / MAX_DPOS
     norm = jnp.linalg.norm(dpos)
     dpos = dpos * jnp.minimum(1.0, params["speed"] / jnp.maximum(norm, 1e-9))
-    R_target = rot_z(target_yaw) @ DOWN
-    if tilt is not None:
-        c, s_ = jnp.cos(tilt), jnp.sin(tilt)
-        R_target = jnp.array([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]]) @ R_target
-    drot = rotation_log(R_target @ R.T) * params["rot_gain"] / MAX_DROT
-    drot = jnp.clip(drot, -params["rot_speed"], params["rot_speed"])
+    drot = rotation_action(eef_quat, target_yaw, params["rot_gain"], params["rot_speed"], tilt)
     if base_rot is not None:
         dpos, drot = base_rot.T @ dpos, base_rot.T @ drot
     return jnp.concatenate([jnp.clip(dpos, -1, 1), jnp.clip(drot, -1, 1), gripper[None]])
