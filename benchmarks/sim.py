@@ -139,7 +139,7 @@ def scripted_action(task: str, obs: dict, t: int, steps: int, memory: dict | Non
     port (a marginal grasp, not the physics).
     """
 
-    def arm(eef, target, grip, t_close, latch=None):
+    def arm(eef, target, t_close, latch=None):
         if latch is not None:  # close on arrival (within 1 cm) at or after t_close
             if latch not in memory and t >= t_close and np.linalg.norm(target - eef) < 0.01:
                 memory[latch] = t
@@ -174,12 +174,12 @@ def scripted_action(task: str, obs: dict, t: int, steps: int, memory: dict | Non
         lid_long = np.asarray(base.quat_xyzw_to_mat(obs["lid_handle_quat"]))[:, 1]
         trash_yaw = base.yaw_of(base.quat_xyzw_to_mat(obs["trash_quat"]))
         lid_grasp = obs["lid_handle_pos"] + np.array([0.0, 0.0, 0.004])  # the expert's lid_dz range
-        a0 = arm(obs["robot0_eef_pos"], over(obs["robot0_eef_pos"], lid_grasp), None, t_close, latch="robot0")
+        a0 = arm(obs["robot0_eef_pos"], over(obs["robot0_eef_pos"], lid_grasp), t_close, latch="robot0")
         a0[3:6] = turn_to(obs["robot0_eef_quat"], np.arctan2(lid_long[1], lid_long[0]), np.pi)
-        a1 = arm(obs["robot1_eef_pos"], over(obs["robot1_eef_pos"], obs["trash_pos"]), None, t_close, latch="robot1")
+        a1 = arm(obs["robot1_eef_pos"], over(obs["robot1_eef_pos"], obs["trash_pos"]), t_close, latch="robot1")
         a1[3:6] = turn_to(obs["robot1_eef_quat"], trash_yaw, np.pi / 2)
         return np.concatenate([a0, a1])
-    return arm(obs["robot0_eef_pos"], obs[OBJECT_KEY[task]], None, t_close)
+    return arm(obs["robot0_eef_pos"], obs[OBJECT_KEY[task]], t_close)
 
 
 def _base_frame_actions(rs, a: np.ndarray) -> np.ndarray:
