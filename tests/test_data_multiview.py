@@ -48,3 +48,39 @@ def test_save_load_round_trip(tmp_path):
         load_multiview(tmp_path / "bad.hdf5")
     with pytest.raises(ValueError, match="missing"):
         save_multiview(tmp_path / "x.hdf5", {"rgb": arrays["rgb"]})
+
+
+def _fronto_camera(x_shift, size):
+    """OpenCV camera at (x_shift, 0, 0) looking down +z (world = camera axes), f = size."""
+    K = np.array([[size, 0, size / 2], [0, size, size / 2], [0, 0, 1]], np.float32)
+    w2c = np.eye(4, dtype=np.float32)
+    w2c[0, 3] = -x_shift
+    return K, w2c
+
+
+def test_visible_from_sources_frustum_and_occlusion():
+    from gsrl_jax.data.multiview import visible_from_sources
+
+    size, z = 16, 2.0
+    plane = np.full((size, size), z, np.float32)
+    K_s, w2c_s = _fronto_camera(0.0, size)
+
+    def seen(x_shift, source_depth):
+        K_t, w2c_t = _fronto_camera(x_shift, size)
+        return np.asarray(visible_from_sources(plane, K_t, w2c_t, source_depth[None], K_s[None], w2c_s[None]))
+
+    # the same camera sees all of itself
+    assert seen(0.0, plane).all()
+    # shifted by 0.7 m: a target pixel is seen iff its plane point falls inside the source image
+    # (float64 pinhole reference, pixel centres at +0.5)
+    u = np.arange(size) + 0.5
+    x_world = 0.7 + (u - size / 2) / size * z
+    col = np.floor(x_world / z * size + size / 2)
+    expected_cols = (col >= 0) & (col < size)
+    assert 0 < expected_cols.sum() < size
+    np.testing.assert_array_equal(seen(0.7, plane), np.tile(expected_cols, (size, 1)))
+    # an occluder 1 m in front of the plane, in the source only, hides what is behind it
+    occluded = plane.copy()
+    occluded[4:9, 2:12] = 1.0
+    mask = seen(0.0, occluded)
+    assert not mask[4:9, 2:12].any() and mask.sum() == size * size - 5 * 10

@@ -204,3 +204,38 @@ def nearest_source_views(world_to_cam: np.ndarray, target: int, k: int = 2,
         raise ValueError(f"view {target}: only {allowed.sum()} candidate source views, need {k}")
     dist = np.where(allowed, dist, np.inf)
     return np.argsort(dist, kind="stable")[:k]
+
+
+def visible_from_sources(target_depth, target_K, target_world_to_cam, source_depth, source_K,
+                         source_world_to_cam, rel_tol: float = 0.02, abs_tol: float = 0.01):
+    """(H, W) bool: which target pixels' surfaces a source view also sees (jittable).
+
+    Each target pixel is lifted to its surface point by the ground-truth depth, projected into
+    every source (S, ...), and counts as seen where it lands inside a source image whose depth at
+    that pixel agrees within max(abs_tol, rel_tol * z). The rest of the target (outside the
+    sources' frusta, or occluded in them) no encoder fed those sources can know but by guessing.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from gsrl_jax.camera import unproject_depth
+    from gsrl_jax.types import Camera
+
+    h, w = target_depth.shape
+    points = unproject_depth(target_depth, Camera(K=target_K, world_to_cam=target_world_to_cam,
+                                                  height=h, width=w)).reshape(-1, 3)
+
+    def seen_by(K, w2c, depth):
+        sh, sw = depth.shape
+        cam = points @ w2c[:3, :3].T + w2c[:3, 3]
+        z = cam[:, 2]
+        uvw = cam @ K.T
+        safe_z = jnp.where(z > 0, z, 1.0)
+        col = jnp.floor(uvw[:, 0] / safe_z).astype(jnp.int32)
+        row = jnp.floor(uvw[:, 1] / safe_z).astype(jnp.int32)
+        inside = (z > 0) & (col >= 0) & (col < sw) & (row >= 0) & (row < sh)
+        d = depth[jnp.clip(row, 0, sh - 1), jnp.clip(col, 0, sw - 1)]
+        return inside & (jnp.abs(d - z) <= jnp.maximum(abs_tol, rel_tol * z))
+
+    seen = jax.vmap(seen_by)(source_K, source_world_to_cam, source_depth)
+    return jnp.any(seen, axis=0).reshape(h, w) & jnp.isfinite(target_depth) & (target_depth > 0)
