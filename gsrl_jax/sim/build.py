@@ -22,7 +22,7 @@ cameras, masses, joints and actuators are untouched):
   5. Body pairs that cannot meet in the task are excluded (`TaskSpec.unreachable`, Transport).
   6. Solver: `SOLVER_ITERATIONS` Newton iterations and `LS_ITERATIONS` line-search steps
      instead of robosuite's 100/50; same timestep (2 ms), Euler, impratio 20, and robosuite's
-     elliptic cone except where `TaskSpec.pyramidal_cone` says why not (Transport).
+     elliptic cone except where `TaskSpec.pyramidal_cone` says why not (Transport, Square).
 
 Bodies that robosuite moves in its compiled model at reset (PickPlace's bins and visual target
 objects) take their poses from robosuite's live model. Building needs robosuite (seconds); the
@@ -47,7 +47,7 @@ TASKS = ("lift", "can", "square", "transport")
 ROBOSUITE_VERSION = "1.5.1"  # the robosuite the tasks are ported from
 
 # Bump when any patch below changes, so stale cached models are rebuilt.
-BUILD_VERSION = 10
+BUILD_VERSION = 11
 
 # Solver iterations for MJX (robosuite: 100 / 50). 10 measured sufficient in ../shared/DESIGN.md.
 SOLVER_ITERATIONS = 10
@@ -147,6 +147,11 @@ TASK_SPECS: dict[str, TaskSpec] = {
             "gripper": _GRIPPER_GEOMS,
         },
         parked_bodies=("RoundNut_main",),  # single_object_mode=2 parks the round nut
+        # With the elliptic cone MJX's float32 solver turned the resting nut (five condim-4
+        # boxes) by 80-160 degrees and slid it 13-22 mm in 40 control steps, untouched, and the
+        # robot-free model went NaN; MuJoCo C on the same model, and the pyramidal cone in MJX,
+        # keep it still (tests/test_sim_objects_rest.py, BENCHMARKS.md "Square's friction cone").
+        pyramidal_cone=True,
     ),
     "transport": TaskSpec(
         env_name="TwoArmTransport",
