@@ -12,6 +12,9 @@ success (as a robomimic demo is recorded); its actions are replayed open-loop in
 the same flat initial state. Reported: whether the port reproduces success, and the object
 position error at the demo's last step.
 
+Rest (--rest STEPS), per task: B envs under zero action after landing; how far each object
+moves and turns in STEPS control steps (MuJoCo C: not at all).
+
 Cross-check (--crosscheck), per task: robosuite runs a closed-loop scripted reach-grasp-lift
 from its own reset; the port replays the same actions from the same flat state. Reported per
 control step: eef and object position divergence (m) and success agreement.
@@ -306,6 +309,37 @@ def replay_in_port(task: str, demos: list[dict], extra_steps: int = 10) -> dict:
             "success_agreement": float(np.mean([p["robosuite_success"] == p["port_success_any"] for p in per]))}
 
 
+def rest_drift(task: str, steps: int, batch: int, cone: str | None, settle: int = 10, seed: int = 3) -> dict:
+    """Objects at rest: B envs from the port's reset, zero action (the arm holds its pose, well
+    clear of the objects), `settle` control steps to land, then how far each free body moves
+    and turns in `steps` more. MuJoCo C keeps them still on the same model."""
+    env = make_env(task, EnvConfig(cone=cone))
+    m = env.mj_model
+    free = [j for j in range(m.njnt) if m.jnt_type[j] == 0]
+    reset = jax.jit(jax.vmap(lambda k: env.state_from_flat(env.flat_state(env.reset(k)))))
+    step = jax.jit(jax.vmap(env.step))
+    s = reset(jax.random.split(jax.random.PRNGKey(seed), batch))
+    zero = jnp.zeros((batch, env.action_dim))
+    t0 = time.perf_counter()
+    for _ in range(settle):
+        s = step(s, zero)
+    q0 = np.asarray(s.data.qpos, np.float64)
+    for _ in range(steps):
+        s = step(s, zero)
+    q = np.asarray(s.data.qpos, np.float64)
+    out = {"cone": {0: "pyramidal", 1: "elliptic"}[int(m.opt.cone)], "batch": batch, "settle_steps": settle,
+           "steps": steps, "wall_s": time.perf_counter() - t0, "bodies": {}}
+    for j in free:
+        a = int(m.jnt_qposadr[j])
+        moved = np.linalg.norm(q[:, a : a + 3] - q0[:, a : a + 3], axis=-1)
+        dot = np.clip(np.abs(np.sum(q[:, a + 3 : a + 7] * q0[:, a + 3 : a + 7], axis=-1)), 0.0, 1.0)
+        turned = np.rad2deg(2.0 * np.arccos(dot))
+        out["bodies"][m.joint(j).name] = {"moved_mm": (1000 * moved).round(3).tolist(),
+                                          "turned_deg": turned.round(3).tolist(), "finite": bool(np.isfinite(q[:, a : a + 7]).all())}
+        print(f"  {m.joint(j).name}: moved max {1000 * np.nanmax(moved):.2f} mm, turned max {np.nanmax(turned):.2f} deg", flush=True)
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", default=",".join(build.TASKS))
@@ -315,6 +349,8 @@ def main(argv=None):
     p.add_argument("--crosscheck", action="store_true", help="trajectory divergence instead of speed")
     p.add_argument("--replay", type=int, default=0, metavar="N", help="record N robosuite expert demos "
                    "per task and replay their actions open-loop in the port (success agreement)")
+    p.add_argument("--rest", type=int, default=0, metavar="STEPS", help="objects at rest under zero action: "
+                   "how far they move and turn in STEPS control steps, B = first of --batch-sizes")
     p.add_argument("--crosscheck-steps", type=int, default=100)
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--iterations", type=int, default=None, help="use this many solver (and line-search) iterations instead of the model's")
@@ -335,7 +371,7 @@ def main(argv=None):
         "jax": jax.__version__,
         "versions": build.versions(),
         "solver_iterations": [build.SOLVER_ITERATIONS, build.LS_ITERATIONS],
-        "mode": "replay" if args.replay else "crosscheck" if args.crosscheck else "speed",
+        "mode": "replay" if args.replay else "crosscheck" if args.crosscheck else "rest" if args.rest else "speed",
         "tasks": {},
     }
     runs = [(t, None) for t in tasks] + [(t, c) for t in tasks for c in args.cones.split(",") if c]
@@ -347,6 +383,10 @@ def main(argv=None):
             if cone is None:
                 entry["replay"] = replay_in_port(task, record_robosuite_demos(task, args.replay))
                 _write(args.out, results)
+            continue
+        if args.rest:
+            entry["rest"] = rest_drift(task, args.rest, batches[0], cone)
+            _write(args.out, results)
             continue
         if args.crosscheck:
             entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes, iterations=args.iterations, cone=cone)
