@@ -42,7 +42,7 @@ class EnvConfig:
     # None: the built model's (build.SOLVER_ITERATIONS / LS_ITERATIONS); robosuite uses 100 / 50
     solver_iterations: int | None = None
     ls_iterations: int | None = None
-    # None: the built model's friction cone (robosuite's elliptic; Transport pyramidal, see
+    # None: the built model's friction cone (robosuite's elliptic; Transport and Square pyramidal, see
     # build.TaskSpec). "pyramidal" / "elliptic" override it, e.g. to time the cone's cost.
     cone: str | None = None
 
