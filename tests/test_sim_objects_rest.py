@@ -4,7 +4,7 @@ Regressions for MJX's float32 Newton solver with robosuite's elliptic friction c
 which MuJoCo C (float64) does not show on the same model:
 - Transport: it spun the hammer up within 10 substeps of reset (it rests wedged between the
   start bin's wall and floor) and threw it, the lid and the bin off by up to 2 m;
-- Square: the nut (five condim-4 boxes) turned 80-160 degrees and slid 13-22 mm on the table in
+- Square: the nut (five condim-4 boxes) turned 40-177 degrees and slid 13-22 mm on the table in
   40 control steps with nothing touching it, which failed the expert 5 times in 8.
 Both tasks use the pyramidal cone now (build.TaskSpec.pyramidal_cone). The check runs on the
 task's own patched model (build.patch_spec on robosuite's MJCF) with the robots taken out, so

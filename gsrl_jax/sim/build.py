@@ -148,8 +148,8 @@ TASK_SPECS: dict[str, TaskSpec] = {
         },
         parked_bodies=("RoundNut_main",),  # single_object_mode=2 parks the round nut
         # With the elliptic cone MJX's float32 solver turned the resting nut (five condim-4
-        # boxes) by 80-160 degrees and slid it 13-22 mm in 40 control steps, untouched, and the
-        # robot-free model went NaN; MuJoCo C on the same model, and the pyramidal cone in MJX,
+        # boxes) by 40-177 degrees and slid it 13-22 mm (one 5.6 m) in 40 control steps,
+        # untouched, and the robot-free model went NaN; MuJoCo C on the same model, and the pyramidal cone in MJX,
         # keep it still (tests/test_sim_objects_rest.py, BENCHMARKS.md "Square's friction cone").
         pyramidal_cone=True,
     ),
