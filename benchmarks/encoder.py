@@ -395,9 +395,12 @@ def bench_oracle(args) -> dict:
         fn = jax.jit(jax.vmap(functools.partial(scores, footprint=footprint, opacity=opacity, raster=raster)))
         got: dict = {}
         for i in range(0, len(pairs), 8):
-            items = [heldout.stage2_item(s, t) for s, t in pairs[i : i + 8]]
+            chunk = pairs[i : i + 8]
+            keep = len(chunk)
+            chunk = chunk + [chunk[-1]] * (8 - keep)  # one static batch shape: one compile
+            items = [heldout.stage2_item(s, t) for s, t in chunk]
             for key, value in fn({k: np.stack([it[k] for it in items]) for k in items[0]}).items():
-                got.setdefault(key, []).extend(np.asarray(value).tolist())
+                got.setdefault(key, []).extend(np.asarray(value)[:keep].tolist())
         row = {"footprint_px": footprint, "opacity": opacity, "eps2d": eps2d, "num_views": len(pairs),
                **{key: float(np.mean(v)) for key, v in got.items()}}
         print(json.dumps(row), flush=True)

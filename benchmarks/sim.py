@@ -309,6 +309,10 @@ def replay_in_port(task: str, demos: list[dict], extra_steps: int = 10) -> dict:
             "success_agreement": float(np.mean([p["robosuite_success"] == p["port_success_any"] for p in per]))}
 
 
+def _cone_name(m) -> str:
+    return {0: "pyramidal", 1: "elliptic"}[int(m.opt.cone)]
+
+
 def rest_drift(task: str, steps: int, batch: int, cone: str | None, settle: int = 10, seed: int = 3) -> dict:
     """Objects at rest: B envs from the port's reset, zero action (the arm holds its pose, well
     clear of the objects), `settle` control steps to land, then how far each free body moves
@@ -327,7 +331,7 @@ def rest_drift(task: str, steps: int, batch: int, cone: str | None, settle: int 
     for _ in range(steps):
         s = step(s, zero)
     q = np.asarray(s.data.qpos, np.float64)
-    out = {"cone": {0: "pyramidal", 1: "elliptic"}[int(m.opt.cone)], "batch": batch, "settle_steps": settle,
+    out = {"cone": _cone_name(m), "batch": batch, "settle_steps": settle,
            "steps": steps, "wall_s": time.perf_counter() - t0, "bodies": {}}
     for j in free:
         a = int(m.jnt_qposadr[j])
@@ -394,7 +398,7 @@ def main(argv=None):
             _write(args.out, results)
             continue
         env = make_env(task, EnvConfig(cone=cone, solver_iterations=args.iterations, ls_iterations=args.iterations))
-        entry["cone"] = {0: "pyramidal", 1: "elliptic"}[int(env.mj_model.opt.cone)]
+        entry["cone"] = _cone_name(env.mj_model)
         entry["solver_iterations"] = [int(env.mj_model.opt.iterations), int(env.mj_model.opt.ls_iterations)]
         entry["horizon"] = env.horizon
         entry["model"] = {"nq": env.mj_model.nq, "nv": env.mj_model.nv, "ngeom": env.mj_model.ngeom,

@@ -218,7 +218,7 @@ def visible_from_sources(target_depth, target_K, target_world_to_cam, source_dep
     import jax
     import jax.numpy as jnp
 
-    from gsrl_jax.camera import unproject_depth
+    from gsrl_jax.camera import project, unproject_depth
     from gsrl_jax.types import Camera
 
     h, w = target_depth.shape
@@ -227,12 +227,9 @@ def visible_from_sources(target_depth, target_K, target_world_to_cam, source_dep
 
     def seen_by(K, w2c, depth):
         sh, sw = depth.shape
-        cam = points @ w2c[:3, :3].T + w2c[:3, 3]
-        z = cam[:, 2]
-        uvw = cam @ K.T
-        safe_z = jnp.where(z > 0, z, 1.0)
-        col = jnp.floor(uvw[:, 0] / safe_z).astype(jnp.int32)
-        row = jnp.floor(uvw[:, 1] / safe_z).astype(jnp.int32)
+        uv, z = project(points, Camera(K=K, world_to_cam=w2c, height=sh, width=sw))
+        col = jnp.floor(uv[:, 0]).astype(jnp.int32)
+        row = jnp.floor(uv[:, 1]).astype(jnp.int32)
         inside = (z > 0) & (col >= 0) & (col < sw) & (row >= 0) & (row < sh)
         d = depth[jnp.clip(row, 0, sh - 1), jnp.clip(col, 0, sw - 1)]
         return inside & (jnp.abs(d - z) <= jnp.maximum(abs_tol, rel_tol * z))
