@@ -3,7 +3,8 @@
 Speed (default mode), per task:
   * env-steps/s of jit(vmap(env.step)) scanned over --steps control steps, B in --batch-sizes
     (one env-step = one 20 Hz control step = 25 physics substeps incl. OSC), and compile time;
-  * physics only: the same substeps with mjx.step and a fixed ctrl (no controller, no obs);
+  * physics only: the same substeps (the env's step1/step2) with a fixed ctrl (no controller, no obs);
+  * --physics-variants no_constraint,no_contact: physics with the solver, then collision too, off;
   * --cones pyramidal: the same with the friction cone swapped (TASK@CONE rows; also crosscheck);
   * robosuite single-env steps/s on the CPU (same control step), when robosuite is importable.
 
@@ -31,6 +32,7 @@ building them needs robosuite once. Results are rewritten after every measuremen
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import platform
@@ -42,12 +44,13 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import gsrl_jax  # noqa: E402,F401  (sets XLA flags before jax starts a backend)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
 from gsrl_jax.io_utils import atomic_write_text  # noqa: E402
 from gsrl_jax.sim import build  # noqa: E402
-from gsrl_jax.sim.env import EnvConfig, make_env  # noqa: E402
+from gsrl_jax.sim.env import EnvConfig, make_env, step1, step2  # noqa: E402
 
 # The object whose divergence is reported, per task (robosuite observation key).
 OBJECT_KEY = {"lift": "cube_pos", "can": "Can_pos", "square": "SquareNut_pos", "transport": "payload_pos"}
@@ -95,16 +98,36 @@ def bench_env(env, batch: int, steps: int, seed: int = 0) -> dict:
     }
 
 
-def bench_physics(env, batch: int, steps: int) -> dict:
-    """mjx.step only, fixed ctrl, n_substeps per env-step: the physics' share of the cost."""
-    m = env.mjx_model
+# Physics-only variants that switch parts of MuJoCo's pipeline off, to say where a step's time
+# goes: "no_constraint" keeps collision detection but skips the solver (its share = full - this);
+# "no_contact" also skips collision (kinematics, dynamics and integration are what is left).
+PHYSICS_VARIANTS = {
+    "no_constraint": mujoco.mjtDisableBit.mjDSBL_CONSTRAINT,
+    "no_contact": mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_CONTACT,
+}
+
+
+def _model_without(env, disable_bits: int):
+    mj_model = copy.deepcopy(env.mj_model)
+    mj_model.opt.disableflags |= int(disable_bits)
+    return mjx.put_model(mj_model)
+
+
+def bench_physics(env, batch: int, steps: int, variant: str | None = None) -> dict:
+    """The env's physics substep only (mj_step without sensors, as env.step runs it; robosuite's
+    wrist force-torque sensors would add an rne_postconstraint), fixed ctrl, n_substeps per
+    env-step: the physics' share of the cost."""
+    m = env.mjx_model if variant is None else _model_without(env, PHYSICS_VARIANTS[variant])
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
     data = states.data
+    if variant is not None:  # the constraint arrays' sizes depend on the model: fresh Data, same state
+        blank = mjx.make_data(m)
+        data = jax.vmap(lambda d: blank.replace(qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl, act=d.act))(data)
 
     @jax.jit
     def rollout(d):
         def body(d, _):
-            return jax.vmap(lambda x: mjx.step(m, x))(d), None
+            return jax.vmap(lambda x: step2(m, step1(m, x)))(d), None
         return jax.lax.scan(body, d, None, length=steps * env.n_substeps)[0]
 
     t0 = time.perf_counter()
@@ -112,7 +135,8 @@ def bench_physics(env, batch: int, steps: int) -> dict:
     compile_s = time.perf_counter() - t0
     _timed(compiled, data)
     _, run_s = _timed(compiled, data)
-    return {"batch": batch, "steps": steps, "compile_s": compile_s, "run_s": run_s, "env_steps_per_s": batch * steps / run_s}
+    return {"batch": batch, "steps": steps, "variant": variant or "full", "compile_s": compile_s, "run_s": run_s,
+            "env_steps_per_s": batch * steps / run_s}
 
 
 def bench_robosuite(task: str, steps: int) -> dict:
@@ -359,11 +383,16 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--iterations", type=int, default=None, help="use this many solver (and line-search) iterations instead of the model's")
     p.add_argument("--physics-batch-sizes", default="4096", help="physics-only timing at these B ('' = none)")
+    p.add_argument("--physics-variants", default="", help="also time physics with parts of the pipeline off, "
+                   f"at the physics batch sizes (comma list of {', '.join(PHYSICS_VARIANTS)})")
     p.add_argument("--cones", default="", help="also run with these friction cones (comma list "
                    "of pyramidal, elliptic), reported as TASK@CONE")
     p.add_argument("--quick", action="store_true", help="tiny CPU run: lift, B=1,2, 2 steps")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    unknown = set(v for v in args.physics_variants.split(",") if v) - set(PHYSICS_VARIANTS)
+    if unknown:
+        p.error(f"--physics-variants: unknown {sorted(unknown)}; choose from {sorted(PHYSICS_VARIANTS)}")
     tasks = args.tasks.split(",")
     batches = [int(b) for b in args.batch_sizes.split(",")]
     if args.quick:
@@ -414,10 +443,12 @@ def main(argv=None):
             print(f"  env B={b}: {r['env_steps_per_s']:.1f} env-steps/s (compile {r['compile_s']:.1f} s)", flush=True)
             _write(args.out, results)
             if str(b) in args.physics_batch_sizes.split(","):
-                r = bench_physics(env, b, args.steps)
-                entry.setdefault("physics", []).append(r)
-                print(f"  physics B={b}: {r['env_steps_per_s']:.1f} env-steps/s (compile {r['compile_s']:.1f} s)", flush=True)
-                _write(args.out, results)
+                for variant in [None] + [v for v in args.physics_variants.split(",") if v]:
+                    r = bench_physics(env, b, args.steps, variant)
+                    entry.setdefault("physics", []).append(r)
+                    print(f"  physics[{r['variant']}] B={b}: {r['env_steps_per_s']:.1f} env-steps/s "
+                          f"(compile {r['compile_s']:.1f} s)", flush=True)
+                    _write(args.out, results)
     _write(args.out, results)
     return results
 
