@@ -362,6 +362,14 @@ def make_batch_transform(transform, seq: bool):
     return apply
 
 
+def modality_config(modality: str, task: str, cameras: tuple, preset: Preset) -> modalities.ModalityConfig:
+    """The policy's observation transform at this preset's sizes (points, Gaussians, voxels)."""
+    return modalities.ModalityConfig(
+        modality=modality, camera_names=cameras, proprio_keys=modalities.proprio_keys_for(task),
+        num_points=preset.num_points if modality == "points" else preset.num_gaussians,
+        voxel_resolution=preset.voxel_resolution, workspace=modalities.WORKSPACES[task])
+
+
 def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn, workdir: Path, timer: Timer,
                        encoder_id: str = ""):
     from gsrl_jax.data.observe import make_observer
@@ -372,10 +380,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     seq_len = sequence_length(args.algo, config)
     env = make_env(args.task, EnvConfig(horizon=preset.horizon))
     cams = tuple(env.camera_names)
-    mod_config = modalities.ModalityConfig(
-        modality=args.modality, camera_names=cams, proprio_keys=modalities.proprio_keys_for(args.task),
-        num_points=preset.num_points if args.modality == "points" else preset.num_gaussians,
-        workspace=modalities.WORKSPACES[args.task])
+    mod_config = modality_config(args.modality, args.task, cams, preset)
     transform = modalities.make_transform(mod_config, encode_fn)
     batch_size = preset.voxel_batch_size if args.modality == "voxels" else preset.batch_size
     if args.modality == "gaussians":

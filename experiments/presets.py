@@ -27,6 +27,7 @@ class Preset:
     encoder_render_steps: int  # stage 2 (L_r + 0.15 L_recon); paper Table III: 25k steps total
     num_gaussians: int  # Gaussians fed to the policy (paper Table II: 2048 / 4096 / 8192)
     num_points: int  # point-cloud modality size (same as the Gaussians)
+    voxel_resolution: int  # voxel modality grid side (paper Sec. V-A: 64)
     # learner (robomimic image protocol: 600 epochs x 500 steps, batch 100; voxels 32)
     learner_steps: int
     eval_every: int
@@ -60,6 +61,7 @@ GPU = Preset(
     encoder_render_steps=15_000,  # 25k total, the paper's best row of Table III
     num_gaussians=8192,  # paper Table II largest (Table I setting)
     num_points=8192,
+    voxel_resolution=64,  # paper Sec. V-A: 64^3
     learner_steps=300_000,  # robomimic: 600 epochs x 500 gradient steps
     eval_every=30_000,  # robomimic evaluates every 50 epochs (25k steps); ~10 evaluations
     batch_size=100,  # paper Sec. V-A
@@ -86,6 +88,10 @@ CPU = Preset(
     encoder_render_steps=150,
     num_gaussians=512,
     num_points=512,
+    # 64^3 made IRIS take 43 s per step on 2 cores (its actor, planner and value nets each
+    # encode batch x sequence grids), 11 h for the preset's 1000 steps; 16^3 has 64x fewer
+    # voxels, as the 32 px images have ~7x fewer pixels than 84 px (session 9).
+    voxel_resolution=16,
     # IRIS on Lift Gaussians cropped to the workspace, seeds 0/1/2: 4/2/3 of 12 at 1000 steps,
     # 1/1/0 at 2000; longer training overfits (BENCHMARKS, cpu preset, 2026-12-16, session 5).
     learner_steps=1000,
@@ -105,7 +111,7 @@ CPU = Preset(
 TINY = dataclasses.replace(
     CPU, name="tiny", num_demos=2, demo_batch_size=2, image_size=16, multiview_states=4, multiview_arc_views=1,
     encoder_image_size=16, encoder_depth_steps=2, encoder_render_steps=2, num_gaussians=64,
-    num_points=64, learner_steps=4, eval_every=2, batch_size=4, voxel_batch_size=2,
+    num_points=64, voxel_resolution=8, learner_steps=4, eval_every=2, batch_size=4, voxel_batch_size=2,
     num_rollouts=2, horizon=3, video_envs=1, checkpoint_every=2,
 )
 

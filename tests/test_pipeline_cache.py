@@ -206,3 +206,43 @@ def test_image_crop_follows_the_preset_image_size(preset_name):
     for train in (True, False):
         out = encoder.apply(params, obs, train=train, rngs={"crop": key})
         assert out.shape[0] == 2 and bool(jnp.isfinite(out).all())
+
+
+@pytest.mark.parametrize("preset_name", ["cpu", "tiny"])
+def test_voxel_grid_follows_the_preset(preset_name):
+    """The voxel transform and the policy's voxel encoder run at the preset's grid side (the gpu
+    preset: the paper's 64). At 64^3 the cpu preset's IRIS took 43 s per step on 2 cores."""
+    import jax
+
+    from presets import GPU, PRESETS
+
+    from gsrl_jax.data import modalities
+    from gsrl_jax.nets.obs_encoder import ObsEncoder, parse_obs_spec
+
+    assert pipeline.modality_config("voxels", "lift", ("agentview",), GPU).voxel_resolution == 64
+    preset = PRESETS[preset_name]
+    cams = ("agentview", "robot0_eye_in_hand")
+    config = pipeline.modality_config("voxels", "lift", cams, preset)
+    size = preset.image_size
+    shapes = {"image": (size, size, 3), "depth": (size, size), "intrinsics": (3, 3), "extrinsics": (4, 4)}
+    from gsrl_jax.nets.obs_encoder import PROPRIO_SHAPES
+
+    obs = {k: jnp.zeros(PROPRIO_SHAPES[k.split("_", 1)[1]], jnp.float32) for k in config.proprio_keys}
+    for cam in cams:
+        for kind, key in camera_keys(cam).items():
+            if kind in shapes:
+                obs[key] = jnp.ones(shapes[kind], jnp.uint8 if kind == "image" else jnp.float32)
+    missing = set(modalities.required_obs_keys(config)) - set(obs)
+    assert not missing, missing
+    grid = jax.jit(modalities.make_transform(config))(obs, jax.random.PRNGKey(0))["voxels"]
+    side = preset.voxel_resolution
+    assert grid.shape == (side, side, side, 4)
+    spec = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in obs.items() if k in config.proprio_keys}
+    spec["voxels"] = jax.ShapeDtypeStruct(grid.shape, grid.dtype)
+    name, proprio = parse_obs_spec(spec)
+    encoder = ObsEncoder(name, proprio, pipeline.learner_config("iris", preset).encoder)
+    batch = {k: jnp.zeros((2,) + s.shape, s.dtype) for k, s in spec.items()}
+    key = jax.random.PRNGKey(0)
+    params = encoder.init({"params": key, "crop": key}, batch, train=False)
+    out = encoder.apply(params, batch, train=False)
+    assert out.shape[0] == 2 and bool(jnp.isfinite(out).all())
