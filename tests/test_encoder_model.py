@@ -187,13 +187,13 @@ def test_knn_methods_inside_user_jit_vmap_grad(params, data):
         return jnp.sum(g.colors * g.opacities) + 10.0 * jnp.sum(g.scales)
 
     outs, grads = {}, {}
-    for method in ("top_k", "argmin", "pixel_window", "pixel_window_exact"):
+    for method in ("top_k", "argmin", "pixel_window", "pixel_window_exact", "auto"):
         p = with_method(method)
         outs[method] = jax.jit(jax.vmap(lambda im, c: encode(p, im, c)))(images, cameras)
         grads[method] = jax.jit(jax.vmap(jax.grad(lambda im, c: user_feature(p, im, c))))(images, cameras)
         assert bool(jnp.all(jnp.isfinite(grads[method]))) and float(jnp.abs(grads[method]).max()) > 0
     # The exact methods pick the very same neighbours: identical Gaussians and gradients.
-    for method in ("argmin", "pixel_window_exact"):
+    for method in ("argmin", "pixel_window_exact", "auto"):
         for a, b in zip(jax.tree.leaves(outs[method]), jax.tree.leaves(outs["top_k"])):
             np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(grads[method], grads["top_k"])
@@ -211,6 +211,21 @@ def test_knn_methods_inside_user_jit_vmap_grad(params, data):
     # one wrong neighbour would move outputs by ~0.1.
     for a, b in zip(jax.tree.leaves(real["pixel_window_exact"]), jax.tree.leaves(real["top_k"])):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    # "auto" where the kept Gaussians form no pixel grid (2*H*W / 1000 is no integer): top_k,
+    # the same graph; an explicit window method raises there instead.
+    def with_n(method, n):
+        return EncoderParams(variables, dataclasses.replace(params.config, knn_method=method, num_gaussians=n))
+
+    odd = {m: jax.jit(jax.vmap(lambda im, c, p=with_n(m, 1000): encode(p, im, c)))(images, cameras)
+           for m in ("auto", "top_k")}
+    for a, b in zip(jax.tree.leaves(odd["auto"]), jax.tree.leaves(odd["top_k"])):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="pixel_window"):
+        encode(with_n("pixel_window", 1000), images[0], jax.tree.map(lambda a: a[0], cameras))
+    # Equal outputs cannot tell the paths apart; their programs can.
+    program = lambda p: str(jax.make_jaxpr(lambda im, c: encode(p, im, c))(images[0], jax.tree.map(lambda a: a[0], cameras)))  # noqa: E731
+    assert program(with_method("auto")) == program(with_method("pixel_window_exact")) != program(with_method("top_k"))
+    assert program(with_n("auto", 1000)) == program(with_n("top_k", 1000))
     with pytest.raises(ValueError, match="knn_method"):
         EncoderConfig(knn_method="faiss")
     with pytest.raises(ValueError, match="knn_window"):

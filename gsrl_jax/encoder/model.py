@@ -60,9 +60,13 @@ class EncoderConfig:
     #     around each one in its own view and around its projection in every other view;
     #   "pixel_window_exact": pixel_window's answer checked by one counting pass over all N
     #     and redone by arg-min passes where wrong: top_k's result.
+    #   "auto" (default): "pixel_window_exact" where the kept Gaussians form a pixel grid
+    #     (V*H*W / num_gaussians divides W; model.gaussian_grid), else "top_k". Both exact; on
+    #     an H200 at 2 x 128 x 128 -> 8192 the window KNN took 0.36 ms per cloud against top_k's
+    #     5.3 (BENCHMARKS, session 9).
     # The exact methods match top_k up to float32 rounding of near-equal distances (XLA sums
     # x, y, z differently in each program; knn._squared_distances), which can swap their order.
-    knn_method: str = "top_k"
+    knn_method: str = "auto"
     # The pixel windows' half size in Gaussian-grid (rows, cols); a grid column spans
     # V*H*W / num_gaussians pixels (4 at the RL setting), so (6, 2) is ~13 x 20 pixels, 130
     # candidates for 2 views. Recall of the exact 16 on synthetic 128x128 scenes (benchmarks/
@@ -160,7 +164,8 @@ class GaussianEncoderNet(nn.Module):
         if not c.refine:
             return flat, jnp.zeros((), flat.means.dtype)
         candidates = None
-        if c.knn_method in ("pixel_window", "pixel_window_exact"):
+        if c.knn_method in ("pixel_window", "pixel_window_exact") or (
+                c.knn_method == "auto" and grid_divides(v, h, w, n)):
             grid, col_stride = gaussian_grid(v, h, w, n)
             candidates = pixel_window_candidates(jax.lax.stop_gradient(flat.means), cameras, grid, col_stride,
                                                  c.knn_window)
@@ -206,6 +211,12 @@ def nearest_other_view(cameras: Camera) -> jax.Array:
     return jnp.argmin(cost, axis=1)
 
 
+def grid_divides(views: int, height: int, width: int, n: int) -> bool:
+    """Whether the n kept Gaussians form gaussian_grid's (V, H, W / s) pixel grid."""
+    total = views * height * width
+    return total % n == 0 and width % (total // n) == 0
+
+
 def gaussian_grid(views: int, height: int, width: int, n: int) -> tuple[tuple[int, int, int], int]:
     """((views, rows, cols), pixels per grid column) of the n Gaussians `gaussians` keeps.
 
@@ -214,7 +225,7 @@ def gaussian_grid(views: int, height: int, width: int, n: int) -> tuple[tuple[in
     """
     total = views * height * width
     stride = total // n
-    if total % n or width % stride:
+    if not grid_divides(views, height, width, n):
         raise ValueError(f"knn_method='pixel_window' needs every image row to keep the same number of "
                          f"Gaussians: V*H*W / num_gaussians = {total}/{n} must be an integer dividing W={width}")
     return (views, height, width // stride), stride

@@ -113,15 +113,16 @@ class GaussianRefiner(nn.Module):
     block: int | None = None  # smallest_k_indices' block (None: one top-k per query)
     node_features: int = 128  # paper: 128-d node features
     # EncoderConfig.knn_method. The window methods need `candidates` (the pixel layout); called
-    # without them (init on every pixel) they fall back to the exact "top_k".
-    method: str = "top_k"
+    # without them (init on every pixel, or "auto" where the Gaussians form no pixel grid) they
+    # fall back to the exact "top_k".
+    method: str = "auto"
 
     @nn.compact
     def __call__(self, g: Gaussians, candidates: jax.Array | None = None) -> tuple[Gaussians, jax.Array]:
         x = jax.lax.stop_gradient(g.means)  # the graph is built on fixed (frozen-depth) centres
         if self.method not in KNN_METHODS:
             raise ValueError(f"unknown knn method {self.method!r}")
-        if candidates is not None and self.method == "pixel_window_exact":
+        if candidates is not None and self.method in ("pixel_window_exact", "auto"):
             nbrs = knn_verified(x, candidates, self.k, self.chunk)
         elif candidates is not None and self.method == "pixel_window":
             nbrs = knn_among_candidates(x, candidates, self.k, self.chunk)
