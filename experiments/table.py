@@ -122,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("results", type=Path, help="folder searched recursively for results.json files")
     p.add_argument("--table", nargs="+", type=int, choices=(1, 2, 3, 4), default=[1, 2, 3, 4])
+    p.add_argument("--preset", default=None, help="only runs of this preset (needed when the folder mixes presets)")
     args = p.parse_args(argv)
     if not args.results.is_dir():
         p.error(f"results folder {args.results} does not exist")
@@ -130,9 +131,18 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"table.py: error: {err}", file=sys.stderr)
         return 2
+    # A cpu-preset run and a gpu-preset run of one cell are different experiments: never average them.
+    presets = sorted({str(r.get("preset", "unnamed")) for r in runs})
+    if args.preset is not None:
+        runs = [r for r in runs if str(r.get("preset", "unnamed")) == args.preset]
+        presets = [args.preset]
+    elif len(presets) > 1:
+        print(f"table.py: error: {args.results} mixes runs of presets {presets}; choose one with --preset",
+              file=sys.stderr)
+        return 2
     blocks = {1: lambda: table1(runs), 2: lambda: table2(runs), 3: lambda: table3(runs),
               4: lambda: table4(args.results)}
-    print(f"{len(runs)} runs under {args.results}\n")
+    print(f"{len(runs)} runs under {args.results}, preset {', '.join(presets) or '-'}\n")
     print("\n\n".join(blocks[t]() for t in args.table))
     return 0
 

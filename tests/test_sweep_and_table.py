@@ -39,3 +39,14 @@ def test_table_names_a_bad_results_file(tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "experiments" / "table.py"), str(tmp_path)],
                          capture_output=True, text=True)
     assert out.returncode == 2 and "lacks keys" in out.stderr and "bad" in out.stderr
+
+
+def test_table_never_averages_two_presets(tmp_path):
+    for preset, best in (("cpu", 0.2), ("gpu", 0.9)):
+        _write(tmp_path / preset, {"task": "lift", "algo": "iris", "modality": "gaussians", "seed": 0,
+                                   "best_success_rate": best, "preset": preset})
+    table = [sys.executable, str(ROOT / "experiments" / "table.py"), str(tmp_path)]
+    mixed = subprocess.run(table, capture_output=True, text=True)
+    assert mixed.returncode == 2 and "['cpu', 'gpu']" in mixed.stderr and "--preset" in mixed.stderr
+    out = subprocess.run(table + ["--preset", "cpu", "--table", "1"], capture_output=True, text=True, check=True).stdout
+    assert "1 runs under" in out and "preset cpu" in out and "20.0±0.0 (n=1) (100.0±0.0)" in out
