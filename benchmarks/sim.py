@@ -390,7 +390,8 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="tiny CPU run: lift, B=1,2, 2 steps")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
-    unknown = set(v for v in args.physics_variants.split(",") if v) - set(PHYSICS_VARIANTS)
+    variants = [v for v in args.physics_variants.split(",") if v]
+    unknown = set(variants) - set(PHYSICS_VARIANTS)
     if unknown:
         p.error(f"--physics-variants: unknown {sorted(unknown)}; choose from {sorted(PHYSICS_VARIANTS)}")
     tasks = args.tasks.split(",")
@@ -443,7 +444,7 @@ def main(argv=None):
             print(f"  env B={b}: {r['env_steps_per_s']:.1f} env-steps/s (compile {r['compile_s']:.1f} s)", flush=True)
             _write(args.out, results)
             if str(b) in args.physics_batch_sizes.split(","):
-                for variant in [None] + [v for v in args.physics_variants.split(",") if v]:
+                for variant in [None] + variants:
                     r = bench_physics(env, b, args.steps, variant)
                     entry.setdefault("physics", []).append(r)
                     print(f"  physics[{r['variant']}] B={b}: {r['env_steps_per_s']:.1f} env-steps/s "

@@ -132,9 +132,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"table.py: error: {err}", file=sys.stderr)
         return 2
     # A cpu-preset run and a gpu-preset run of one cell are different experiments: never average them.
-    presets = sorted({str(r.get("preset", "unnamed")) for r in runs})
+    preset_of = lambda r: str(r.get("preset", "unnamed"))  # noqa: E731
+    presets = sorted({preset_of(r) for r in runs})
     if args.preset is not None:
-        runs = [r for r in runs if str(r.get("preset", "unnamed")) == args.preset]
+        runs = [r for r in runs if preset_of(r) == args.preset]
         presets = [args.preset]
     elif len(presets) > 1:
         print(f"table.py: error: {args.results} mixes runs of presets {presets}; choose one with --preset",

@@ -176,6 +176,22 @@ def _crop_sizes(config) -> list[int]:
     return found
 
 
+def _apply_obs_encoder(spec: dict, config, train_modes=(False,)) -> None:
+    """Init and apply a policy observation encoder on zeros of `spec` (batch 2); finite output."""
+    import jax
+
+    from gsrl_jax.nets.obs_encoder import ObsEncoder, example_obs, parse_obs_spec
+
+    name, proprio = parse_obs_spec(spec)
+    encoder = ObsEncoder(name, proprio, config)
+    obs = example_obs(spec, (2,))
+    key = jax.random.PRNGKey(0)
+    params = encoder.init({"params": key, "crop": key}, obs, train=False)
+    for train in train_modes:
+        out = encoder.apply(params, obs, train=train, rngs={"crop": key})
+        assert out.shape[0] == 2 and bool(jnp.isfinite(out).all())
+
+
 @pytest.mark.parametrize("preset_name", ["cpu", "tiny", "gpu"])
 def test_image_crop_follows_the_preset_image_size(preset_name):
     """robomimic crops 76 of 84 px; every observation encoder of every learner crops the preset's
@@ -183,8 +199,6 @@ def test_image_crop_follows_the_preset_image_size(preset_name):
     import jax
 
     from presets import PRESETS
-
-    from gsrl_jax.nets.obs_encoder import ObsEncoder, parse_obs_spec
 
     preset = PRESETS[preset_name]
     expected = {"gpu": 76, "cpu": 29, "tiny": 14}[preset_name]
@@ -198,14 +212,7 @@ def test_image_crop_follows_the_preset_image_size(preset_name):
             "robot0_eef_quat": jax.ShapeDtypeStruct((4,), jnp.float32),
             "robot0_gripper_qpos": jax.ShapeDtypeStruct((2,), jnp.float32),
             "image": jax.ShapeDtypeStruct((size, size, 6), jnp.uint8)}
-    name, proprio = parse_obs_spec(spec)
-    encoder = ObsEncoder(name, proprio, pipeline.learner_config("bcq", preset).encoder)
-    obs = {k: jnp.zeros((2,) + s.shape, s.dtype) for k, s in spec.items()}
-    key = jax.random.PRNGKey(0)
-    params = encoder.init({"params": key, "crop": key}, obs, train=False)
-    for train in (True, False):
-        out = encoder.apply(params, obs, train=train, rngs={"crop": key})
-        assert out.shape[0] == 2 and bool(jnp.isfinite(out).all())
+    _apply_obs_encoder(spec, pipeline.learner_config("bcq", preset).encoder, train_modes=(True, False))
 
 
 @pytest.mark.parametrize("preset_name", ["cpu", "tiny"])
@@ -217,7 +224,7 @@ def test_voxel_grid_follows_the_preset(preset_name):
     from presets import GPU, PRESETS
 
     from gsrl_jax.data import modalities
-    from gsrl_jax.nets.obs_encoder import ObsEncoder, parse_obs_spec
+    from gsrl_jax.nets.obs_encoder import PROPRIO_SHAPES
 
     assert pipeline.modality_config("voxels", "lift", ("agentview",), GPU).voxel_resolution == 64
     preset = PRESETS[preset_name]
@@ -225,8 +232,6 @@ def test_voxel_grid_follows_the_preset(preset_name):
     config = pipeline.modality_config("voxels", "lift", cams, preset)
     size = preset.image_size
     shapes = {"image": (size, size, 3), "depth": (size, size), "intrinsics": (3, 3), "extrinsics": (4, 4)}
-    from gsrl_jax.nets.obs_encoder import PROPRIO_SHAPES
-
     obs = {k: jnp.zeros(PROPRIO_SHAPES[k.split("_", 1)[1]], jnp.float32) for k in config.proprio_keys}
     for cam in cams:
         for kind, key in camera_keys(cam).items():
@@ -239,10 +244,4 @@ def test_voxel_grid_follows_the_preset(preset_name):
     assert grid.shape == (side, side, side, 4)
     spec = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in obs.items() if k in config.proprio_keys}
     spec["voxels"] = jax.ShapeDtypeStruct(grid.shape, grid.dtype)
-    name, proprio = parse_obs_spec(spec)
-    encoder = ObsEncoder(name, proprio, pipeline.learner_config("iris", preset).encoder)
-    batch = {k: jnp.zeros((2,) + s.shape, s.dtype) for k, s in spec.items()}
-    key = jax.random.PRNGKey(0)
-    params = encoder.init({"params": key, "crop": key}, batch, train=False)
-    out = encoder.apply(params, batch, train=False)
-    assert out.shape[0] == 2 and bool(jnp.isfinite(out).all())
+    _apply_obs_encoder(spec, pipeline.learner_config("iris", preset).encoder)
