@@ -23,7 +23,7 @@ python3 -c "import jax, torch; print(jax.__version__, jax.devices(), torch.__ver
 LOG="$OUT/suite.log"
 part() { local cap=$1; shift; echo "=== $(date +%T) [$cap s] $*" | tee -a "$LOG";
          timeout "$cap" "$@" >>"$LOG" 2>&1; echo "=== rc=$?" | tee -a "$LOG"; }
-PARTS=${PARTS:-"sim render splat learners encoder"}
+PARTS=${PARTS:-"sim render splat learners encoder experts"}
 has() { case " $PARTS " in *" $1 "*) return 0;; esac; return 1; }
 if has splat; then (python3 benchmarks/splat.py --gsplat-build-only > "$OUT/gsplat_build.log" 2>&1) & fi
 # Caps: first compiles take 30-45 s each on the H100, so each part gets 150-200 s by default.
@@ -43,10 +43,13 @@ has splat && part "${SPLAT_CAP:-140}" python3 benchmarks/splat.py --time-budget-
      --out "$OUT/splat.json"
 # robomimic's comparison runs on the image modality (what robomimic implements); the other
 # modalities are timed afterwards, ours only.
-has learners && part "${LEARNERS_CAP:-180}" python3 benchmarks/learners.py --steps 20 --algos bcq,iql \
+has learners && part "${LEARNERS_CAP:-180}" python3 benchmarks/learners.py --steps 20 --algos ${LEARNERS_ALGOS:-bcq,iql} \
      --modalities image --out "$OUT/learners_image.json"
-has encoder && part "${ENCODER_CAP:-200}" python3 benchmarks/encoder.py speed --batches 1 16 64 --repeats 10 ${ENCODER_ARGS:-} \
+has encoder && part "${ENCODER_CAP:-200}" python3 benchmarks/encoder.py speed --batches ${ENCODER_BATCHES:-1 16 64} --repeats 10 ${ENCODER_ARGS:-} \
      --out "$OUT/encoder.json"
 has learners && part "${LEARNERS2_CAP:-200}" python3 benchmarks/learners.py --steps 20 --algos bcq,iql,iris \
      --modalities gaussians,points,voxels --no-torch --out "$OUT/learners_sets.json"
+# Scripted experts batched in the port (issue 6): success rates and demos/min, robosuite beside them.
+has experts && part "${EXPERTS_CAP:-240}" python3 benchmarks/experts.py --tasks ${EXPERTS_TASKS:-lift,can,square,transport} \
+     --mjx-envs ${EXPERTS_ENVS:-64} --robosuite-episodes ${EXPERTS_RS_EPISODES:-4} --robosuite-time-limit-s 20 --out "$OUT/experts.json"
 tail -c 20000 "$LOG"

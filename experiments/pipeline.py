@@ -284,16 +284,24 @@ def learner_module(algo: str):
     return importlib.import_module(f"gsrl_jax.rl.{algo}")
 
 
-def _raise_learning_rates(config, floor: float):
-    """Every `*_lr` field of a learner config (nested configs included) raised to >= floor."""
+def _rewrite_fields(config, rewrite):
+    """`config` with `rewrite(name, value)` applied to each of its fields, descending into nested
+    config dataclasses wherever `rewrite` leaves a field as it was."""
     changes = {}
     for field in dataclasses.fields(config):
         value = getattr(config, field.name)
-        if field.name.endswith("_lr") and isinstance(value, float):
-            changes[field.name] = max(value, floor)
-        elif dataclasses.is_dataclass(value) and any(f.name.endswith("_lr") for f in dataclasses.fields(value)):
-            changes[field.name] = _raise_learning_rates(value, floor)
-    return dataclasses.replace(config, **changes)
+        new = rewrite(field.name, value)
+        if new is value and dataclasses.is_dataclass(value) and not isinstance(value, type):
+            new = _rewrite_fields(value, rewrite)
+        if new is not value:
+            changes[field.name] = new
+    return dataclasses.replace(config, **changes) if changes else config
+
+
+def _raise_learning_rates(config, floor: float):
+    """Every `*_lr` field of a learner config (nested configs included) raised to >= floor."""
+    return _rewrite_fields(config, lambda name, value: max(value, floor)
+                           if name.endswith("_lr") and isinstance(value, float) and value < floor else value)
 
 
 # robomimic's image crop: 76x76 random crops of 84x84 images (CropRandomizer), a 76/84 ratio.
@@ -304,14 +312,8 @@ def _crop_for(config, image_size: int):
     """`config` with every observation encoder's crop scaled to `image_size` by robomimic's
     ratio (84 -> 76, the cpu preset's 32 -> 29); a fixed 76 cannot crop smaller images."""
     crop = round(image_size * ROBOMIMIC_CROP_RATIO)
-    changes = {}
-    for field in dataclasses.fields(config):
-        value = getattr(config, field.name)
-        if isinstance(value, ObsEncoderConfig):
-            changes[field.name] = dataclasses.replace(value, crop_size=crop)
-        elif dataclasses.is_dataclass(value):
-            changes[field.name] = _crop_for(value, image_size)
-    return dataclasses.replace(config, **changes) if changes else config
+    return _rewrite_fields(config, lambda name, value: dataclasses.replace(value, crop_size=crop)
+                           if isinstance(value, ObsEncoderConfig) else value)
 
 
 def learner_config(algo: str, preset: Preset):
