@@ -98,11 +98,25 @@ class _EdgeLayer(nn.Module):
 
     @nn.compact
     def __call__(self, h: jax.Array, rel: jax.Array, nbrs: jax.Array) -> jax.Array:
-        a = nn.Dense(self.features)(h)
-        b = nn.Dense(self.features, use_bias=False)(h)
-        c = nn.Dense(self.features, use_bias=False)(rel)  # (N, K, C)
+        # Explicit names keep the parameter tree of the four-Dense original (checkpoints load).
+        a = nn.Dense(self.features, name="Dense_0")(h)
+        b = nn.Dense(self.features, use_bias=False, name="Dense_1")(h)
+        c = _XyzLinear(self.features, name="Dense_2")(rel)  # (N, K, C)
         e = nn.gelu(a[:, None, :] + b[nbrs] + c)
-        return nn.gelu(nn.Dense(self.features)(jnp.max(e, axis=1)))
+        return nn.gelu(nn.Dense(self.features, name="Dense_3")(jnp.max(e, axis=1)))
+
+
+class _XyzLinear(nn.Module):
+    """A bias-free Dense on 3-vectors, written as three multiply-adds instead of a dot with a
+    contraction of 3: XLA then fuses it with the gather, GELU and max of the edge layer, and the
+    (N, K, C) edge tensor is never stored (1.5x faster edge layers on the CPU, session 10)."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, xyz: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, self.features))  # nn.Dense's init
+        return xyz[..., 0:1] * kernel[0] + xyz[..., 1:2] * kernel[1] + xyz[..., 2:3] * kernel[2]
 
 
 class GaussianRefiner(nn.Module):
