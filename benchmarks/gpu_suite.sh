@@ -30,7 +30,7 @@ if has splat; then (python3 benchmarks/splat.py --gsplat-build-only > "$OUT/gspl
 has render && part "${RENDER_CAP:-180}" python3 benchmarks/render.py --sizes ${RENDER_SIZES:-84,128} --batches ${RENDER_BATCHES:-64,256,1024} --iters 5 \
      --robosuite-frames 20 --out "$OUT/render.json"
 has sim && part "${SIM_CAP:-200}" python3 benchmarks/sim.py --tasks ${SIM_TASKS:-lift} --batch-sizes ${SIM_BATCHES:-1,256,1024,4096} --steps 20 \
-     --physics-batch-sizes ${SIM_PHYSICS:-4096} --physics-variants "${SIM_PHYSICS_VARIANTS:-no_constraint,no_contact}" --cones "${SIM_CONES:-}" --robosuite-steps 100 --out "$OUT/sim.json"
+     --physics-batch-sizes ${SIM_PHYSICS:-4096} --physics-variants "${SIM_PHYSICS_VARIANTS:-no_constraint,no_contact,no_hand}" --cones "${SIM_CONES:-}" --robosuite-steps 100 --out "$OUT/sim.json"
 # The same sim timing with extra XLA GPU flags (e.g. SIM_FLAGS_VARIANT=--xla_gpu_triton_gemm_any=true,
 # which MJX's tutorials suggest), in a fresh process, since XLA reads its flags once at start.
 if has sim && [ -n "${SIM_FLAGS_VARIANT:-}" ]; then

@@ -4,7 +4,8 @@ Speed (default mode), per task:
   * env-steps/s of jit(vmap(env.step)) scanned over --steps control steps, B in --batch-sizes
     (one env-step = one 20 Hz control step = 25 physics substeps incl. OSC), and compile time;
   * physics only: the same substeps (the env's step1/step2) with a fixed ctrl (no controller, no obs);
-  * --physics-variants no_constraint,no_contact: physics with the solver, then collision too, off;
+  * --physics-variants no_constraint,no_contact,no_hand: physics with the solver, then collision too,
+    off; or with only the palm meshes out of collision;
   * --cones pyramidal: the same with the friction cone swapped (TASK@CONE rows; also crosscheck);
   * robosuite single-env steps/s on the CPU (same control step), when robosuite is importable.
 
@@ -100,16 +101,32 @@ def bench_env(env, batch: int, steps: int, seed: int = 0) -> dict:
 
 # Physics-only variants that switch parts of MuJoCo's pipeline off, to say where a step's time
 # goes: "no_constraint" keeps collision detection but skips the solver (its share = full - this);
-# "no_contact" also skips collision (kinematics, dynamics and integration are what is left).
+# "no_contact" also skips collision (kinematics, dynamics and integration are what is left);
+# "no_hand" takes only the grippers' palm meshes out of collision. Their hulls have 102 vertices
+# (the fingers' 18), and on the CPU they were 3/4 of collision time (session 10). The Lift expert's
+# palm does touch the cube, so this is a measurement, not a proposed model.
+def _disabled(bits: int):
+    def change(mj_model):
+        mj_model.opt.disableflags |= int(bits)
+    return change
+
+
+def _palms_out_of_collision(mj_model):
+    for i in range(mj_model.ngeom):
+        if (mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_GEOM, i) or "").endswith("_hand_collision"):
+            mj_model.geom_contype[i] = mj_model.geom_conaffinity[i] = 0
+
+
 PHYSICS_VARIANTS = {
-    "no_constraint": mujoco.mjtDisableBit.mjDSBL_CONSTRAINT,
-    "no_contact": mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_CONTACT,
+    "no_constraint": _disabled(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT),
+    "no_contact": _disabled(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_CONTACT),
+    "no_hand": _palms_out_of_collision,
 }
 
 
-def _model_without(env, disable_bits: int):
+def _model_with(env, change):
     mj_model = copy.deepcopy(env.mj_model)
-    mj_model.opt.disableflags |= int(disable_bits)
+    change(mj_model)
     return mjx.put_model(mj_model)
 
 
@@ -117,7 +134,7 @@ def bench_physics(env, batch: int, steps: int, variant: str | None = None) -> di
     """The env's physics substep only (mj_step without sensors, as env.step runs it; robosuite's
     wrist force-torque sensors would add an rne_postconstraint), fixed ctrl, n_substeps per
     env-step: the physics' share of the cost."""
-    m = env.mjx_model if variant is None else _model_without(env, PHYSICS_VARIANTS[variant])
+    m = env.mjx_model if variant is None else _model_with(env, PHYSICS_VARIANTS[variant])
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
     data = states.data
     if variant is not None:  # the constraint arrays' sizes depend on the model: fresh Data, same state
