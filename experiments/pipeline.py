@@ -300,7 +300,7 @@ def _rewrite_fields(config, rewrite):
 
 def _raise_learning_rates(config, floor: float):
     """Every `*_lr` field of a learner config (nested configs included) raised to >= floor."""
-    return _rewrite_fields(config, lambda name, value: max(value, floor)
+    return _rewrite_fields(config, lambda name, value: floor
                            if name.endswith("_lr") and isinstance(value, float) and value < floor else value)
 
 

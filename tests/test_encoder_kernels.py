@@ -400,3 +400,28 @@ def test_knn_argmin_stores_no_distance_matrix():
     compiled = lambda f: _unfused_hlo_lines(jax.jit(f).lower(jnp.zeros((n, 3))).compile().as_text())  # noqa: E731
     assert not [line for line in compiled(lambda p: knn_argmin(p, 16, None)) if f"[{n},{n}]" in line]
     assert [line for line in compiled(lambda p: knn_indices(p, 16, n)) if f"[{n},{n}]" in line]
+
+
+def test_edge_layer_matches_float64_reference_with_dense_parameter_names():
+    # The refiner's edge layer, h_i' = gelu(W3 max_j gelu(A h_i + B h_j + C rel_ij) + b3), against
+    # numpy float64; its parameters keep nn.Dense's names and shapes, so older checkpoints load.
+    from gsrl_jax.encoder.refiner import _EdgeLayer
+
+    rng = np.random.default_rng(7)
+    n, k, f_in, f_out = 40, 5, 6, 8
+    h = rng.normal(size=(n, f_in)).astype(np.float32)
+    rel = rng.normal(size=(n, k, 3)).astype(np.float32)
+    nbrs = rng.integers(0, n, size=(n, k)).astype(np.int32)
+    layer = _EdgeLayer(f_out)
+    params = layer.init(jax.random.PRNGKey(0), h, rel, nbrs)
+    assert jax.tree.map(np.shape, params) == {"params": {
+        "Dense_0": {"bias": (f_out,), "kernel": (f_in, f_out)}, "Dense_1": {"kernel": (f_in, f_out)},
+        "Dense_2": {"kernel": (3, f_out)}, "Dense_3": {"bias": (f_out,), "kernel": (f_out, f_out)}}}
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+    gelu = lambda x: 0.5 * x * (1 + np.tanh(np.sqrt(2 / np.pi) * (x + 0.044715 * x**3)))  # noqa: E731 (flax's default)
+    a = h @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"]
+    b = h @ p["Dense_1"]["kernel"]
+    e = gelu(a[:, None, :] + b[nbrs] + rel.astype(np.float64) @ p["Dense_2"]["kernel"])
+    want = gelu(e.max(axis=1) @ p["Dense_3"]["kernel"] + p["Dense_3"]["bias"])
+    got = jax.jit(layer.apply)(params, h, rel, nbrs)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5)

@@ -107,9 +107,10 @@ class _EdgeLayer(nn.Module):
 
 
 class _XyzLinear(nn.Module):
-    """A bias-free Dense on 3-vectors, written as three multiply-adds instead of a dot with a
-    contraction of 3: XLA then fuses it with the gather, GELU and max of the edge layer, and the
-    (N, K, C) edge tensor is never stored (1.5x faster edge layers on the CPU, session 10)."""
+    """A bias-free Dense on 3-vectors, written as three multiply-adds: a dot with a contraction
+    of 3 is a poor fit for XLA's matmul kernels, while the multiply-adds fuse into the edge
+    layer's elementwise work. Same parameters and init as nn.Dense; the two edge layers ran 1.5x
+    faster on the CPU (N=8192, K=16, session 10)."""
 
     features: int
 
