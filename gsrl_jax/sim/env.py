@@ -252,8 +252,9 @@ def controls(m, robots, d, goals, gripper_command, initial_joint) -> jax.Array:
 def physics_control_step(m, robots, d, arm_actions, gripper_command, initial_joint, n_substeps):
     """One control step: the OSC goal is set on the first substep's kinematics, torques every substep.
 
-    The goal is computed at every substep but kept only at the first, so that the whole control
-    step is a single scan body (one trace of the physics, half the compile time of unrolling).
+    The whole control step is a single scan body (one trace of the physics, half the compile
+    time of unrolling). The goal is computed under a `lax.cond` on the substep index, which is
+    the same for every env, so it stays a branch under vmap and runs at the first substep only.
     """
     dtype = d.qpos.dtype
     goals0 = [(jnp.zeros(3, dtype), jnp.eye(3, dtype=dtype)) for _ in robots]
@@ -261,8 +262,8 @@ def physics_control_step(m, robots, d, arm_actions, gripper_command, initial_joi
     def substep(carry, i):
         d, goals = carry
         d = step1(m, d)
-        fresh = [osc.osc_goal(d, r, a) for r, a in zip(robots, arm_actions)]
-        goals = jax.tree.map(lambda new, old: jnp.where(i == 0, new, old), fresh, goals)
+        goals = jax.lax.cond(i == 0, lambda: [osc.osc_goal(d, r, a) for r, a in zip(robots, arm_actions)],
+                             lambda: goals)
         d = step2(m, d.replace(ctrl=controls(m, robots, d, goals, gripper_command, initial_joint)))
         return (d, goals), None
 
