@@ -111,3 +111,29 @@ def test_tracing_a_step_raises_no_numpy_warning(lift_rollouts):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         jax.eval_shape(lambda d: step1(env.mjx_model, d), state.data)
+
+
+def _equations(jaxpr):
+    """Every equation of a jaxpr and of the jaxprs nested in it (scan bodies, cond branches)."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (tuple, list)) else (param,):
+                inner = getattr(sub, "jaxpr", None)
+                if inner is not None and hasattr(inner, "eqns"):
+                    yield from _equations(inner)
+                elif hasattr(sub, "eqns"):
+                    yield from _equations(sub)
+
+
+def test_osc_goal_stays_a_branch_under_vmap(lift_rollouts):
+    """The control step computes the OSC goal under a cond on the substep index. Vmapped, it must
+    stay a cond: a batched predicate would make it a select, and the goal would run 25 times."""
+    env = lift_rollouts[0]
+    batch = 2
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), batch))
+    jaxpr = jax.make_jaxpr(jax.vmap(env.step))(states, jnp.zeros((batch, env.action_dim))).jaxpr
+    goal_conds = [e for e in _equations(jaxpr) if e.primitive.name == "cond"
+                  and [tuple(v.aval.shape) for v in e.outvars] == [(batch, 3), (batch, 3, 3)]]
+    assert len(goal_conds) == 1
+    assert goal_conds[0].invars[0].aval.shape == ()  # the predicate (branch index) is not batched
