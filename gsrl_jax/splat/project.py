@@ -19,6 +19,10 @@ from gsrl_jax.types import Camera, Gaussians
 # Scales are clipped so that squares and products in the covariance stay finite in float32
 # (1e4 m is far beyond any scene here; gradients vanish only past the clip).
 _MAX_SCALE = 1e4
+# Colours are clipped for the same reason: a colour multiplies every gradient that flows back
+# through alpha, and 1e30 times the normalisation's 1/|q| (|q| = 2e-12) overflowed float32
+# into NaN (hypothesis, session 10). RGB lives in [0, 1]; only absurd inputs reach the clip.
+_MAX_COLOR = 1e6
 
 
 @struct.dataclass
@@ -84,7 +88,7 @@ def project_gaussians(gaussians: Gaussians, camera: Camera, config: RasterConfig
     means = jnp.where(finite[:, None], means, 0.0)
     quats = jnp.where(finite[:, None], quats, jnp.array([1.0, 0.0, 0.0, 0.0], dtype))
     scales = jnp.clip(jnp.where(finite[:, None], scales, 0.0), -_MAX_SCALE, _MAX_SCALE)
-    colors = jnp.where(finite[:, None], colors, 0.0)
+    colors = jnp.clip(jnp.where(finite[:, None], colors, 0.0), -_MAX_COLOR, _MAX_COLOR)
     opac = jnp.clip(jnp.where(finite, opac, 0.0), 0.0, 1.0)
 
     w2c = camera.world_to_cam.astype(dtype)
