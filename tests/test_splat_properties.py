@@ -77,30 +77,32 @@ def test_degenerate_inputs_give_finite_outputs_and_gradients(
     g = Gaussians(means=means, quats=quats, scales=scales, colors=colors, opacities=opacities)
     w2c = make_camera().world_to_cam
     (loss, out), (g_g, g_w2c) = value_and_grad_fn(g, w2c, RasterConfig())
-    assert np.isfinite(float(loss))
-    for leaf in jax.tree.leaves((out, g_g, g_w2c)):
-        assert np.all(np.isfinite(np.asarray(leaf)))
+    _assert_all_finite(loss, (out, g_g, g_w2c))
     alpha = np.asarray(out.alpha)
     assert np.all((alpha >= 0) & (alpha <= 1))
     assert np.all(np.asarray(out.depth) >= 0)
 
 
-def _degenerate_case(quat0, scale0, means, opacity):
+def _assert_all_finite(loss, tree) -> None:
+    assert np.isfinite(float(loss))
+    for leaf in jax.tree.leaves(tree):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+def _degenerate_case(quat0, scale, scale0, means, opacity):
     return Gaussians(means=jnp.full((N, 3), means), quats=jnp.zeros((N, 4)).at[0, 0].set(quat0),
-                     scales=jnp.zeros((N, 3)).at[:, 0].set(1.0).at[0, 0].set(scale0),
+                     scales=jnp.full((N, 3), scale).at[0, 0].set(scale0),
                      colors=jnp.full((N, 3), 1e30), opacities=jnp.full((N, 1), opacity))
 
 
 @pytest.mark.parametrize("case", [
     # Two cases hypothesis found (session 10): huge finite colours gave NaN quat / mean gradients.
-    dict(quat0=1.9948969e-12, scale0=1.0, means=0.0, opacity=1.0),
-    dict(quat0=0.0, scale0=1e30, means=1.0, opacity=1e30),
+    dict(quat0=1.9948969e-12, scale=1.0, scale0=1.0, means=0.0, opacity=1.0),
+    dict(quat0=0.0, scale=0.0, scale0=1e30, means=1.0, opacity=1e30),
 ])
 def test_huge_colours_keep_gradients_finite(value_and_grad_fn, case):
-    (loss, _), (g_g, g_w2c) = value_and_grad_fn(_degenerate_case(**case), make_camera().world_to_cam, RasterConfig())
-    assert np.isfinite(float(loss))
-    for leaf in jax.tree.leaves((g_g, g_w2c)):
-        assert np.all(np.isfinite(np.asarray(leaf)))
+    (loss, out), grads = value_and_grad_fn(_degenerate_case(**case), make_camera().world_to_cam, RasterConfig())
+    _assert_all_finite(loss, (out, grads))
 
 
 def test_invalid_gaussians_are_invisible(value_and_grad_fn):
