@@ -359,7 +359,7 @@ def test_pixel_window_recall_on_a_rendered_scene():
     assert recall((4, 2), own_view_only=True) < 0.8
 
 
-@pytest.mark.parametrize("redo_block", [512, 5])
+@pytest.mark.parametrize("redo_block", [None, 512, 5])
 def test_knn_verified_is_exact_whatever_the_candidates(redo_block):
     from gsrl_jax.encoder.knn import knn_verified, pixel_window_candidates
     from gsrl_jax.encoder.model import gaussian_grid

@@ -143,14 +143,17 @@ def knn_verified(
     The k nearest among the candidates are the true k nearest exactly when no other point comes
     before the k-th found in (d2, id) order; one fused counting pass over all N checks that for
     every row. Rows that fail (the candidates missed a neighbour) are redone by exact arg-min
-    passes, `redo_block` at a time until none is left, so the cost is about two all-pairs
-    passes plus the misses instead of k passes. The default block, N/16 rows, costs one
-    all-pairs pass per round; the pixel windows miss whole rows at ~1-2% (benchmarks).
+    passes, a block of rows per round until none is left. A round costs k passes over N per
+    row of its block, whether or not the row needs it, so the block follows the misses: N/16
+    rows a round while that many are left, then `redo_block` rows (default max(k, N/256)). The
+    pixel windows miss ~20 rows of 8192 on clean scenes (session 11), which is one small round
+    instead of the N/16-row round (as costly as the counting pass) this once always paid.
     """
     n = points.shape[0]
     if not 0 < k < n:
         raise ValueError(f"knn needs 0 < k < number of points, got k={k}, N={n}")
-    redo_block = max(k, n // 16) if redo_block is None else redo_block
+    small = max(k, n // 256) if redo_block is None else redo_block
+    large = max(small, n // 16)
     points = points.astype(jnp.float32)
     guess, dists = _among_candidates(points, candidates, k, chunk)
     kth_d, kth_id = dists[:, -1], guess[:, -1]
@@ -164,17 +167,21 @@ def knn_verified(
     wrong = (jax.lax.map(count_before_kth, _row_chunks(n, chunk)).reshape(-1)[:n] != k)
     # Queue the wrong rows' ids at the front (ascending), by scatter; no sort.
     num_wrong = jnp.sum(wrong, dtype=jnp.int32)
-    slot = jnp.where(wrong, jnp.cumsum(wrong, dtype=jnp.int32) - 1, n + redo_block)
-    queue = jnp.zeros((n + redo_block,), jnp.int32).at[slot].set(all_ids, mode="drop")
+    slot = jnp.where(wrong, jnp.cumsum(wrong, dtype=jnp.int32) - 1, n + large)
+    queue = jnp.zeros((n + large,), jnp.int32).at[slot].set(all_ids, mode="drop")
 
-    def redo(state):
-        start, fixed = state
-        rows = jax.lax.dynamic_slice(queue, (start,), (redo_block,))
-        ids, _ = _exact_rows(points, rows, k)
-        target = jnp.where(start + jnp.arange(redo_block) < num_wrong, rows, n)  # n: dropped
-        return start + redo_block, fixed.at[target].set(ids, mode="drop")
+    def redo(block):
+        def one_round(state):
+            start, fixed = state
+            rows = jax.lax.dynamic_slice(queue, (start,), (block,))
+            ids, _ = _exact_rows(points, rows, k)
+            target = jnp.where(start + jnp.arange(block) < num_wrong, rows, n)  # n: dropped
+            return start + block, fixed.at[target].set(ids, mode="drop")
+        return one_round
 
-    _, fixed = jax.lax.while_loop(lambda s: s[0] < num_wrong, redo, (jnp.int32(0), guess))
+    # Under vmap each loop runs until every cloud's condition is false (the others idle).
+    state = jax.lax.while_loop(lambda s: num_wrong - s[0] >= large, redo(large), (jnp.int32(0), guess))
+    _, fixed = jax.lax.while_loop(lambda s: s[0] < num_wrong, redo(small), state)
     return fixed
 
 
