@@ -109,14 +109,18 @@ SPEED_CONFIGS = (
 
 
 def _knn_functions(k: int, window: tuple[int, int], grid, stride: int) -> dict:
-    from gsrl_jax.encoder.knn import knn_among_candidates, knn_argmin, knn_verified, pixel_window_candidates
+    from gsrl_jax.encoder.knn import (knn_among_candidates, knn_argmin, knn_verified, pixel_window_candidates,
+                                      window_certificate)
     from gsrl_jax.encoder.refiner import knn_indices
 
     return {  # exact reference first (recall is measured against it), slow top_k last
         "argmin": lambda p, c: knn_argmin(p, k, 1024),
         "argmin_unchunked": lambda p, c: knn_argmin(p, k, None),
         "pixel_window": lambda p, c: knn_among_candidates(p, pixel_window_candidates(p, c, grid, stride, window), k),
-        "pixel_window_exact": lambda p, c: knn_verified(p, pixel_window_candidates(p, c, grid, stride, window), k),
+        "pixel_window_exact": lambda p, c: knn_verified(  # as the encoder calls it: with the certificate
+            p, pixel_window_candidates(p, c, grid, stride, window), k,
+            certify=functools.partial(window_certificate, p, c, grid, stride, window)),
+        "pixel_window_exact_uncertified": lambda p, c: knn_verified(p, pixel_window_candidates(p, c, grid, stride, window), k),
         "top_k_block256": lambda p, c: knn_indices(p, k, 1024, 256),
         "top_k": lambda p, c: knn_indices(p, k, 1024),
     }
@@ -441,7 +445,8 @@ def main():
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--knn-batches", type=int, nargs="+", default=[1, 16], help="KNN micro-benchmark batches")
     p.add_argument("--knn-methods", nargs="+", default=["top_k", "top_k_block256", "argmin", "argmin_unchunked",
-                                                         "pixel_window", "pixel_window_exact"])
+                                                         "pixel_window", "pixel_window_exact",
+                                                         "pixel_window_exact_uncertified"])
     p.add_argument("--time-budget", type=float, default=220.0,
                    help="speed: seconds after which remaining configurations are skipped (and listed)")
     p.add_argument("--min-left", type=float, default=15.0, help="speed: start no configuration with less left")

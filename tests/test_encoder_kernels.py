@@ -380,6 +380,55 @@ def test_knn_verified_is_exact_whatever_the_candidates(redo_block):
         np.testing.assert_array_equal(got[b], knn_indices(jnp.asarray(q[b]), 16))
 
 
+def _scene_knn_inputs(size, noise, seed=0):
+    from gsrl_jax.encoder.model import gaussian_grid
+
+    from gsrl_jax.encoder.synthetic import make_multiview
+
+    d = make_multiview(num_states=1, num_views=5, height=size, width=size, hand_camera=False, seed=seed)
+    cams = Camera(K=jnp.asarray(d["K"][0, :2]), world_to_cam=jnp.asarray(d["world_to_cam"][0, :2]),
+                  height=size, width=size)
+    depth = jnp.asarray(d["depth"][0, :2])
+    depth = depth * (1 + noise * jax.random.normal(jax.random.PRNGKey(seed), depth.shape))
+    pts = jax.vmap(unproject_depth)(depth, cams).reshape(-1, 3)
+    n = pts.shape[0] // 4
+    grid, stride = gaussian_grid(2, size, size, n)
+    return pts[stratified_indices(pts.shape[0], n)], cams, grid, stride
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.03])
+def test_window_certificate_never_certifies_a_missed_row(noise):
+    from gsrl_jax.encoder.knn import _among_candidates, knn_verified, pixel_window_candidates, window_certificate
+
+    p, cams, grid, stride = _scene_knn_inputs(64, noise)
+    window = (6, 2)
+    cand = pixel_window_candidates(p, cams, grid, stride, window)
+    guess, dists = _among_candidates(p, cand, 16, 256)
+    certified = np.asarray(window_certificate(p, cams, grid, stride, window, dists[:, -1]))
+    exact = np.asarray(knn_indices(p, 16))
+    right = np.all(np.sort(np.asarray(guess), -1) == np.sort(exact, -1), -1)
+    assert not np.any(certified & ~right)  # a certified row is always right
+    assert (~right).sum() > 0  # the scene has missed rows, so the check above has teeth
+    # Measured 0.91 / 0.87 of the rows certified (seed 0). With the ball's reach set to 0 every row
+    # certifies, and the missed ones (1 / 5) fail the first assert.
+    assert certified.mean() > (0.8 if noise == 0 else 0.7)
+    # With the certificate the exact method still returns top_k's neighbours.
+    got = jax.jit(lambda a: knn_verified(a, cand, 16, 256, certify=lambda d: window_certificate(
+        a, cams, grid, stride, window, d)))(p)
+    np.testing.assert_array_equal(got, exact)
+
+
+def test_window_certificate_is_void_when_a_gaussian_leaves_its_pixel_ray():
+    from gsrl_jax.encoder.knn import _among_candidates, pixel_window_candidates, window_certificate
+
+    p, cams, grid, stride = _scene_knn_inputs(64, 0.0)
+    moved = p.at[100].add(jnp.array([0.0, 0.0, 0.05]))  # off its ray: the geometry proves nothing
+    for pts, expect_any in ((p, True), (moved, False)):
+        cand = pixel_window_candidates(pts, cams, grid, stride, (6, 2))
+        d = _among_candidates(pts, cand, 16, 256)[1][:, -1]
+        assert bool(np.any(window_certificate(pts, cams, grid, stride, (6, 2), d))) == expect_any
+
+
 def _unfused_hlo_lines(hlo: str) -> list[str]:
     """Instructions outside fusion bodies: the ones whose results are stored buffers."""
     lines, fused = [], False

@@ -26,7 +26,7 @@ from flax import struct
 
 from gsrl_jax.encoder.backbone import FeatureExtractor
 from gsrl_jax.encoder.depth import MonoDepthNet, StereoDepthNet, depth_from_logit
-from gsrl_jax.encoder.knn import KNN_METHODS, pixel_window_candidates
+from gsrl_jax.encoder.knn import KNN_METHODS, pixel_window_candidates, window_certificate
 from gsrl_jax.encoder.refiner import GaussianRefiner
 from gsrl_jax.encoder.regressor import GaussianRegressor, pixel_gaussians
 from gsrl_jax.types import Camera, Gaussians
@@ -58,8 +58,9 @@ class EncoderConfig:
     #   "argmin": K fused arg-min passes, top_k's result (ties to the lower index), no sort;
     #   "pixel_window": approximate; exact K nearest among the Gaussians in a pixel window
     #     around each one in its own view and around its projection in every other view;
-    #   "pixel_window_exact": pixel_window's answer checked by one counting pass over all N
-    #     and redone by arg-min passes where wrong: top_k's result.
+    #   "pixel_window_exact": pixel_window's answer, proven right by geometry for most rows
+    #     (knn.window_certificate), checked by a counting pass over all N for the rest, and
+    #     redone by arg-min passes where wrong: top_k's result.
     #   "auto" (default): "pixel_window_exact" where the kept Gaussians form a pixel grid
     #     (V*H*W / num_gaussians divides W; model.gaussian_grid), else "top_k". Both exact; on
     #     an H200 at 2 x 128 x 128 -> 8192 the window KNN took 0.36 ms per cloud against top_k's
@@ -163,13 +164,15 @@ class GaussianEncoderNet(nn.Module):
             flat = jax.tree.map(lambda a: a[stratified_indices(total, n)], flat)
         if not c.refine:
             return flat, jnp.zeros((), flat.means.dtype)
-        candidates = None
+        candidates = certify = None
         if c.knn_method in ("pixel_window", "pixel_window_exact") or (
                 c.knn_method == "auto" and grid_divides(v, h, w, n)):
             grid, col_stride = gaussian_grid(v, h, w, n)
-            candidates = pixel_window_candidates(jax.lax.stop_gradient(flat.means), cameras, grid, col_stride,
-                                                 c.knn_window)
-        return self.refiner(flat, candidates)
+            means = jax.lax.stop_gradient(flat.means)
+            candidates = pixel_window_candidates(means, cameras, grid, col_stride, c.knn_window)
+            # Rows whose windows provably hold their k nearest skip the exact method's check.
+            certify = functools.partial(window_certificate, means, cameras, grid, col_stride, c.knn_window)
+        return self.refiner(flat, candidates, certify)
 
     def __call__(self, images, cameras: Camera, is_hand: tuple[bool, ...], depths=None, mono_only: bool = False):
         feats = self.features(images)

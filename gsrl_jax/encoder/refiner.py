@@ -133,12 +133,14 @@ class GaussianRefiner(nn.Module):
     method: str = "auto"
 
     @nn.compact
-    def __call__(self, g: Gaussians, candidates: jax.Array | None = None) -> tuple[Gaussians, jax.Array]:
+    def __call__(self, g: Gaussians, candidates: jax.Array | None = None, certify=None) -> tuple[Gaussians, jax.Array]:
+        """`candidates` (N, M) and `certify` (kth_d2 -> (N,) bool, knn.window_certificate) come from
+        the pixel layout; without them the window methods fall back to "top_k"."""
         x = jax.lax.stop_gradient(g.means)  # the graph is built on fixed (frozen-depth) centres
         if self.method not in KNN_METHODS:
             raise ValueError(f"unknown knn method {self.method!r}")
         if candidates is not None and self.method in ("pixel_window_exact", "auto"):
-            nbrs = knn_verified(x, candidates, self.k, self.chunk)
+            nbrs = knn_verified(x, candidates, self.k, self.chunk, certify=certify)
         elif candidates is not None and self.method == "pixel_window":
             nbrs = knn_among_candidates(x, candidates, self.k, self.chunk)
         elif self.method == "argmin":
