@@ -135,6 +135,27 @@ def test_caches_follow_dataset_content_not_its_path(tmp_path):
     assert pipeline.dataset_fingerprint(moved) != pipeline.dataset_fingerprint(data)
 
 
+def test_dataset_fingerprint_sees_rewards_masks_and_every_low_dim_step(tmp_path):
+    """What a learner reads must move the fingerprint: a relabelled reward, another done, a
+    changed next_obs step or another train/valid split are other datasets."""
+    data = _tiny_dataset(tmp_path / "d.hdf5", 40)
+    base = pipeline.dataset_fingerprint(data)
+    edits = [("data/demo_0/rewards", 1, 1.0), ("data/demo_0/dones", 0, 1),
+             ("data/demo_1/next_obs/robot0_eef_pos", 1, 0.5), ("data/demo_1/obs/agentview_image", 1, 9)]
+    for i, (key, step, value) in enumerate(edits):
+        copy = tmp_path / f"edit{i}.hdf5"
+        shutil.copy(data, copy)
+        with h5py.File(copy, "r+") as f:
+            f[key][step] = value
+        assert pipeline.dataset_fingerprint(copy) != base, key
+    copy = tmp_path / "split.hdf5"
+    shutil.copy(data, copy)
+    with h5py.File(copy, "r+") as f:
+        del f["mask/train"]
+        f.create_dataset("mask/train", data=np.array(["demo_1"], dtype="S"))
+    assert pipeline.dataset_fingerprint(copy) != base
+
+
 def test_encoder_hand_flags_follow_the_task_cameras():
     assert pipeline.encoder_is_hand("lift") == (False, True)
     # Transport's four cameras: two shoulder views, then both eye-in-hand views

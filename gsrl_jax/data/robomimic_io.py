@@ -372,22 +372,29 @@ class RobomimicDataset:
     def content_fingerprint(self) -> str:
         """A hash of what the file holds, not where it is: a copied or moved file keeps it.
 
-        It covers the `data` attributes (env_args, renderer), every demo's states and actions in
-        full, each observation's shape, and the first and last frame of every observation, which
-        tells images of the same states apart (another renderer or size) without reading them all.
+        It covers the `data` attributes (env_args, renderer), the masks, every demo's states,
+        actions, rewards and dones in full (a relabelled reward is another dataset to a learner),
+        every low-dimensional observation in full, and for image-like observations (2+ dims a
+        step) their shape and first, middle and last frames: enough to tell another renderer or
+        size apart without reading gigabytes of pixels.
         """
         digest = hashlib.sha1(json.dumps(self.data_attrs, sort_keys=True, default=str).encode())
+        digest.update(json.dumps(self.masks, sort_keys=True).encode())
         for name, info in self.demos.items():
             digest.update(name.encode())
             grp = self._file["data"][name]
-            for key in ("states", "actions"):
+            for key in PER_STEP_DATASETS:
                 if key in grp:
+                    digest.update(key.encode())
                     digest.update(np.ascontiguousarray(self.read(name, key)).tobytes())
-            for key in info.obs_keys:
-                dset = self._dataset(name, f"obs/{key}")
-                digest.update(f"{key}{dset.shape}{dset.dtype}".encode())
-                for index in (0, dset.shape[0] - 1):
-                    digest.update(np.ascontiguousarray(self.read(name, f"obs/{key}", index)).tobytes())
+            for group, keys in (("obs", info.obs_keys), ("next_obs", info.next_obs_keys)):
+                for key in keys:
+                    dset = self._dataset(name, f"{group}/{key}")
+                    digest.update(f"{group}/{key}{dset.shape}{dset.dtype}".encode())
+                    steps = dset.shape[0]
+                    index = (slice(None) if dset.ndim <= 2 else
+                             sorted({0, steps // 2, steps - 1}))
+                    digest.update(np.ascontiguousarray(self.read(name, f"{group}/{key}", index)).tobytes())
         return digest.hexdigest()[:16]
 
     def read_demo(self, name: str, obs_keys: Sequence[str] | None = None) -> dict:
