@@ -3,6 +3,8 @@
 Only kinematics are compiled here (state_from_flat, reset), never the physics step.
 """
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -239,9 +241,11 @@ def _colliding_pairs(m) -> set[frozenset]:
 
 def test_kept_geoms_collide_as_in_robosuite(task_pair):
     """The port adds no collision robosuite lacks, and every robosuite collision between two
-    geoms the port keeps is there too, unless its bodies cannot meet (TaskSpec.unreachable) or
-    its category pair is one of build.DROPPED_PAIRS. Builds <= 11 failed this: the gripper
-    passed through Can's and Transport's bin walls."""
+    geoms the port keeps is there too, unless its bodies cannot meet (TaskSpec.unreachable), are
+    one hand's own or a palm and the other hand (build.hand_excludes) or its category pair is one
+    of build.DROPPED_PAIRS.
+    Builds <= 11 failed this: the gripper passed through Can's and Transport's bin walls; build
+    12 failed it for Transport's two hands."""
     import mujoco
 
     task, rs, env, _ = task_pair
@@ -250,7 +254,8 @@ def test_kept_geoms_collide_as_in_robosuite(task_pair):
     kept = patches["kept"]
     port, robosuite = _colliding_pairs(ours), _colliding_pairs(theirs)
     assert port and port <= robosuite, sorted(map(sorted, port - robosuite))[:5]
-    unreachable = {frozenset(pair) for pair in patches["excluded_body_pairs"]}
+    unreachable = {frozenset(pair) for key in ("excluded_body_pairs", "own_hand_body_pairs", "palm_other_hand_body_pairs")
+                   for pair in patches[key]}
     body_of = {_geom_label(ours, g): mujoco.mj_id2name(ours, mujoco.mjtObj.mjOBJ_BODY, ours.geom_bodyid[g])
                for g in range(ours.ngeom) if ours.geom_contype[g] or ours.geom_conaffinity[g]}
     missing = [
@@ -260,3 +265,11 @@ def test_kept_geoms_collide_as_in_robosuite(task_pair):
         and frozenset(kept[label] for label in pair) not in build.DROPPED_PAIRS
     ]
     assert not missing, f"{task}: {len(missing)} robosuite collisions missing, e.g. {missing[:3]}"
+    hands = [sorted({label.split("_")[0] for label in pair}) for pair in port
+             if all(kept.get(label) in ("gripper", "finger") for label in pair)]
+    # no hand touches itself; Transport's fingers and pads touch the other hand's: 4 x 4 geoms
+    # but the 2 x 2 finger-mesh pairs, which robosuite's contype 0 leaves out; palms are dropped
+    assert all(len(h) == 2 for h in hands), hands[:3]
+    assert len(hands) == (12 if task == "transport" else 0)
+    assert not [p for p in port if any(re.fullmatch(build._PALM_GEOM, g) for g in p) and
+                all(kept.get(g) in ("gripper", "finger") for g in p)]

@@ -19,7 +19,9 @@ cameras, masses, joints and actuators are untouched):
      (it does not: build 9's cap of 64 moved the can off robosuite's pose).
   4. Objects robosuite parks far away in single-object modes (Can: milk, bread, cereal;
      Square: round nut) are out of collision and gravity-compensated, so they stay parked.
-  5. Body pairs that cannot meet in the task are excluded (`TaskSpec.unreachable`, Transport).
+  5. Body pairs that cannot meet in the task are excluded (`TaskSpec.unreachable`, Transport),
+     and so are the bodies of one hand among themselves and a palm against the other hand
+     (`hand_excludes`); the fingers and pads of two hands collide.
   6. Solver: `SOLVER_ITERATIONS` Newton iterations and `LS_ITERATIONS` line-search steps
      instead of robosuite's 100/50; same timestep (2 ms), Euler, impratio 20, and robosuite's
      elliptic cone except where `TaskSpec.pyramidal_cone` says why not (Transport, Square).
@@ -47,7 +49,7 @@ TASKS = ("lift", "can", "square", "transport")
 ROBOSUITE_VERSION = "1.5.1"  # the robosuite the tasks are ported from
 
 # Bump when any patch below changes, so stale cached models are rebuilt.
-BUILD_VERSION = 12
+BUILD_VERSION = 13
 
 # Solver iterations for MJX (robosuite: 100 / 50). 10 measured sufficient in ../shared/DESIGN.md.
 SOLVER_ITERATIONS = 10
@@ -57,26 +59,25 @@ LS_ITERATIONS = 10
 # (arm links, mount, pedestal).
 PARTNERS = {
     "ground": {"object"},
-    "static": {"object", "gripper", "lid", "container"},  # tables, bin floors, pegs
+    "static": {"object", "gripper", "finger", "lid", "container"},  # tables, bin floors, pegs
     # Build 12: the gripper collides with bin walls, as in robosuite (builds <= 11 let it pass
     # through them). Cost: Can 112 -> 312 contact slots, 1.7x the CPU physics step at B=8.
-    "wall": {"object", "lid", "gripper"},  # bin walls
-    "container": {"static", "object", "gripper", "lid"},  # floors of Transport's free bins
-    "object": {"ground", "static", "wall", "container", "object", "gripper", "lid"},
-    "gripper": {"static", "container", "object", "lid", "wall"},
-    "lid": {"static", "wall", "container", "object", "gripper"},
+    "wall": {"object", "lid", "gripper", "finger"},  # bin walls
+    "container": {"static", "object", "gripper", "finger", "lid"},  # floors of Transport's free bins
+    "object": {"ground", "static", "wall", "container", "object", "gripper", "finger", "lid"},
+    # Build 13: the two hands of Transport collide, as in robosuite, where the palm and pads are
+    # contype 1 / conaffinity 1 and the finger meshes 0 / 1 (so finger meets no finger). Each
+    # hand's own bodies, and a palm and the other hand, are <exclude>d (`hand_excludes`).
+    "gripper": {"static", "container", "object", "lid", "wall", "gripper", "finger"},  # palm, pads
+    "finger": {"static", "container", "object", "lid", "wall", "gripper"},  # finger meshes
+    "lid": {"static", "wall", "container", "object", "gripper", "finger"},
 }
 
 # Category pairs whose geoms robosuite collides but the port does not, and why. Every other pair
 # of kept geoms collides as in robosuite (tests/test_sim_tasks.py checks both directions).
 DROPPED_PAIRS: dict[frozenset, str] = {
     frozenset({"gripper", "ground"}): "the floor is 0.8 m below the table top, under the table",
-    # Measured in MuJoCo C on the Lift model: at the finger joints' closed limits the finger
-    # meshes and pads overlap by 0.2-1.0 mm, so only a hand closing on nothing touches itself
-    # (a sub-mm difference in robot*_gripper_qpos). Transport's two hands could meet in the
-    # hand-over; they pass through each other here (~100 more contact slots, not measured).
-    frozenset({"gripper"}): "fingers of one hand meet only at their closed limits (<= 1 mm); "
-                            "Transport's two hands pass through each other",
+    frozenset({"finger", "ground"}): "the floor is 0.8 m below the table top, under the table",
     # Transport's free bins stand on the tables through their floors ("container" x "static")
     # and are placed apart; the task never tips them or brings two together.
     frozenset({"wall"}): "Transport bins never meet",
@@ -105,8 +106,15 @@ def category_bits(category: str) -> tuple[int, int]:
 # 10-17% per CPU step at B=8 (BENCHMARKS.md, sim, session 6).
 OBJECT_MAX_HULL_VERT: int | None = None
 
+# Why a palm does not collide with the other hand (Transport), measured on the 2-core CPU
+# (BENCHMARKS.md, sim, "Transport's two hands"): its 9 mesh pairs per palm cost 1.55x the
+# Transport physics step (B=4), while fingers and pads across hands cost nothing measurable; in
+# robosuite itself the expert's two hands never touched (8 episodes, contacts at every control step).
+PALM_ACROSS_HANDS = "dropped: 1.55x Transport's CPU physics step; robosuite's expert hands never touch"
+_PALM_GEOM = r"gripper\d_right_hand_collision"
 # Gripper collision geoms robosuite's Panda gripper defines (finger meshes, fingertip pads, hand).
-_GRIPPER_GEOMS = [r"gripper\d_right_(hand|finger1|finger2|finger1_pad|finger2_pad)_collision"]
+_GRIPPER_GEOMS = {"gripper": [r"gripper\d_right_(hand|finger1_pad|finger2_pad)_collision"],
+                  "finger": [r"gripper\d_right_(finger1|finger2)_collision"]}
 
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
@@ -139,7 +147,7 @@ TASK_SPECS: dict[str, TaskSpec] = {
             "ground": ["floor"],
             "static": ["table_collision"],
             "object": ["cube_g0"],
-            "gripper": _GRIPPER_GEOMS,
+            **_GRIPPER_GEOMS,
         },
     ),
     "can": TaskSpec(
@@ -152,7 +160,7 @@ TASK_SPECS: dict[str, TaskSpec] = {
             "static": ["@bin1[0]", "@bin2[0]"],  # bin floors (unnamed; first colliding geom)
             "wall": ["@bin1", "@bin2"],
             "object": ["Can_g0"],
-            "gripper": _GRIPPER_GEOMS,
+            **_GRIPPER_GEOMS,
         },
         # single_object_mode=2 parks the milk, bread and cereal at (10, 10, 10)
         parked_bodies=("Milk_main", "Bread_main", "Cereal_main"),
@@ -166,7 +174,7 @@ TASK_SPECS: dict[str, TaskSpec] = {
             "ground": ["floor"],
             "static": ["table_collision", "@peg1", "@peg2"],
             "object": [r"SquareNut_g\d"],
-            "gripper": _GRIPPER_GEOMS,
+            **_GRIPPER_GEOMS,
         },
         parked_bodies=("RoundNut_main",),  # single_object_mode=2 parks the round nut
         # With the elliptic cone MJX's float32 solver turned the resting nut (five condim-4
@@ -187,7 +195,7 @@ TASK_SPECS: dict[str, TaskSpec] = {
             "container": [r"transport_(start|target|trash)_bin_base"],
             "wall": [r"transport_(start|target|trash)_bin_wall\d"],
             "lid": [r"transport_start_bin_lid_(top|handle)"],
-            "gripper": _GRIPPER_GEOMS,
+            **_GRIPPER_GEOMS,
         },
         # MJX's float32 Newton solver with robosuite's elliptic cone (impratio 20) blows the
         # hammer up within 10 substeps of reset (wedged between bin wall and floor), while the
@@ -307,7 +315,7 @@ def _category(label: str, body_name: str, index: int, collision: dict[str, list[
 def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
     """Apply the MJX changes to robosuite's MjSpec in place; return a record of them."""
     task_spec = TASK_SPECS[task]
-    kept, removed, hulls, matched = {}, [], {}, set()
+    kept, removed, hulls, matched, gripper_bodies, palm_bodies = {}, [], {}, set(), set(), set()
     cyl_to_box = set(CYLINDERS_TO_BOXES.get(task, []))
     meshes = {mesh.name: mesh for mesh in spec.meshes}
     for body in spec.bodies:
@@ -321,6 +329,10 @@ def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
                 continue
             geom.contype, geom.conaffinity = category_bits(category)
             kept[label] = category
+            if category in ("gripper", "finger"):
+                gripper_bodies.add(body.name)
+                if re.fullmatch(_PALM_GEOM, label):
+                    palm_bodies.add(body.name)
             if label in cyl_to_box:
                 if geom.type != mujoco.mjtGeom.mjGEOM_CYLINDER:
                     raise ValueError(f"{task}: geom {label!r} listed as cylinder but is {geom.type}")
@@ -345,6 +357,7 @@ def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
                     excluded.append((b1, b2))
     if task_spec.unreachable and not excluded:
         raise ValueError(f"{task}: no bodies match the unreachable pairs")
+    own_hand, palm_cross = hand_excludes(spec, gripper_bodies, palm_bodies)
     for name in task_spec.parked_bodies:
         body = spec.body(name)
         if body is None:
@@ -363,7 +376,40 @@ def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
         "iterations": [SOLVER_ITERATIONS, LS_ITERATIONS],
         "cone": "pyramidal" if task_spec.pyramidal_cone else "elliptic",
         "excluded_body_pairs": excluded,
+        "own_hand_body_pairs": own_hand,
+        "palm_other_hand_body_pairs": palm_cross,
     }
+
+
+def hand_excludes(spec: mujoco.MjSpec, gripper_bodies: set[str], palm_bodies: set[str]
+                  ) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
+    """<exclude> the body pairs of the hands that do not collide in the port; return
+    (pairs within one hand, pairs of one hand's palm and another hand's bodies).
+
+    Gripper geoms collide across hands, so Transport's fingers and pads cannot pass through the
+    other hand's, but not:
+    - within one hand: measured in MuJoCo C on the Lift model, at the finger joints' closed
+      limits the finger meshes and pads overlap by 0.2-1.0 mm, so a hand closing on nothing
+      would touch itself and stall sub-mm short of robosuite's gripper qpos;
+    - a palm against the other hand (`PALM_ACROSS_HANDS`).
+    One-armed tasks lose every gripper x gripper pair this way, so their step costs nothing more.
+    """
+    hands: dict[str, set[str]] = {}
+    for name in gripper_bodies:
+        match = re.match(r"(gripper\d+)_", name)
+        if match is None:
+            raise ValueError(f"gripper geom on body {name!r}, which names no gripper")
+        hands.setdefault(match.group(1), set()).add(name)
+    own, across = [], []
+    for hand, bodies in hands.items():
+        ordered = sorted(bodies)
+        own += [(b1, b2) for i, b1 in enumerate(ordered) for b2 in ordered[i + 1:]]
+        others = sorted(b for other, members in hands.items() if other != hand for b in members)
+        across += [(palm, b) for palm in sorted(bodies & palm_bodies) for b in others
+                   if not (b in palm_bodies and b < palm)]  # palm x palm once
+    for b1, b2 in own + across:
+        spec.add_exclude(bodyname1=b1, bodyname2=b2)
+    return own, across
 
 
 def _robot_names(env, robot) -> dict:
