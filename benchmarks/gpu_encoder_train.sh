@@ -20,7 +20,7 @@ fi
 export PYTHONPATH=$SITE:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=egl GSRL_JAX_CACHE=/tmp/gsrl_cache XLA_PYTHON_CLIENT_PREALLOCATE=false
 timeout "${CAP:-560}" python3 benchmarks/encoder.py train --task lift --demos "${DEMOS:-16}" --states "${STATES:-320}" \
   --arc-views 6 --size 128 --num-gaussians 8192 --stage1-steps "${STAGE1:-2000}" --stage2-steps "${STAGE2:-6000}" \
-  --eval-every "${EVAL_EVERY:-1000}" --eval-items 64 --final-eval-items "${FINAL_EVAL:-160}" --batch-size 4 --capacity 1024 \
+  --eval-every "${EVAL_EVERY:-1000}" --eval-items 64 --final-eval-items "${FINAL_EVAL:-160}" --batch-size 4 --capacity 2048 \
   --ablations ${ABLATIONS:-prediction_depth} --workdir /tmp/enc_lift --out "$OUT/encoder_train.json" 2>&1 \
   | tr '\r' '\n' | grep -v "it/s\]$" > "$OUT/encoder_train.log"
 echo "rc=${PIPESTATUS[0]}"

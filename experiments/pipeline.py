@@ -105,7 +105,7 @@ class StaleRunError(RuntimeError):
 SCHEDULE_FIELDS = ("learner_steps", "eval_every", "checkpoint_every", "video_envs")
 # Preset fields the Gaussian encoder (and its multi-view data) depends on.
 ENCODER_FIELDS = ("multiview_states", "multiview_arc_views", "encoder_image_size", "encoder_depth_steps",
-                  "encoder_render_steps", "num_gaussians")
+                  "encoder_render_steps", "encoder_raster_capacity", "num_gaussians")
 
 
 def fingerprint(value) -> str:
@@ -190,6 +190,7 @@ def ensure_encoder(args, preset: Preset, dataset: Path, size: int):
     from gsrl_jax.encoder.model import EncoderConfig
     from gsrl_jax.encoder.multiview import MultiViewData, load_multiview
     from gsrl_jax.encoder.train import TrainConfig, train_encoder
+    from gsrl_jax.splat.config import RasterConfig
 
     root = encoder_dir(args, preset, dataset, size)
     mv_path = root / "multiview.hdf5"
@@ -204,7 +205,8 @@ def ensure_encoder(args, preset: Preset, dataset: Path, size: int):
                            num_gaussians=preset.num_gaussians)
     train = TrainConfig(stage1_steps=preset.encoder_depth_steps, stage2_steps=preset.encoder_render_steps,
                         seed=args.seed, eval_every=max(preset.encoder_render_steps // 4, 1),
-                        ckpt_every=max(preset.encoder_render_steps // 4, 1))
+                        ckpt_every=max(preset.encoder_render_steps // 4, 1),
+                        raster=RasterConfig(capacity=preset.encoder_raster_capacity))
     params, curve = train_encoder(train_data, config, train, root, heldout)
     return params, {"workdir": str(root), "steps": preset.encoder_depth_steps + preset.encoder_render_steps,
                     "psnr": (curve[-1].get("psnr") if curve else None), "fingerprint": params_fingerprint(params)}

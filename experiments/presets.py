@@ -25,6 +25,9 @@ class Preset:
     encoder_image_size: int  # encoder training resolution (issue 7: 128)
     encoder_depth_steps: int  # stage 1 (depth L1)
     encoder_render_steps: int  # stage 2 (L_r + 0.15 L_recon); paper Table III: 25k steps total
+    # stage-2 splat tiles keep this many nearest Gaussians (RasterConfig.capacity); a tile that
+    # overflows drops the farther ones and blurs the render (encoder.train.warn_if_tiles_overflowed)
+    encoder_raster_capacity: int
     num_gaussians: int  # Gaussians fed to the policy (paper Table II: 2048 / 4096 / 8192)
     num_points: int  # point-cloud modality size (same as the Gaussians)
     voxel_resolution: int  # voxel modality grid side (paper Sec. V-A: 64)
@@ -59,6 +62,9 @@ GPU = Preset(
     encoder_image_size=128,
     encoder_depth_steps=10_000,
     encoder_render_steps=15_000,  # 25k total, the paper's best row of Table III
+    # 1024 (RasterConfig's default) overflowed 27.5 of 64 tiles at 128 px with two 128x128
+    # sources; 2048 overflowed none in 300 steps (BENCHMARKS, "Encoder training at 128x128")
+    encoder_raster_capacity=2048,
     num_gaussians=8192,  # paper Table II largest (Table I setting)
     num_points=8192,
     voxel_resolution=64,  # paper Sec. V-A: 64^3
@@ -86,6 +92,7 @@ CPU = Preset(
     encoder_image_size=32,
     encoder_depth_steps=150,
     encoder_render_steps=150,
+    encoder_raster_capacity=1024,  # RasterConfig's default; 32 px sources hold 2048 Gaussians
     num_gaussians=512,
     num_points=512,
     # 64^3 made IRIS take 43 s per step on 2 cores (its actor, planner and value nets each

@@ -110,6 +110,7 @@ def test_encoder_cache_is_keyed_by_its_training_settings(tmp_path):
     base = pipeline.encoder_dir(args, CPU, data, 32)
     assert pipeline.encoder_dir(args, dataclasses.replace(CPU, learner_steps=9), data, 32) == base
     assert pipeline.encoder_dir(args, dataclasses.replace(CPU, encoder_render_steps=9), data, 32) != base
+    assert pipeline.encoder_dir(args, dataclasses.replace(CPU, encoder_raster_capacity=2048), data, 32) != base
     assert pipeline.encoder_dir(args, CPU, _tiny_dataset(tmp_path / "other.hdf5", 200), 32) != base
 
 
