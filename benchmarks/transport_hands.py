@@ -28,13 +28,6 @@ from gsrl_jax.io_utils import atomic_write_text
 from gsrl_jax.sim import build
 from gsrl_jax.sim import env as envmod
 
-HAND_BODIES = ("right_gripper", "leftfinger", "rightfinger", "finger_joint1_tip", "finger_joint2_tip")
-
-
-def _hand(i: int) -> list[str]:
-    return [f"gripper{i}_right_{name}" for name in HAND_BODIES]
-
-
 def _variant(xml: str, live: mujoco.MjModel, palms: bool, fingers: bool) -> mujoco.MjModel:
     """The port's Transport model with the palm / finger-and-pad pairs across hands toggled."""
     spec = mujoco.MjSpec.from_string(xml)
@@ -44,9 +37,13 @@ def _variant(xml: str, live: mujoco.MjModel, palms: bool, fingers: bool) -> mujo
         for exclude in list(spec.excludes):
             if frozenset((exclude.bodyname1, exclude.bodyname2)) in palm_pairs:
                 spec.delete(exclude)
-    if not fingers:
-        for b0 in _hand(0)[1:]:
-            for b1 in _hand(1)[1:]:
+    if not fingers:  # the build's own record names each hand's bodies and its palm
+        palms = {palm for palm, _ in record["palm_other_hand_body_pairs"]}
+        hands: dict[str, set[str]] = {}
+        for body in {b for pair in record["own_hand_body_pairs"] for b in pair} - palms:
+            hands.setdefault(body.split("_")[0], set()).add(body)
+        for b0 in sorted(hands["gripper0"]):
+            for b1 in sorted(hands["gripper1"]):
                 spec.add_exclude(bodyname1=b0, bodyname2=b1)
     model = spec.compile()
     model.body_pos[:] = live.body_pos

@@ -266,10 +266,10 @@ def test_kept_geoms_collide_as_in_robosuite(task_pair):
     ]
     assert not missing, f"{task}: {len(missing)} robosuite collisions missing, e.g. {missing[:3]}"
     hands = [sorted({label.split("_")[0] for label in pair}) for pair in port
-             if all(kept.get(label) in ("gripper", "finger") for label in pair)]
+             if all(kept.get(label) in build.HAND_CATEGORIES for label in pair)]
     # no hand touches itself; Transport's fingers and pads touch the other hand's: 4 x 4 geoms
     # but the 2 x 2 finger-mesh pairs, which robosuite's contype 0 leaves out; palms are dropped
     assert all(len(h) == 2 for h in hands), hands[:3]
     assert len(hands) == (12 if task == "transport" else 0)
     assert not [p for p in port if any(re.fullmatch(build._PALM_GEOM, g) for g in p) and
-                all(kept.get(g) in ("gripper", "finger") for g in p)]
+                all(kept.get(g) in build.HAND_CATEGORIES for g in p)]

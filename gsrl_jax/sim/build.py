@@ -107,11 +107,12 @@ def category_bits(category: str) -> tuple[int, int]:
 OBJECT_MAX_HULL_VERT: int | None = None
 
 # Why a palm does not collide with the other hand (Transport), measured on the 2-core CPU
-# (BENCHMARKS.md, sim, "Transport's two hands"): its 9 mesh pairs per palm cost 1.55x the
+# (BENCHMARKS.md, sim, "Transport's two hands"): its 9 mesh pairs per palm cost 1.5x the
 # Transport physics step (B=4), while fingers and pads across hands cost nothing measurable; in
 # robosuite itself the expert's two hands never touched (8 episodes, contacts at every control step).
-PALM_ACROSS_HANDS = "dropped: 1.55x Transport's CPU physics step; robosuite's expert hands never touch"
 _PALM_GEOM = r"gripper\d_right_hand_collision"
+# The collision categories of a hand's geoms (palm and pads; finger meshes).
+HAND_CATEGORIES = ("gripper", "finger")
 # Gripper collision geoms robosuite's Panda gripper defines (finger meshes, fingertip pads, hand).
 _GRIPPER_GEOMS = {"gripper": [r"gripper\d_right_(hand|finger1_pad|finger2_pad)_collision"],
                   "finger": [r"gripper\d_right_(finger1|finger2)_collision"]}
@@ -329,7 +330,7 @@ def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
                 continue
             geom.contype, geom.conaffinity = category_bits(category)
             kept[label] = category
-            if category in ("gripper", "finger"):
+            if category in HAND_CATEGORIES:
                 gripper_bodies.add(body.name)
                 if re.fullmatch(_PALM_GEOM, label):
                     palm_bodies.add(body.name)
@@ -391,7 +392,7 @@ def hand_excludes(spec: mujoco.MjSpec, gripper_bodies: set[str], palm_bodies: se
     - within one hand: measured in MuJoCo C on the Lift model, at the finger joints' closed
       limits the finger meshes and pads overlap by 0.2-1.0 mm, so a hand closing on nothing
       would touch itself and stall sub-mm short of robosuite's gripper qpos;
-    - a palm against the other hand (`PALM_ACROSS_HANDS`).
+    - a palm against the other hand (the cost noted at `_PALM_GEOM`).
     One-armed tasks lose every gripper x gripper pair this way, so their step costs nothing more.
     """
     hands: dict[str, set[str]] = {}
