@@ -12,6 +12,7 @@ from gsrl_jax.data.robomimic_io import (
     RobomimicDataset,
     dones_mode_2,
     make_env_args,
+    robosuite_version,
     write_dataset,
 )
 from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
@@ -67,6 +68,7 @@ def test_round_trip_layout_key_by_key(dataset_path, demos):
         assert int(data.attrs["total"]) == sum(len(d["actions"]) for d in demos)
         env_args = json.loads(data.attrs["env_args"])
         assert env_args["env_name"] == "Lift" and env_args["type"] == 1
+        assert env_args["env_version"] == robosuite_version()
         assert env_args["env_kwargs"]["control_freq"] == 20
         assert sorted(data.keys()) == sorted(f"demo_{i}" for i in range(len(demos)))
         for i, demo in enumerate(demos):
@@ -80,6 +82,8 @@ def test_round_trip_layout_key_by_key(dataset_path, demos):
                 for key, value in demo[group].items():
                     stored = grp[group][key]
                     assert stored.dtype == value.dtype, (i, group, key)
+                    if key.endswith("_depth"):  # written as robomimic's (T, H, W, 1)
+                        value = value[..., None]
                     np.testing.assert_array_equal(stored[()], value, err_msg=f"{group}/{key}")
             assert grp["obs/agentview_image"].dtype == np.uint8
             assert grp["obs/agentview_image"].shape[1:] == (H, W, 3)

@@ -25,12 +25,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from gsrl_jax.data.robomimic_io import TASK_OF_ENV
 from gsrl_jax.io_utils import atomic_path
 from gsrl_jax.sim.render import RENDERER
 
-# robomimic env_name -> task
-TASK_OF_ENV = {"Lift": "lift", "PickPlaceCan": "can", "NutAssemblySquare": "square",
-               "TwoArmTransport": "transport"}
 MULTIVIEW_KEYS = ("rgb", "depth", "K", "world_to_cam", "is_hand", "camera_names")
 
 

@@ -5,10 +5,14 @@ observables; here `state_from_flat` plays that role and the batched ray-cast ren
 (`gsrl_jax.sim.render`) gives each camera's rgb (uint8, row 0 at the top, as robomimic's
 flipped images) and depth (metres along the optical axis). Each camera's intrinsics and OpenCV
 world-to-camera extrinsics are stored per step, since the eye-in-hand camera moves.
+
+`cameras_from_states` gives those matrices alone (no rendering), through the same
+`camera_obs` the observer uses: the reader computes them for robomimic files that lack them.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Callable, Sequence
 
 import jax
@@ -24,10 +28,24 @@ def low_dim_obs(obs: dict) -> dict:
     return {k: v for k, v in obs.items() if jnp.ndim(v) <= 1}
 
 
+def camera_obs(env, data, camera_names: Sequence[str], height: int, width: int) -> dict:
+    """<cam>_intrinsics (3, 3) and <cam>_extrinsics (4, 4) float32 of each camera, from the
+    camera poses in `data` (mj_camlight's cam_xpos / cam_xmat) and the model's cam_fovy."""
+    from gsrl_jax.sim.render import camera_params
+
+    out = {}
+    for cam in camera_names:
+        keys = camera_keys(cam)
+        params = camera_params(env.mj_model, data, cam, height, width)
+        out[keys["intrinsics"]] = params.K.astype(jnp.float32)
+        out[keys["extrinsics"]] = params.world_to_cam.astype(jnp.float32)
+    return out
+
+
 def make_observer(env, camera_names: Sequence[str] | None = None, height: int = 84,
                   width: int = 84, depth: bool = True) -> Callable[[jax.Array], dict]:
     """fn(flat_state) -> robomimic obs dict of one state; jit and vmap it over states."""
-    from gsrl_jax.sim.render import build_render_scene, camera_params, render_cameras
+    from gsrl_jax.sim.render import build_render_scene, render_cameras
 
     cams = tuple(camera_names or env.camera_names)
     scene = build_render_scene(env.mj_model)
@@ -40,12 +58,10 @@ def make_observer(env, camera_names: Sequence[str] | None = None, height: int = 
             rgb, dep, _ = render_cameras(scene, data, cams, height, width)
             for i, cam in enumerate(cams):
                 keys = camera_keys(cam)
-                params = camera_params(env.mj_model, data, cam, height, width)
                 out[keys["image"]] = rgb[i]
                 if depth:
                     out[keys["depth"]] = dep[i]
-                out[keys["intrinsics"]] = params.K.astype(jnp.float32)
-                out[keys["extrinsics"]] = params.world_to_cam.astype(jnp.float32)
+            out.update(camera_obs(env, data, cams, height, width))
         return out
 
     return observe
@@ -61,6 +77,39 @@ def batched_observer(env, camera_names: Sequence[str] | None = None, height: int
     if key not in _JIT_CACHE:
         _JIT_CACHE[key] = (env, jax.jit(jax.vmap(make_observer(env, camera_names, height, width, depth))))
     return _JIT_CACHE[key][1]
+
+
+@functools.lru_cache(maxsize=None)
+def port_env(task: str):
+    """One MJX env per task in this process: the camera model for files that lack matrices."""
+    from gsrl_jax.sim.env import make_env
+
+    return make_env(task)
+
+
+def cameras_from_states(env, states: np.ndarray, camera_names: Sequence[str], height: int,
+                        width: int, chunk: int = 64) -> dict:
+    """(T, S) flat states -> {<cam>_intrinsics (T, 3, 3), <cam>_extrinsics (T, 4, 4)} float32,
+    as the observer computes them for images of height x width. Raises ValueError for a state
+    width or camera the env's model does not have."""
+    from gsrl_jax.sim.render import camera_id
+
+    cams = tuple(camera_names)
+    for cam in cams:
+        camera_id(env.mj_model, cam)
+    states = np.asarray(states)
+    width_needed = 1 + env.mj_model.nq + env.mj_model.nv
+    if states.ndim != 2 or states.shape[1] != width_needed:
+        raise ValueError(f"{env.task}: states of shape {states.shape}, expected (T, 1 + nq + nv = {width_needed})")
+    key = ("cameras", id(env), cams, height, width)
+    if key not in _JIT_CACHE:
+        fn = jax.vmap(lambda flat: camera_obs(env, env.state_from_flat(flat).data, cams, height, width))
+        _JIT_CACHE[key] = (env, jax.jit(fn))
+    if not len(states):
+        return {k: np.zeros((0,) + s, np.float32) for c in cams
+                for k, s in ((camera_keys(c)["intrinsics"], (3, 3)), (camera_keys(c)["extrinsics"], (4, 4)))}
+    # float32, as the observer's callers pass states, so both see the same poses
+    return observe_states(_JIT_CACHE[key][1], states.astype(np.float32), min(chunk, len(states)))
 
 
 def jitted_step(env) -> Callable:
@@ -91,16 +140,18 @@ def states_to_obs(src, dst, camera_names: Sequence[str] | None = None, image_siz
     observation keys the port does not produce."""
     from tqdm import tqdm
 
-    from gsrl_jax.data.multiview import TASK_OF_ENV
-    from gsrl_jax.data.robomimic_io import DatasetError, DatasetWriter, RobomimicDataset
+    from gsrl_jax.data.robomimic_io import TASK_OF_ENV, DatasetError, DatasetWriter, RobomimicDataset
 
-    with RobomimicDataset(src) as ds:
+    with RobomimicDataset(src, env=env) as ds:
         task = TASK_OF_ENV.get(ds.env_name)
         if task is None:
             raise DatasetError(f"{src}: env_name {ds.env_name!r} is not one of {sorted(TASK_OF_ENV)}")
+        if env is not None and env.task != task:
+            raise DatasetError(f"{src}: a file of another task: env_name {ds.env_name!r} (task {task!r}), "
+                               f"but the env given is {env.task!r}")
+        ds.check_task(task)
         if env is None:
-            from gsrl_jax.sim.env import make_env
-            env = make_env(task)
+            env = port_env(task)
         cams = tuple(camera_names or env.camera_names)
         observe = batched_observer(env, cams, image_size, image_size, depth)
         step = jitted_step(env)
@@ -111,7 +162,11 @@ def states_to_obs(src, dst, camera_names: Sequence[str] | None = None, image_siz
                            attrs={"renderer": RENDERER,
                                   "source": str(src)}) as writer:
             for name in tqdm(ds.demo_names(), desc="states -> obs", disable=not progress):
-                demo = ds.read_demo(name)
+                info = ds.demos[name]
+                # stored keys only: the frames below replace any camera matrices the reader computes
+                stored = [k for k in set(info.obs_keys) | set(info.next_obs_keys)
+                          if f"obs/{k}" not in info.derived and f"next_obs/{k}" not in info.derived]
+                demo = ds.read_demo(name, stored)
                 for key in ("states", "rewards", "dones"):
                     if key not in demo:
                         raise DatasetError(f"{src}: data/{name}: missing '{key}' (needed to re-render)")

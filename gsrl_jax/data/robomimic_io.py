@@ -3,7 +3,7 @@
 Layout (robomimic `scripts/dataset_states_to_obs.py`, `utils/file_utils.py`):
 
     data                       attrs: total (int, transitions over all demos),
-                                      env_args (JSON: env_name, type, env_kwargs)
+                                      env_args (JSON: env_name, env_version, type, env_kwargs)
     data/demo_<i>              attrs: num_samples (int), model_file (MJCF xml string)
         states      (T, S)     flattened sim state [time, qpos, qvel] per step
         actions     (T, A)     in [-1, 1]
@@ -16,13 +16,23 @@ Layout (robomimic `scripts/dataset_states_to_obs.py`, `utils/file_utils.py`):
 Observation keys written by this package (all optional for a reader):
     robot0_eef_pos (T, 3), robot0_eef_quat (T, 4), robot0_gripper_qpos (T, 2)  (robot1_* too
         on Transport), object (T, D)  -- robosuite's own low-dim keys;
-    <camera>_image (T, H, W, 3) uint8, <camera>_depth (T, H, W) float32 metres along the
-        optical axis;
+    <camera>_image (T, H, W, 3) uint8, <camera>_depth (T, H, W, 1) float32 metres along the
+        optical axis (robomimic's EnvRobosuite converts robosuite's normalised depth buffer
+        with get_real_depth_map and keeps the channel);
     <camera>_intrinsics (T, 3, 3) float32 K, <camera>_extrinsics (T, 4, 4) float32
         world-to-camera in the OpenCV convention of `gsrl_jax.types`.
 
-robomimic stores robosuite depth as (T, H, W, 1) normalized; real files may hold that shape, so the
-reader accepts a trailing singleton channel on depth.
+Depth is read as (T, H, W) whether the file holds (T, H, W) or (T, H, W, 1).
+
+robomimic's published image files hold no camera matrices. When a demo has a camera's image or
+depth but not its matrices, the reader lists <camera>_intrinsics / <camera>_extrinsics among the
+demo's keys anyway and computes them on first read from the demo's `states` with the MJX port's
+camera model of the file's task (`gsrl_jax.data.observe.cameras_from_states`, the observer's own
+computation), so every consumer (sampler, modalities, dataset encoding) sees one set of keys.
+
+Opening also reads the first, middle and last depth frames of the first demo and rejects depth
+holding NaN or normalised to [0, 1] (robosuite's raw depth buffer) instead of metres; reading any
+float dataset rejects NaN, naming the demo, key and step.
 """
 
 from __future__ import annotations
@@ -41,6 +51,15 @@ from gsrl_jax.io_utils import atomic_path
 
 # robomimic's EnvType.ROBOSUITE_TYPE (robomimic/envs/env_base.py).
 ROBOSUITE_ENV_TYPE = 1
+# robomimic env_name -> the MJX port's task
+TASK_OF_ENV = {"Lift": "lift", "PickPlaceCan": "can", "NutAssemblySquare": "square",
+               "TwoArmTransport": "transport"}
+# A depth map is taken as robosuite's normalised buffer, not metres, when all its values lie in
+# [0, 1] and at least half exceed this. With robosuite's near plane (znear 0.001 x extent, about
+# 1 cm) the buffer exceeds 0.9 beyond about 11 cm, so nearly every pixel does; in metres, half of
+# a view would have to lie 0.9-1 m away with nothing beyond 1 m, which no table-top view does
+# (robomimic's agentview sees the table at more than 1 m, the floor lies 0.8 m below the table).
+NORMALISED_DEPTH_MEDIAN = 0.9
 REQUIRED_DEMO_DATASETS = ("actions",)
 PER_STEP_DATASETS = ("states", "actions", "rewards", "dones")
 
@@ -65,9 +84,52 @@ def camera_keys(camera: str) -> dict[str, str]:
     }
 
 
+def robosuite_version() -> str:
+    """The robosuite version the port's models are built from (robomimic's env_version)."""
+    from gsrl_jax.sim.build import versions
+
+    return versions()["robosuite"]
+
+
 def make_env_args(env_name: str, env_kwargs: Mapping[str, Any], **extra: Any) -> dict:
-    """robomimic's serialized env metadata (EnvRobosuite.serialize)."""
-    return {"env_name": env_name, "type": ROBOSUITE_ENV_TYPE, "env_kwargs": dict(env_kwargs), **extra}
+    """robomimic's serialized env metadata (EnvRobosuite.serialize); robomimic warns when a
+    file's env_args carries no env_version."""
+    return {"env_name": env_name, "env_version": robosuite_version(), "type": ROBOSUITE_ENV_TYPE,
+            "env_kwargs": dict(env_kwargs), **extra}
+
+
+def camera_of_key(key: str) -> str | None:
+    """'agentview_image' -> 'agentview' (any of the camera_keys suffixes); None otherwise."""
+    for suffix in ("_image", "_depth", "_intrinsics", "_extrinsics"):
+        if key.endswith(suffix) and len(key) > len(suffix):
+            return key[: -len(suffix)]
+    return None
+
+
+def nan_report(value: np.ndarray, steps: Sequence[int] | None = None) -> str | None:
+    """'N NaN values, first at step t' for a float array (steps leading) holding NaN; None
+    otherwise. `steps`: the step of each leading row, when the rows are a sample."""
+    value = np.asarray(value)
+    if not np.issubdtype(value.dtype, np.floating) or value.ndim == 0:
+        return None
+    bad = np.isnan(value)
+    if not bad.any():
+        return None
+    first = int(np.argmax(bad.reshape(len(bad), -1).any(axis=1)))
+    return f"{int(bad.sum())} NaN values, first at step {first if steps is None else steps[first]}"
+
+
+def depth_problem(depth: np.ndarray, steps: Sequence[int] | None = None) -> str | None:
+    """Why a depth sample is not metres along the optical axis (NaN, normalised); None if it is."""
+    nan = nan_report(depth, steps)
+    if nan:
+        return f"holds {nan}"
+    depth = np.asarray(depth, np.float64)
+    if depth.size and depth.min() >= 0.0 and depth.max() <= 1.0 and np.median(depth) > NORMALISED_DEPTH_MEDIAN:
+        return (f"looks normalised to [0, 1] (min {depth.min():.4g}, median {np.median(depth):.4g}, "
+                f"max {depth.max():.4g}), not metres along the optical axis; convert robosuite's depth "
+                "buffer with robosuite.utils.camera_utils.get_real_depth_map before storing it")
+    return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -102,6 +164,14 @@ def _check_demo(name: str, demo: Mapping[str, Any]) -> int:
                 raise DatasetError(
                     f"{name}: '{group}/{key}' has {np.shape(value)[0]} steps, 'actions' has {length}"
                 )
+            if key.endswith("_image") and np.asarray(value).dtype != np.uint8:
+                nan = nan_report(value)
+                raise DatasetError(f"{name}: '{group}/{key}' must be uint8 (0-255), got "
+                                   f"{np.asarray(value).dtype}" + (f" holding {nan}" if nan else ""))
+            if key.endswith("_depth"):
+                problem = depth_problem(value)
+                if problem:
+                    raise DatasetError(f"{name}: '{group}/{key}' {problem}")
     return length
 
 
@@ -121,7 +191,8 @@ class DatasetWriter:
         if not 0.0 <= valid_fraction < 1.0:
             raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction}")
         self.path = Path(path)
-        self.env_args = dict(env_args)
+        # robomimic warns on files without env_version; a copied env_args keeps its own
+        self.env_args = {"env_version": robosuite_version(), **env_args}
         self.valid_fraction = valid_fraction
         self.compression = compression
         self.attrs = dict(attrs or {})
@@ -147,6 +218,8 @@ class DatasetWriter:
         for group in ("obs", "next_obs"):
             for key, value in demo.get(group, {}).items():
                 value = np.asarray(value)
+                if key.endswith("_depth") and value.ndim == 3:
+                    value = value[..., None]  # robomimic's (T, H, W, 1)
                 big = value.ndim >= 3  # images and depth maps: chunk per step, compress if asked
                 grp.create_dataset(
                     f"{group}/{key}", data=value,
@@ -204,17 +277,23 @@ class DemoInfo:
     obs_keys: tuple[str, ...]
     next_obs_keys: tuple[str, ...]
     shapes: Mapping[str, tuple[int, ...]] = field(default_factory=dict)  # "obs/<k>" -> shape
+    # "obs/<cam>_intrinsics"-like keys the file lacks, computed from the states on read
+    derived: frozenset[str] = frozenset()
 
 
 class RobomimicDataset:
     """A validated, lazily read robomimic hdf5 file.
 
-    Opening checks the whole layout from metadata only (no bulk reads): every failure names the
-    demo and the key. Data are read per demo and per key, so memory stays bounded.
+    Opening checks the whole layout from metadata (plus a depth sample, see the module
+    docstring): every failure names the demo and the key. Data are read per demo and per key, so
+    memory stays bounded. `env`: the MJX env whose camera model computes missing camera matrices
+    (default: `gsrl_jax.data.observe.port_env` of the file's task, built on first need).
     """
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike, env=None):
         self.path = Path(path)
+        self._camera_env = env
+        self._derived_cache: dict[str, dict[str, np.ndarray]] = {}
         if not self.path.exists():
             raise DatasetError(f"{self.path}: no such file")
         try:
@@ -244,6 +323,7 @@ class RobomimicDataset:
             raise DatasetError(f"{self.path}: data.attrs['env_args'] is not JSON: {err}") from None
         if "env_name" not in self.env_args:
             raise DatasetError(f"{self.path}: env_args lacks 'env_name' (keys {sorted(self.env_args)})")
+        self.task = TASK_OF_ENV.get(self.env_args["env_name"])
         names = sorted((k for k in data.keys() if k.startswith("demo")), key=demo_sort_key)
         if not names:
             raise DatasetError(f"{self.path}: 'data' holds no demo_* groups")
@@ -253,6 +333,7 @@ class RobomimicDataset:
             info = self._validate_demo(name, data[name])
             self.demos[name] = info
             total += info.length
+        self._check_depth_sample(names[0])
         if "total" in data.attrs and int(data.attrs["total"]) != total:
             raise DatasetError(
                 f"{self.path}: data.attrs['total'] = {int(data.attrs['total'])} but the demos hold "
@@ -307,8 +388,10 @@ class RobomimicDataset:
                 if key.endswith("_image") and (len(shape) != 4 or shape[-1] != 3):
                     raise DatasetError(f"{where}/{group}/{key}: expected (T, H, W, 3), got {shape}")
                 if key.endswith("_image") and grp[group][key].dtype != np.uint8:
+                    nan = nan_report(grp[group][key][()])
                     raise DatasetError(
                         f"{where}/{group}/{key}: expected uint8, got {grp[group][key].dtype}"
+                        + (f"; it holds {nan}" if nan else "")
                     )
                 if key.endswith("_depth") and not (
                     len(shape) == 3 or (len(shape) == 4 and shape[-1] == 1)
@@ -318,7 +401,32 @@ class RobomimicDataset:
                     raise DatasetError(f"{where}/{group}/{key}: expected (T, 3, 3), got {shape}")
                 if key.endswith("_extrinsics") and shape[1:] != (4, 4):
                     raise DatasetError(f"{where}/{group}/{key}: expected (T, 4, 4), got {shape}")
-        return DemoInfo(name, length, groups["obs"], groups["next_obs"], shapes)
+        derived = set()
+        if "states" in grp and self.task is not None:
+            for group in ("obs", "next_obs"):
+                stored = set(groups[group])
+                cams = {camera_of_key(k) for k in stored if k.endswith(("_image", "_depth"))}
+                for cam in sorted(cams):
+                    keys = camera_keys(cam)
+                    for kind, size in (("intrinsics", (3, 3)), ("extrinsics", (4, 4))):
+                        if keys[kind] not in stored:
+                            derived.add(f"{group}/{keys[kind]}")
+                            shapes[f"{group}/{keys[kind]}"] = (length,) + size
+                groups[group] = tuple(sorted(stored | {k.split("/", 1)[1] for k in derived
+                                                       if k.startswith(group + "/")}))
+        return DemoInfo(name, length, groups["obs"], groups["next_obs"], shapes, frozenset(derived))
+
+    def _check_depth_sample(self, name: str) -> None:
+        """Reject depth in the wrong units or holding NaN from three frames of one demo, before
+        any learner trains on it."""
+        info = self.demos[name]
+        grp = self._file["data"][name]
+        steps = sorted({0, info.length // 2, max(info.length - 1, 0)})
+        for key in info.obs_keys:
+            if key.endswith("_depth") and info.length:
+                problem = depth_problem(grp["obs"][key][steps], steps)
+                if problem:
+                    raise DatasetError(f"{self.path}: data/{name}/obs/{key}: {problem}")
 
     # -- access ----------------------------------------------------------------------------
     @property
@@ -347,6 +455,12 @@ class RobomimicDataset:
             )
         return sorted(self.masks[filter_key], key=demo_sort_key)
 
+    def dtype(self, name: str, key: str) -> np.dtype:
+        """The dtype `read` returns for one dataset of one demo."""
+        if name in self.demos and key in self.demos[name].derived:
+            return np.dtype(np.float32)
+        return self._dataset(name, key).dtype
+
     def _dataset(self, name: str, key: str) -> h5py.Dataset:
         if name not in self.demos:
             raise DatasetError(f"{self.path}: no demo '{name}' (have {len(self.demos)} demos)")
@@ -356,7 +470,13 @@ class RobomimicDataset:
         return grp[key]
 
     def read(self, name: str, key: str, index: Any = slice(None)) -> np.ndarray:
-        """One dataset of one demo ('actions', 'obs/agentview_image', ...), optionally indexed."""
+        """One dataset of one demo ('actions', 'obs/agentview_image', ...), optionally indexed.
+
+        Depth comes back as (T, H, W); camera matrices the file lacks are computed from the
+        demo's states (module docstring). NaN in a float dataset raises, naming the step.
+        """
+        if name in self.demos and key in self.demos[name].derived:
+            return self._derived_matrices(name, key)[index]
         dset = self._dataset(name, key)
         try:
             value = dset[index]
@@ -364,7 +484,55 @@ class RobomimicDataset:
             raise DatasetError(f"{self.path}: data/{name}/{key}: unreadable ({err})") from None
         if key.endswith("_depth") and value.ndim >= 1 and dset.ndim == 4:
             value = value[..., 0]
+        if np.issubdtype(value.dtype, np.floating) and np.isnan(value).any():
+            try:  # the file's step of each row read (int, slice or index list along steps)
+                steps = np.arange(dset.shape[0])[index].reshape(-1)
+            except (IndexError, TypeError, ValueError):
+                steps = None
+            rows = value.reshape((len(steps),) + dset.shape[1:]) if steps is not None else value
+            raise DatasetError(f"{self.path}: data/{name}/{key}: holds {nan_report(rows, steps) or 'NaN'}")
         return value
+
+    def _camera_env_for_file(self):
+        if self._camera_env is None:
+            from gsrl_jax.data.observe import port_env
+
+            self._camera_env = port_env(self.task)
+        return self._camera_env
+
+    def _derived_matrices(self, name: str, key: str) -> np.ndarray:
+        """All steps of one computed camera-matrix key: obs[t] from states[t], next_obs[t] from
+        states[t + 1]. The file holds no state after the last action, so the last next_obs uses
+        the last state: exact for fixed cameras, one control step behind for an eye-in-hand
+        camera, on a transition that robomimic's done_mode 2 marks done."""
+        info = self.demos[name]
+        if name not in self._derived_cache:
+            from gsrl_jax.data.observe import cameras_from_states
+
+            cams = sorted({camera_of_key(k.split("/", 1)[1]) for k in info.derived})
+            sizes = {}
+            for cam in cams:
+                keys = camera_keys(cam)
+                shape = next((info.shapes[f"{g}/{keys[kind]}"] for kind in ("image", "depth")
+                              for g in ("obs", "next_obs") if f"{g}/{keys[kind]}" in info.shapes), None)
+                sizes[cam] = (int(shape[1]), int(shape[2]))
+            states = self.read(name, "states")
+            env = self._camera_env_for_file()
+            if states.ndim != 2 or states.shape[1] != 1 + env.mj_model.nq + env.mj_model.nv:
+                raise DatasetError(
+                    f"{self.path}: data/{name}/states: shape {states.shape}, but env_name "
+                    f"{self.env_name!r} is the port's {self.task!r} task, whose states are "
+                    f"1 + nq + nv = {1 + env.mj_model.nq + env.mj_model.nv} wide (a file of another task?)")
+            out: dict[str, np.ndarray] = {}
+            for (height, width), group_cams in _group_by_size(sizes).items():
+                try:
+                    out.update(cameras_from_states(env, states, group_cams, height, width))
+                except ValueError as err:  # a camera the task's model lacks
+                    raise DatasetError(f"{self.path}: data/{name}: cannot compute camera matrices: {err}") from None
+            self._derived_cache[name] = out
+        group, obs_key = key.split("/", 1)
+        value = self._derived_cache[name][obs_key]
+        return value if group == "obs" else np.concatenate([value[1:], value[-1:]])
 
     def attrs(self, name: str) -> dict:
         return dict(self._file["data"][name].attrs)
@@ -389,12 +557,19 @@ class RobomimicDataset:
                     digest.update(np.ascontiguousarray(self.read(name, key)).tobytes())
             for group, keys in (("obs", info.obs_keys), ("next_obs", info.next_obs_keys)):
                 for key in keys:
+                    if f"{group}/{key}" in info.derived:
+                        continue  # a function of the states hashed above and the camera model below
                     dset = self._dataset(name, f"{group}/{key}")
                     digest.update(f"{group}/{key}{dset.shape}{dset.dtype}".encode())
                     steps = dset.shape[0]
                     index = (slice(None) if dset.ndim <= 2 else
                              sorted({0, steps // 2, steps - 1}))
                     digest.update(np.ascontiguousarray(self.read(name, f"{group}/{key}", index)).tobytes())
+        if any(info.derived for info in self.demos.values()):
+            from gsrl_jax.sim.build import versions
+
+            # computed camera matrices change with the port's model
+            digest.update(json.dumps({"camera_model": self.task, **versions()}, sort_keys=True).encode())
         return digest.hexdigest()[:16]
 
     def read_demo(self, name: str, obs_keys: Sequence[str] | None = None) -> dict:
@@ -418,6 +593,28 @@ class RobomimicDataset:
         for name in self.demo_names(filter_key):
             yield name, self.read_demo(name, obs_keys)
 
+    def check_task(self, task: str) -> None:
+        """Raise naming the mismatch when this file is not of `task` (its env_name, its states'
+        width against the task model's 1 + nq + nv, its action width)."""
+        from gsrl_jax.sim import build
+
+        build.check_task(task)
+        spec = build.TASK_SPECS[task]
+        if self.env_name != spec.env_name:
+            raise DatasetError(f"{self.path}: a file of another task: env_name {self.env_name!r} "
+                               f"(task {self.task!r}), not {spec.env_name!r} of the {task!r} task")
+        model, _ = build.load_model(task)
+        width = 1 + model.nq + model.nv
+        actions = 7 * spec.num_robots
+        for info in self.demos.values():
+            states = info.shapes.get("states")
+            if states is not None and (len(states) != 2 or states[1] != width):
+                raise DatasetError(f"{self.path}: data/{info.name}/states: shape {states}, but the "
+                                   f"{task!r} model's states are 1 + nq + nv = {width} wide (a file of another task?)")
+            if info.shapes["actions"][1] != actions:
+                raise DatasetError(f"{self.path}: data/{info.name}/actions: shape {info.shapes['actions']}, "
+                                   f"but {task!r} acts with {actions} (a file of another task?)")
+
     def close(self) -> None:
         self._file.close()
 
@@ -428,8 +625,15 @@ class RobomimicDataset:
         self.close()
 
 
-def open_dataset(path: str | os.PathLike) -> RobomimicDataset:
-    return RobomimicDataset(path)
+def open_dataset(path: str | os.PathLike, env=None) -> RobomimicDataset:
+    return RobomimicDataset(path, env=env)
+
+
+def _group_by_size(sizes: Mapping[str, tuple[int, int]]) -> dict[tuple[int, int], tuple[str, ...]]:
+    out: dict[tuple[int, int], list[str]] = {}
+    for cam, size in sizes.items():
+        out.setdefault(size, []).append(cam)
+    return {k: tuple(v) for k, v in out.items()}
 
 
 def require_obs(dataset: RobomimicDataset, keys: Sequence[str], group: str = "obs") -> None:
@@ -438,7 +642,12 @@ def require_obs(dataset: RobomimicDataset, keys: Sequence[str], group: str = "ob
         available = info.obs_keys if group == "obs" else info.next_obs_keys
         for key in keys:
             if key not in available:
+                why = ""
+                if key.endswith(("_intrinsics", "_extrinsics")):
+                    why = ("; camera matrices are computed only for a camera with an image or depth "
+                           f"key, in a demo with 'states', of a file whose env_name is one of "
+                           f"{sorted(TASK_OF_ENV)} (this one: {dataset.env_name!r})")
                 raise DatasetError(
                     f"{dataset.path}: data/{info.name}: missing '{group}/{key}' "
-                    f"(has {list(available)})"
+                    f"(has {list(available)}){why}"
                 )

@@ -39,11 +39,16 @@ class SamplerConfig:
 
 
 class OfflineSampler:
+    """`task`, when given, must be the file's task (RobomimicDataset.check_task), so that a
+    file of another task with the same keys is refused rather than learned from."""
+
     def __init__(self, dataset: RobomimicDataset | str | os.PathLike, obs_keys: Sequence[str],
-                 config: SamplerConfig = SamplerConfig()):
+                 config: SamplerConfig = SamplerConfig(), task: str | None = None):
         self.dataset = dataset if isinstance(dataset, RobomimicDataset) else RobomimicDataset(dataset)
         self.obs_keys = tuple(obs_keys)
         self.config = config
+        if task is not None:
+            self.dataset.check_task(task)
         require_obs(self.dataset, self.obs_keys, "obs")
         names = self.dataset.demo_names(config.filter_key)
         if not names:
@@ -67,7 +72,7 @@ class OfflineSampler:
             shapes = self.dataset.demos[name].shapes
             for key in self.obs_keys:
                 shape = shapes[f"obs/{key}"]
-                dtype = self.dataset._dataset(name, f"obs/{key}").dtype
+                dtype = self.dataset.dtype(name, f"obs/{key}")
                 total += (length + 1) * int(np.prod(shape[1:])) * dtype.itemsize
             total += length * int(np.prod(shapes["actions"][1:])) * 4 * 3
         return total
