@@ -46,7 +46,7 @@ def probe(state, sampler, algo, key):
     mean of 100 samples, and zeros; and how far (first 3 features = eef_pos for state runs) the
     planned and sampled subgoals are from the true one."""
     import jax.numpy as jnp
-    from gsrl_jax.rl import bcq, iris
+    from gsrl_jax.rl import iris
 
     batch = sampler.sample(256)
     obs = {k: jnp.asarray(v, jnp.float32) for k, v in batch.obs.items()}
@@ -54,21 +54,27 @@ def probe(state, sampler, algo, key):
     c = state.config
     h = c.subgoal_horizon
     o0 = jax.tree.map(lambda x: x[:, 0], obs)
-    true_goal = bcq.encode_shared(state.value, jax.tree.map(lambda x: x[:, h - 1], nxt), target=True)
+    true_goal = iris.features(state, jax.tree.map(lambda x: x[:, h - 1], nxt))
     planned = iris.plan(state, o0, key)
     fdim = true_goal.shape[-1]
     from gsrl_jax.rl.vae import ConditionalVAE
     _, planner, _ = iris._nets(c, state.obs_info, state.action_dim, fdim)
-    z_now = bcq.encode_shared(state.value, o0, target=True)
+    z_now = iris.features(state, o0)
     cond = jnp.broadcast_to(z_now[:, None], (z_now.shape[0], 100, fdim))
     samples = planner.apply({"params": state.planner.params}, cond, key, method=ConditionalVAE.sample)
-    err = jnp.linalg.norm(samples[..., :3] - true_goal[:, None, :3], axis=-1)  # (B, 100)
+    if c.planner_residual:
+        samples = samples + cond
+    # subgoals live in IRIS's standardized feature space: back to metres for the distances
+    metres = ((lambda z: z * (jnp.sqrt(state.moments.var) + 1e-3) + state.moments.mean)
+              if c.standardize_features else (lambda z: z))
+    samples_m, true_m, planned_m = metres(samples), metres(true_goal), metres(planned)
+    err = jnp.linalg.norm(samples_m[..., :3] - true_m[:, None, :3], axis=-1)  # (B, 100)
     print("PROBE_SAMPLES", json.dumps({"one_sample_err_m": float(err[:, 0].mean()),
                                        "best_of_100_err_m": float(err.min(1).mean()),
                                        "median_err_m": float(jnp.median(err))}), flush=True)
     mean_goal = samples.mean(1)
     encoder, _, actor = iris._nets(c, state.obs_info, state.action_dim, fdim)
-    feats = encoder.apply({"params": state.actor.params["encoder"]}, obs)
+    feats = iris.features(state, obs)
     out = {}
     goals = {"true": true_goal, "planned": planned, "zero": jnp.zeros_like(true_goal),
              "sample": samples[:, 0], "mean": mean_goal}
@@ -78,9 +84,9 @@ def probe(state, sampler, algo, key):
                               actor.initial_carry(feats.shape[:1]))
         out[f"actor_mse_{name}"] = float(jnp.mean((pred - batch.actions) ** 2))
         out[f"actor_mse_{name}_t0"] = float(jnp.mean((pred[:, 0] - batch.actions[:, 0]) ** 2))
-    out["goal_err_eef_m"] = float(jnp.mean(jnp.linalg.norm(planned[:, :3] - true_goal[:, :3], axis=-1)))
+    out["goal_err_eef_m"] = float(jnp.mean(jnp.linalg.norm(planned_m[:, :3] - true_m[:, :3], axis=-1)))
     out["goal_err_feat_rms"] = float(jnp.sqrt(jnp.mean((planned - true_goal) ** 2)))
-    out["true_goal_move_m"] = float(jnp.mean(jnp.linalg.norm(true_goal[:, :3] - feats[:, 0, :3], axis=-1)))
+    out["true_goal_move_m"] = float(jnp.mean(jnp.linalg.norm(true_m[:, :3] - metres(feats[:, 0])[:, :3], axis=-1)))
     print("PROBE", json.dumps(out), flush=True)
 
 

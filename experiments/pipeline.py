@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gsrl_jax import evaluate, parallel
+from gsrl_jax.compile_clock import CompileClock
 from gsrl_jax.data import modalities
 from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, camera_keys, require_obs
 from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
@@ -54,10 +55,11 @@ def task_cameras(task: str) -> tuple[str, ...]:
 class Timer:
     """Seconds per stage, this process's and (after a resume) those of the earlier processes."""
 
-    def __init__(self):
+    def __init__(self, clock: CompileClock | None = None):
         self.seconds: dict[str, float] = {}
         self.t0 = time.time()
         self.previous: dict[str, float] = {}  # progress.json's record of the processes before
+        self.clock = clock  # when given, compile seconds are booked to the running stage
 
     def totals(self, running: dict[str, float] | None = None) -> dict[str, float]:
         """Every process's seconds summed per stage, `total` and the number of `processes`.
@@ -75,10 +77,14 @@ class Timer:
         class _Stage:
             def __enter__(self):
                 self.t0 = time.time()
+                if timer.clock is not None:
+                    self.outer, timer.clock.label = timer.clock.label, name
                 print(f"[run] stage {name} ...", flush=True)
 
             def __exit__(self, *exc):
                 timer.seconds[name] = timer.seconds.get(name, 0.0) + time.time() - self.t0
+                if timer.clock is not None:
+                    timer.clock.label = self.outer
 
         return _Stage()
 
@@ -105,7 +111,7 @@ class StaleRunError(RuntimeError):
 SCHEDULE_FIELDS = ("learner_steps", "eval_every", "checkpoint_every", "video_envs")
 # Preset fields the Gaussian encoder (and its multi-view data) depends on.
 ENCODER_FIELDS = ("multiview_states", "multiview_arc_views", "encoder_image_size", "encoder_depth_steps",
-                  "encoder_render_steps", "encoder_raster_capacity", "num_gaussians")
+                  "encoder_render_steps", "encoder_raster_capacity", "num_gaussians", "real_depth")
 
 
 def fingerprint(value) -> str:
@@ -161,6 +167,7 @@ def ensure_dataset(args, preset: Preset, size: int) -> Path:
     if args.dataset is not None:
         with RobomimicDataset(args.dataset) as ds:  # validates layout; DatasetError names the problem
             require_obs(ds, [camera_keys(c)["image"] for c in task_cameras(args.task)], "obs")
+            ds.check_task(args.task)
         return args.dataset
     from gsrl_jax.data.generate import GenerateConfig, generate
     from gsrl_jax.sim.render import RENDER_VERSION
@@ -204,7 +211,7 @@ def ensure_encoder(args, preset: Preset, dataset: Path, size: int):
     config = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi,
                            num_gaussians=preset.num_gaussians)
     train = TrainConfig(stage1_steps=preset.encoder_depth_steps, stage2_steps=preset.encoder_render_steps,
-                        seed=args.seed, eval_every=max(preset.encoder_render_steps // 4, 1),
+                        seed=args.seed, real_depth=preset.real_depth, eval_every=max(preset.encoder_render_steps // 4, 1),
                         ckpt_every=max(preset.encoder_render_steps // 4, 1),
                         raster=RasterConfig(capacity=preset.encoder_raster_capacity))
     params, curve = train_encoder(train_data, config, train, root, heldout)
@@ -220,7 +227,7 @@ def params_fingerprint(params) -> str:
     return digest.hexdigest()[:16]
 
 
-def encode_dataset(dataset: Path, out: Path, task: str, encode_fn, num_gaussians: int, seed: int,
+def encode_dataset(dataset: Path, out: Path, mod: modalities.ModalityConfig, encode_fn, seed: int,
                    chunk: int = 16, encoder_id: str = "") -> Path:
     """A copy of `dataset` whose observations are the frozen encoder's Gaussians (N, 14).
 
@@ -228,14 +235,11 @@ def encode_dataset(dataset: Path, out: Path, task: str, encode_fn, num_gaussians
     here (rather than inside every gradient step) is exact and makes training as cheap as for
     point clouds. Evaluation runs the encoder live, inside the rollout's jit. An existing `out`
     is reused only if it was made from the same dataset, encoder (`encoder_id`), Gaussian
-    count and workspace crop; otherwise it is encoded again.
+    count, workspace crop and depth source; otherwise it is encoded again.
     """
-    mod = modalities.ModalityConfig(modality="gaussians", camera_names=task_cameras(task),
-                                    proprio_keys=modalities.proprio_keys_for(task), num_points=num_gaussians,
-                                    workspace=modalities.WORKSPACES[task])
     crop = [list(mod.workspace.low), list(mod.workspace.high)] if mod.crop_gaussians else None
-    made_from = {"source": dataset_fingerprint(dataset), "encoder_id": encoder_id, "num_gaussians": num_gaussians,
-                 "seed": seed, "cropped_to": crop}
+    made_from = {"source": dataset_fingerprint(dataset), "encoder_id": encoder_id, "num_gaussians": mod.num_points,
+                 "seed": seed, "cropped_to": crop, "real_depth": mod.real_depth}
     if out.exists():
         import h5py
 
@@ -371,7 +375,8 @@ def modality_config(modality: str, task: str, cameras: tuple, preset: Preset) ->
     return modalities.ModalityConfig(
         modality=modality, camera_names=cameras, proprio_keys=modalities.proprio_keys_for(task),
         num_points=preset.num_points if modality == "points" else preset.num_gaussians,
-        voxel_resolution=preset.voxel_resolution, workspace=modalities.WORKSPACES[task])
+        voxel_resolution=preset.voxel_resolution, workspace=modalities.WORKSPACES[task],
+        real_depth=preset.real_depth and modality == "gaussians")
 
 
 def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn, workdir: Path, timer: Timer,
@@ -389,8 +394,9 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     batch_size = preset.voxel_batch_size if args.modality == "voxels" else preset.batch_size
     if args.modality == "gaussians":
         train_keys = tuple(mod_config.proprio_keys) + ("gaussians",)
-        dataset = encode_dataset(dataset, workdir / "encoded_dataset.hdf5", args.task, encode_fn,
-                                 preset.num_gaussians, args.seed, encoder_id=encoder_id)
+        with timer.stage("encode_dataset"):
+            dataset = encode_dataset(dataset, workdir / "encoded_dataset.hdf5", mod_config, encode_fn,
+                                     args.seed, encoder_id=encoder_id)
         train_transform = select_keys(train_keys)
     else:
         train_keys, train_transform = modalities.required_obs_keys(mod_config), transform
@@ -426,7 +432,8 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
             timer.previous = progress.get("timings_s", {})
             print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
 
-    observer = make_observer(env, cams, size, size, depth=args.modality in ("points", "voxels"))
+    observer = make_observer(env, cams, size, size, depth=bool(set(modalities.required_obs_keys(mod_config))
+                                                                & {camera_keys(c)["depth"] for c in cams}))
 
     def observe(env_state, k):
         return transform(observer(env.flat_state(env_state)), k)
@@ -466,6 +473,8 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     writer = None
     bar = tqdm(total=preset.learner_steps, initial=start, desc=f"{args.algo}/{args.modality}", unit="step")
     t_train = time.time()
+    if timer.clock is not None:
+        timer.clock.label = "learner"
 
     def learner_seconds():  # this process's training loop so far, on top of earlier calls
         return timer.seconds.get("learner_train", 0.0) + time.time() - t_train
@@ -546,7 +555,11 @@ def run(args: argparse.Namespace) -> int:
             print(f"[run] already complete: best success {100 * previous['best_success_rate']:.1f}% "
                   f"-> {done} (delete it to rerun)", flush=True)
             return 0
-    timer = Timer()
+    with CompileClock() as clock:
+        return _run(args, preset, workdir, Timer(clock))
+
+
+def _run(args, preset: Preset, workdir: Path, timer: Timer) -> int:
     size = obs_image_size(args.modality, preset)
     with timer.stage("dataset"):
         dataset = ensure_dataset(args, preset, size)
@@ -573,6 +586,8 @@ def run(args: argparse.Namespace) -> int:
         "versions": versions(),
         # summed over the processes of a resumed run (each process's stages up to its last checkpoint)
         "timings_s": timer.totals(),
+        # this process's compiles (tracing, lowering, backend), by stage and by jitted function
+        "compile_s": {"per_stage": timer.clock.per_label(), "top_functions": timer.clock.top_functions()},
         "artifacts": {"video": info["video"], "curve": str(workdir / "learning_curve.png"),
                       "metrics_csv": str(workdir / "metrics.csv"), "tensorboard": str(workdir / "tb")},
     }

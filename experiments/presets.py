@@ -29,6 +29,9 @@ class Preset:
     # overflows drops the farther ones and blurs the render (encoder.train.warn_if_tiles_overflowed)
     encoder_raster_capacity: int
     num_gaussians: int  # Gaussians fed to the policy (paper Table II: 2048 / 4096 / 8192)
+    # Paper Table IV "real depth" ablation: the encoder trains and acts on the cameras' true
+    # depth instead of its predicted depth. Every preset keeps the paper's method (False).
+    real_depth: bool
     num_points: int  # point-cloud modality size (same as the Gaussians)
     voxel_resolution: int  # voxel modality grid side (paper Sec. V-A: 64)
     # learner (robomimic image protocol: 600 epochs x 500 steps, batch 100; voxels 32)
@@ -66,6 +69,7 @@ GPU = Preset(
     # sources; 2048 overflowed none in 300 steps (BENCHMARKS, "Encoder training at 128x128")
     encoder_raster_capacity=2048,
     num_gaussians=8192,  # paper Table II largest (Table I setting)
+    real_depth=False,
     num_points=8192,
     voxel_resolution=64,  # paper Sec. V-A: 64^3
     learner_steps=300_000,  # robomimic: 600 epochs x 500 gradient steps
@@ -94,6 +98,7 @@ CPU = Preset(
     encoder_render_steps=150,
     encoder_raster_capacity=1024,  # RasterConfig's default; 32 px sources hold 2048 Gaussians
     num_gaussians=512,
+    real_depth=False,
     num_points=512,
     # 64^3 made IRIS take 43 s per step on 2 cores (its actor, planner and value nets each
     # encode batch x sequence grids), 11 h for the preset's 1000 steps; 16^3 has 64x fewer
@@ -114,15 +119,47 @@ CPU = Preset(
     checkpoint_every=250,
 )
 
+# One H100, empty caches, <= 9 minutes wall for a whole Lift cell: the paper's data, cameras,
+# algorithms and evaluation protocol, with the sizes that set the cost cut to fit (each says
+# why). `gpu` stays the paper's protocol.
+GPU_FAST = dataclasses.replace(
+    GPU,
+    name="gpu_fast",
+    num_demos=200,  # paper Sec. V: 200 demos per task
+    demo_batch_size=128,  # two batches cover 200 demos at the experts' >= 95% Lift success
+    demo_horizon=150,  # scripted Lift experts succeed in 38-100 control steps (BENCHMARKS, experts)
+    image_size=84,  # robomimic image observations
+    multiview_states=200,
+    multiview_arc_views=6,
+    # 64 px: the encoder's convolutions need multiples of 16, and 2 x 64^2 pixels hold the 4096
+    # policy Gaussians below; the paper trains at 128
+    encoder_image_size=64,
+    encoder_depth_steps=1500,  # our choice for the budget; the paper: 10k + 15k
+    encoder_render_steps=1500,
+    encoder_raster_capacity=1024,  # two 64^2 sources: 8192 Gaussians over 16 tiles
+    num_gaussians=4096,  # paper Table II middle row
+    num_points=4096,
+    voxel_resolution=32,  # our choice for the budget; the paper: 64^3
+    learner_steps=6000,
+    eval_every=2000,
+    learner_lr_floor=1e-3,  # a few thousand steps need the cpu preset's rates (measured there)
+    planner_kl_weight=1.0,  # the cpu preset's setting for short runs (measured there)
+    num_rollouts=50,  # robomimic
+    horizon=400,  # robomimic's Lift horizon
+    video_envs=4,
+    checkpoint_every=2000,
+)
+
 # The test suite's smoke test: every stage runs, nothing is expected to learn.
 TINY = dataclasses.replace(
-    CPU, name="tiny", num_demos=2, demo_batch_size=2, image_size=16, multiview_states=4, multiview_arc_views=1,
+    CPU, name="tiny", num_demos=2, demo_batch_size=2, image_size=16, multiview_states=4,
+    multiview_arc_views=2,  # stage 2 needs 3 global views: a target and two sources
     encoder_image_size=16, encoder_depth_steps=2, encoder_render_steps=2, num_gaussians=64,
     num_points=64, voxel_resolution=8, learner_steps=4, eval_every=2, batch_size=4, voxel_batch_size=2,
     num_rollouts=2, horizon=3, video_envs=1, checkpoint_every=2,
 )
 
-PRESETS = {"cpu": CPU, "gpu": GPU, "tiny": TINY}
+PRESETS = {"cpu": CPU, "gpu": GPU, "gpu_fast": GPU_FAST, "tiny": TINY}
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:

@@ -23,7 +23,7 @@ import gsrl_jax  # noqa: E402  (sets XLA flags before jax starts)
 TASKS = ("lift", "can", "square", "transport")
 ALGOS = ("bcq", "iql", "iris")
 MODALITIES = ("image", "points", "voxels", "gaussians")
-PRESETS = ("cpu", "gpu", "tiny")
+PRESETS = ("cpu", "gpu", "gpu_fast", "tiny")
 
 # The module each stage needs, in the order the stages run.
 STAGE_MODULES = (

@@ -39,6 +39,7 @@ def _tiny_dataset(path: Path, shade: int) -> Path:
                 obs[keys["image"]] = np.full((3, SIZE, SIZE, 3), shade, np.uint8)
                 obs[keys["intrinsics"]] = np.tile(np.eye(3, dtype=np.float32), (3, 1, 1))
                 obs[keys["extrinsics"]] = np.tile(np.eye(4, dtype=np.float32), (3, 1, 1))
+                obs[keys["depth"]] = np.full((3, SIZE, SIZE), 0.5 + shade / 1000, np.float32)
             writer.add_demo({"states": rng.normal(size=(3, 5)), "actions": rng.uniform(-1, 1, (3, 7)),
                              "rewards": np.zeros(3), "dones": np.array([0, 0, 1]),
                              "obs": obs, "next_obs": obs})
@@ -46,10 +47,11 @@ def _tiny_dataset(path: Path, shade: int) -> Path:
 
 
 def _toy_encoder(offset: float):
-    """(V, H, W, 3) images -> N Gaussians whose colours are the mean image value + offset."""
-    def encode(images, cameras):
+    """(V, H, W, 3) images -> N Gaussians whose colours are the mean image value + offset, plus
+    the mean depth when it is given (the real-depth variant)."""
+    def encode(images, cameras, depths=None):
         del cameras
-        level = jnp.mean(images) + offset
+        level = jnp.mean(images) + offset + (0.0 if depths is None else jnp.mean(depths))
         return Gaussians(means=jnp.tile(jnp.array([0.0, 0.0, 1.0]), (N, 1)), quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (N, 1)),
                          scales=jnp.ones((N, 3)), colors=jnp.full((N, 3), level), opacities=jnp.ones((N, 1)))
     return encode
@@ -60,22 +62,30 @@ def _colors(path: Path) -> np.ndarray:
         return ds.read("demo_0", "obs/gaussians")[..., 10:13]
 
 
+MOD = pipeline.modality_config("gaussians", "lift", pipeline.task_cameras("lift"),
+                               dataclasses.replace(CPU, num_gaussians=N))
+
+
 def test_encoded_dataset_follows_its_source_and_encoder(tmp_path):
     a, b = _tiny_dataset(tmp_path / "a.hdf5", 40), _tiny_dataset(tmp_path / "b.hdf5", 200)
     out = tmp_path / "run" / "encoded.hdf5"
     out.parent.mkdir()
-    pipeline.encode_dataset(a, out, "lift", _toy_encoder(0.0), N, 0, chunk=4, encoder_id="enc0")
+    pipeline.encode_dataset(a, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
     first = _colors(out)
     np.testing.assert_allclose(first, 40 / 255, rtol=1e-5)
     stamp = out.stat().st_mtime_ns
-    pipeline.encode_dataset(a, out, "lift", _toy_encoder(0.0), N, 0, chunk=4, encoder_id="enc0")
+    pipeline.encode_dataset(a, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
     assert out.stat().st_mtime_ns == stamp  # same inputs: reused, nothing recomputed
     # another source dataset into the same run folder: its own Gaussians, not the cached ones
-    pipeline.encode_dataset(b, out, "lift", _toy_encoder(0.0), N, 0, chunk=4, encoder_id="enc0")
+    pipeline.encode_dataset(b, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
     np.testing.assert_allclose(_colors(out), 200 / 255, rtol=1e-5)
     # a retrained encoder (another fingerprint) re-encodes too
-    pipeline.encode_dataset(b, out, "lift", _toy_encoder(0.5), N, 0, chunk=4, encoder_id="enc1")
+    pipeline.encode_dataset(b, out, MOD, _toy_encoder(0.5), 0, chunk=4, encoder_id="enc1")
     np.testing.assert_allclose(_colors(out), 200 / 255 + 0.5, rtol=1e-5)
+    # the real-depth variant (paper Table IV) re-encodes, and its encoder gets the depth maps
+    real = dataclasses.replace(MOD, real_depth=True)
+    pipeline.encode_dataset(b, out, real, _toy_encoder(0.5), 0, chunk=4, encoder_id="enc1")
+    np.testing.assert_allclose(_colors(out), 200 / 255 + 0.5 + 0.7, rtol=1e-5)
 
 
 def test_params_fingerprint_tells_encoders_apart():
@@ -123,9 +133,9 @@ def test_caches_follow_dataset_content_not_its_path(tmp_path):
     assert pipeline.encoder_dir(args, CPU, moved, 32) == pipeline.encoder_dir(args, CPU, data, 32)
     assert pipeline.run_key(_args(tmp_path, moved), CPU) == pipeline.run_key(_args(tmp_path, data), CPU)
     out = tmp_path / "encoded.hdf5"
-    pipeline.encode_dataset(data, out, "lift", _toy_encoder(0.0), N, 0, chunk=4, encoder_id="enc0")
+    pipeline.encode_dataset(data, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
     stamp = out.stat().st_mtime_ns
-    pipeline.encode_dataset(moved, out, "lift", _toy_encoder(0.0), N, 0, chunk=4, encoder_id="enc0")
+    pipeline.encode_dataset(moved, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
     assert out.stat().st_mtime_ns == stamp
     with h5py.File(moved, "r+") as f:
         f["data/demo_1/states"][2, 0] += 1e-3

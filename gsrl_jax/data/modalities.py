@@ -63,6 +63,9 @@ class ModalityConfig:
     # The paper does not say; uncropped, a quarter of Lift's Gaussians are floor, walls and the
     # robot base, and fewer samples land on the cube (seed-1 cpu data: 10-18 of 512 within 3.5 cm).
     crop_gaussians: bool = True
+    # Paper Table IV "real depth": the encoder places its Gaussians at the cameras' true depth
+    # instead of its predicted depth (needs depth observations). An ablation, off by default.
+    real_depth: bool = False
 
     def __post_init__(self):
         if self.modality not in MODALITIES:
@@ -208,12 +211,19 @@ def gaussian_features(obs: Mapping[str, Any], key: jax.Array, config: ModalityCo
     `encode_fn(images (V, H, W, 3) float32 in [0, 1], cameras: Camera with V leading) ->
     Gaussians (M leading)` is the user's closure over frozen parameters, e.g.
     `functools.partial(gsrl_jax.encoder.model.encode, params)`; only it knows the encoder.
+    With `config.real_depth` it is called with `depths=` (V, H, W) metres as well.
     Gaussians with zero opacity are treated as empty slots, and with `config.crop_gaussians`
     so are those outside the workspace box; with none left the rows are zeros.
     """
     images = jnp.stack([jnp.asarray(_require(obs, camera_keys(c)["image"]))
                         for c in config.camera_names]).astype(jnp.float32) / 255.0
-    gaussians = encode_fn(images, cameras_from_obs(obs, config.camera_names))
+    cameras = cameras_from_obs(obs, config.camera_names)
+    if config.real_depth:
+        depths = jnp.stack([jnp.asarray(_require(obs, camera_keys(c)["depth"]), jnp.float32).reshape(images.shape[1:3])
+                            for c in config.camera_names])
+        gaussians = encode_fn(images, cameras, depths=depths)
+    else:
+        gaussians = encode_fn(images, cameras)
     features = gaussians.features().reshape(-1, 14)
     mask = features[:, -1] > 0.0
     if config.crop_gaussians:
@@ -251,6 +261,6 @@ def required_obs_keys(config: ModalityConfig) -> tuple[str, ...]:
         keys.append(ck["image"])
         if config.modality != "image":
             keys += [ck["intrinsics"], ck["extrinsics"]]
-        if config.modality in ("points", "voxels"):
+        if config.modality in ("points", "voxels") or (config.modality == "gaussians" and config.real_depth):
             keys.append(ck["depth"])
     return tuple(keys)

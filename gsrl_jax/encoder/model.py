@@ -62,7 +62,8 @@ class EncoderConfig:
     #     (knn.window_certificate), checked by a counting pass over all N for the rest, and
     #     redone by arg-min passes where wrong: top_k's result.
     #   "auto" (default): "pixel_window_exact" where the kept Gaussians form a pixel grid
-    #     (V*H*W / num_gaussians divides W; model.gaussian_grid), else "top_k". Both exact; on
+    #     (V*H*W / num_gaussians divides W; model.gaussian_grid) that holds the window
+    #     (window_fits), else "top_k". Both exact; on
     #     an H200 at 2 x 128 x 128 -> 8192 the window KNN took 0.36 ms per cloud against top_k's
     #     5.3 (BENCHMARKS, session 9).
     # The exact methods match top_k up to float32 rounding of near-equal distances (XLA sums
@@ -166,7 +167,7 @@ class GaussianEncoderNet(nn.Module):
             return flat, jnp.zeros((), flat.means.dtype)
         candidates = certify = None
         if c.knn_method in ("pixel_window", "pixel_window_exact") or (
-                c.knn_method == "auto" and grid_divides(v, h, w, n)):
+                c.knn_method == "auto" and window_fits(v, h, w, n, c.knn_window)):
             grid, col_stride = gaussian_grid(v, h, w, n)
             means = jax.lax.stop_gradient(flat.means)
             candidates = pixel_window_candidates(means, cameras, grid, col_stride, c.knn_window)
@@ -218,6 +219,15 @@ def grid_divides(views: int, height: int, width: int, n: int) -> bool:
     """Whether the n kept Gaussians form gaussian_grid's (V, H, W / s) pixel grid."""
     total = views * height * width
     return total % n == 0 and width % (total // n) == 0
+
+
+def window_fits(views: int, height: int, width: int, n: int, half_window: tuple[int, int]) -> bool:
+    """Whether "auto" can take the pixel-window KNN: the kept Gaussians form a grid (grid_divides)
+    with room for a (2 * rows + 1, 2 * cols + 1) window; small images (16 px) have none."""
+    if not grid_divides(views, height, width, n):
+        return False
+    (_, rows, cols), _ = gaussian_grid(views, height, width, n)
+    return rows >= 2 * half_window[0] + 1 and cols >= 2 * half_window[1] + 1
 
 
 def gaussian_grid(views: int, height: int, width: int, n: int) -> tuple[tuple[int, int, int], int]:

@@ -6,17 +6,19 @@ goal-conditioned BC-RNN.
 - Actor: BC-RNN (LSTM 2x400, then MLP) on [obs features, subgoal], trained by MSE on the data's
   actions with the subgoal g = s_{t+H} of the sequence (robomimic "separate" mode).
 - Acting: every 10 steps draw 100 subgoals from the cVAE, keep the one whose BCQ value
-  max_j Q(g, a_j) is highest; the LSTM state is reset every 10 steps (robomimic RNN horizon).
+  max_j Q_1(g, a_j) is highest (robomimic's ValuePlanner, online critic); the LSTM state is reset
+  every 10 steps (robomimic RNN horizon).
 
 Subgoal space (our decision; robomimic only ran IRIS on low-dimensional states, where the subgoal
-is the raw future observation): the subgoal is the FEATURE VECTOR of the value BCQ's observation
-encoder, z(s) = [proprio, modality features]. The value BCQ therefore shares one encoder between its
-critics and action VAE (`share_encoder=True`, trained by its TD loss), and subgoals are read
-through its slowly moving TARGET encoder (Polyak tau), in evaluation mode (centre crop), so that
-the cVAE's targets do not chase a fast-moving encoder. The same target-encoder features condition
-the cVAE, give the actor's training subgoal z(s_{t+H}), and are scored by the target critics.
-For "low_dim"/"object" runs the encoder is the identity concatenation, so this is exactly
-robomimic's IRIS on raw states. The actor has its own encoder for its observation input.
+is the raw future observation): the subgoal is the FEATURE VECTOR z(s) = [proprio, modality
+features] of IRIS's one observation encoder, the actor's. The actor's behaviour-cloning loss is
+the only loss that trains it: it is dense and says where the object is, while the value's TD
+loss on a sparse reward says little in a few thousand steps. The planner and the value read the
+same features through `stop_gradient`; the value BCQ therefore runs on features (an identity
+encoder). Each update encodes every observation it reads once, in one batched call: the actor's
+sequence, the first transition's next observation and the subgoal observation. For
+"low_dim"/"object" runs the encoder is the identity concatenation, so this is exactly robomimic's
+IRIS on raw states.
 
 Batches are sequences (B, T, ...) with T >= H: the planner uses (s_0, s_H), the value BCQ the
 transitions at t = 0, the actor the whole sequence.
@@ -36,6 +38,7 @@ from flax.training.train_state import TrainState
 from gsrl_jax.nets.mlp import MLP
 from gsrl_jax.nets.obs_encoder import EncoderConfig
 from gsrl_jax.rl import bcq, common
+from gsrl_jax.rl import moments as moments_lib
 from gsrl_jax.rl.vae import ConditionalVAE, VAEConfig
 from gsrl_jax.types import Batch
 
@@ -52,13 +55,26 @@ class Config:
         gmm_modes=10,
     )
     planner_lr: float = 1e-3  # paper: planner lr 1e-3
-    value: bcq.Config = bcq.Config(share_encoder=True)  # the subgoal space needs one encoder
+    # The cVAE models the subgoal's offset z(s_H) - z(s_0) rather than z(s_H) itself. Most
+    # features barely move in H steps (quaternions, a resting cube), so the absolute target
+    # spends its reconstruction loss re-encoding the present; the offset leaves only the motion.
+    # On Lift state (10 demos, 1000 steps) an absolute planner's samples were 5.6 cm from the
+    # true subgoal, as far as the 5.9 cm the hand actually moves (BENCHMARKS, "IRIS's planner").
+    planner_residual: bool = True
+    # IRIS's networks see the encoder's features standardized by running moments (moments.py):
+    # raw, the subgoal's centimetre-scale motion sits beside the cVAE's unit-variance latent, and
+    # the decoder learned it ~6x slower (Lift state, 1000 steps: 5.8 cm against 1.0 cm from the
+    # true subgoal; BENCHMARKS, "IRIS's planner"). robomimic's low-dim runs feed raw observations.
+    standardize_features: bool = True
+    feature_momentum: float = 0.01  # the moments' EMA weight once past the first 100 updates
+    # scores subgoal features; its own encoder is the identity on them (so `encoder` is unused)
+    value: bcq.Config = bcq.Config(share_encoder=True)
     actor_lr: float = 1e-4  # bc_config optim_params.policy
     rnn_hidden: int = 400  # bc_config rnn.hidden_dim
     rnn_layers: int = 2  # bc_config rnn.num_layers
     rnn_horizon: int = 10  # bc_config rnn.horizon (LSTM state reset at rollout)
     actor_dims: tuple[int, ...] = (1024, 1024)  # bc_config actor_layer_dims (after the RNN)
-    encoder: EncoderConfig = EncoderConfig()  # the actor's own observation encoder
+    encoder: EncoderConfig = EncoderConfig()  # IRIS's observation encoder (actor-trained; the subgoal space)
 
 
 class RNNActor(nn.Module):
@@ -84,15 +100,20 @@ class RNNActor(nn.Module):
         return tuple((zeros, zeros) for _ in range(self.layers))
 
 
+FEATURES_KEY = "low_dim"  # the value BCQ's observation: subgoal features, passed through unencoded
+
+
 @struct.dataclass
 class State:
-    value: bcq.State
+    value: bcq.State  # BCQ over subgoal features {FEATURES_KEY: (F,)}
     planner: TrainState  # cVAE over subgoal features
-    actor: TrainState  # {"encoder", "head"}
+    actor: TrainState  # {"encoder", "head"}; the encoder defines the subgoal space
+    moments: moments_lib.Moments  # of the encoder's raw features (standardize_features)
     rng: jax.Array
     config: Config = struct.field(pytree_node=False)
     obs_info: common.ObsInfo = struct.field(pytree_node=False)
     action_dim: int = struct.field(pytree_node=False)
+    feature_dim: int = struct.field(pytree_node=False)
 
 
 @struct.dataclass
@@ -109,30 +130,32 @@ def _nets(c: Config, obs_info: common.ObsInfo, action_dim: int, feature_dim: int
             RNNActor(action_dim, c.rnn_hidden, c.rnn_layers, tuple(c.actor_dims)))
 
 
-def _feature_dim(value: bcq.State) -> int:
-    return int(bcq.encode_shared(value, value.obs_info.example()).shape[-1])
+def _value_obs(features: jax.Array) -> dict:
+    return {FEATURES_KEY: features}
 
 
 def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -> State:
     if not config.value.share_encoder:
-        raise ValueError("IRIS's value BCQ must use share_encoder=True (subgoals are its features)")
+        raise ValueError("IRIS's value BCQ must use share_encoder=True (it scores subgoal features)")
     if config.subgoal_horizon < 1:
         raise ValueError(f"subgoal_horizon must be >= 1, got {config.subgoal_horizon}")
     k_value, k_plan, k_enc, k_actor, rng = jax.random.split(key, 5)
-    value = bcq.init(k_value, obs_spec, action_dim, config.value)
-    obs_info = value.obs_info
-    fdim = _feature_dim(value)
-    encoder, planner, actor = _nets(config, obs_info, action_dim, fdim)
+    obs_info = common.ObsInfo.from_spec(obs_spec)
+    encoder = obs_info.encoder(config.encoder)
+    enc_params = common.init_encoder(encoder, k_enc, obs_info, None)
+    feats = encoder.apply({"params": enc_params}, obs_info.example((1, 1)))  # (1, 1, F)
+    fdim = int(feats.shape[-1])
+    value = bcq.init(k_value, _value_obs(jax.ShapeDtypeStruct((fdim,), jnp.float32)), action_dim, config.value)
+    _, planner, actor = _nets(config, obs_info, action_dim, fdim)
     z = jnp.zeros((1, fdim))
     planner_params = common.init_head(planner, k_plan, z, z, k_plan)
-    enc_params = common.init_encoder(encoder, k_enc, obs_info, None)
-    feats = encoder.apply({"params": enc_params}, obs_info.example((1, 1)))
     x = jnp.concatenate([feats, jnp.zeros((1, 1, fdim))], -1)
     head = common.init_head(actor, k_actor, x, actor.initial_carry((1,)))
     return State(
         value=value, planner=common.make_train_state(planner_params, config.planner_lr),
         actor=common.make_train_state({"encoder": enc_params, "head": head}, config.actor_lr),
-        rng=rng, config=config, obs_info=obs_info, action_dim=action_dim,
+        moments=moments_lib.init(fdim), rng=rng, config=config, obs_info=obs_info, action_dim=action_dim,
+        feature_dim=fdim,
     )
 
 
@@ -146,112 +169,135 @@ def _update(state: State, batch: Batch):
     if batch.actions.ndim != 3 or batch.actions.shape[1] < h:
         raise ValueError(f"IRIS needs sequence batches (B, T >= {h}, A), got actions {batch.actions.shape}")
     rng, k_plan, k_actor = jax.random.split(state.rng, 3)
-    fdim = _feature_dim(state.value)
+    fdim = state.feature_dim
     encoder, planner, actor = _nets(c, state.obs_info, state.action_dim, fdim)
+    seq = batch.actions.shape[1]
+    # Every observation this update reads, in one (B, T + 2) batch: the sequence, s_1 (the
+    # value's next observation) and s_H (the subgoal).
+    every_obs = jax.tree.map(lambda o, n: jnp.concatenate([o, n[:, :1], n[:, h - 1:h]], axis=1),
+                             batch.obs, batch.next_obs)
+    actions = batch.actions.astype(jnp.float32)
 
-    # Value: BCQ on the first transition of every sequence.
-    first = Batch(_at(batch.obs, 0), batch.actions[:, 0], batch.rewards[:, 0], _at(batch.next_obs, 0),
+    # Actor: goal-conditioned BC-RNN over the sequence, goal z(s_H) at every step.
+    def actor_loss(params):
+        raw = common.encode(encoder, params["encoder"], every_obs, True, k_actor, None)  # (B, T + 2, F)
+        feats = _standardize(state, raw)
+        goal = jax.lax.stop_gradient(feats[:, seq + 1])
+        goal = jnp.broadcast_to(goal[:, None, :], (feats.shape[0], seq, fdim))
+        pred, _ = actor.apply({"params": params["head"]}, jnp.concatenate([feats[:, :seq], goal], -1),
+                              actor.initial_carry(feats.shape[:1]))
+        return jnp.mean((pred - actions) ** 2), (feats, raw)
+
+    (loss_actor, (feats, raw)), grads = jax.value_and_grad(actor_loss, has_aux=True)(state.actor.params)
+    actor_state = state.actor.apply_gradients(grads=grads)
+    moments = moments_lib.update(state.moments, raw, c.feature_momentum)
+    feats = jax.lax.stop_gradient(feats)
+    z_now, z_next, z_goal = feats[:, 0], feats[:, seq], feats[:, seq + 1]
+
+    # Value: BCQ on the first transition of every sequence, in feature space.
+    first = Batch(_value_obs(z_now), batch.actions[:, 0], batch.rewards[:, 0], _value_obs(z_next),
                   batch.dones[:, 0])
     value_state, value_metrics = bcq._update(state.value, first)
 
-    # Planner: p(z(s_H) | z(s_0)) in the value's target-encoder space.
-    z_now = bcq.encode_shared(state.value, _at(batch.obs, 0), target=True)
-    z_goal = bcq.encode_shared(state.value, _at(batch.next_obs, h - 1), target=True)
-    z_now, z_goal = jax.lax.stop_gradient(z_now), jax.lax.stop_gradient(z_goal)
-
+    # Planner: p(z(s_H) | z(s_0)).
     def planner_loss(params):
-        loss, recon, kl = planner.apply({"params": params}, z_goal, z_now, k_plan)
+        target = z_goal - z_now if c.planner_residual else z_goal
+        loss, recon, kl = planner.apply({"params": params}, target, z_now, k_plan)
         return loss, (recon, kl)
 
     (loss_plan, (recon, kl)), grads = jax.value_and_grad(planner_loss, has_aux=True)(state.planner.params)
     planner_state = state.planner.apply_gradients(grads=grads)
 
-    # Actor: goal-conditioned BC-RNN over the sequence, goal z(s_H) at every step.
-    actions = batch.actions.astype(jnp.float32)
-
-    def actor_loss(params):
-        feats = common.encode(encoder, params["encoder"], batch.obs, True, k_actor, None)  # (B, T, F)
-        goal = jnp.broadcast_to(z_goal[:, None, :], feats.shape[:2] + (fdim,))
-        pred, _ = actor.apply({"params": params["head"]}, jnp.concatenate([feats, goal], -1),
-                              actor.initial_carry(feats.shape[:1]))
-        return jnp.mean((pred - actions) ** 2)
-
-    loss_actor, grads = jax.value_and_grad(actor_loss)(state.actor.params)
-    actor_state = state.actor.apply_gradients(grads=grads)
-
     metrics = {f"value/{k}": v for k, v in value_metrics.items()}
     metrics.update({"planner/loss": loss_plan, "planner/recon": recon, "planner/kl": kl,
                     "actor/loss": loss_actor})
-    return state.replace(value=value_state, planner=planner_state, actor=actor_state, rng=rng), metrics
+    new = state.replace(value=value_state, planner=planner_state, actor=actor_state, moments=moments, rng=rng)
+    return new, metrics
 
 
 update = jax.jit(_update)
 
 
-def plan(state: State, obs, key: jax.Array) -> jax.Array:
-    """Best of `num_subgoal_samples` cVAE subgoals by BCQ value, for a batch of obs -> (B, F)."""
+def _standardize(state: State, raw: jax.Array) -> jax.Array:
+    if not state.config.standardize_features:
+        return raw
+    return moments_lib.standardize(state.moments, raw)
+
+
+def features(state: State, obs) -> jax.Array:
+    """Evaluation-mode features z(s) of IRIS's encoder (the subgoal space), (..., F)."""
+    encoder, _, _ = _nets(state.config, state.obs_info, state.action_dim, state.feature_dim)
+    raw = common.encode(encoder, state.actor.params["encoder"], obs, False, jax.random.PRNGKey(0), None)
+    return _standardize(state, raw)
+
+
+def plan_from_features(state: State, z_now: jax.Array, key: jax.Array) -> jax.Array:
+    """Best of `num_subgoal_samples` cVAE subgoals by BCQ value, for features (B, F) -> (B, F)."""
     c = state.config
-    fdim = _feature_dim(state.value)
+    fdim = state.feature_dim
     _, planner, _ = _nets(c, state.obs_info, state.action_dim, fdim)
     k_goal, k_value = jax.random.split(key)
-    z_now = bcq.encode_shared(state.value, obs, target=True)  # (B, F)
     cond = jnp.broadcast_to(z_now[:, None, :], z_now.shape[:1] + (c.num_subgoal_samples, fdim))
     goals = planner.apply({"params": state.planner.params}, cond, k_goal, method=ConditionalVAE.sample)
-    values = bcq.value_of_features(state.value, goals, k_value, target=True)  # (B, S)
+    if c.planner_residual:
+        goals = goals + cond
+    values = bcq.value_of_features(state.value, goals, k_value)  # (B, S)
     best = jnp.argmax(values, axis=-1)
     return jnp.take_along_axis(goals, best[:, None, None], axis=1)[:, 0]
 
 
+def plan(state: State, obs, key: jax.Array) -> jax.Array:
+    """Best of `num_subgoal_samples` cVAE subgoals by BCQ value, for a batch of obs -> (B, F)."""
+    return plan_from_features(state, features(state, obs), key)
+
+
 @jax.custom_batching.custom_vmap
-def _replan_where_due(replan, state, obs, key, subgoal):
-    """plan(obs) if `replan` else the current subgoal, for one environment."""
-    return jax.lax.cond(replan, lambda: plan(state, common.add_batch_dim(obs), key)[0], lambda: subgoal)
+def _replan_where_due(replan, state, z_now, key, subgoal):
+    """plan from features z_now (F,) if `replan` else the current subgoal, for one environment."""
+    return jax.lax.cond(replan, lambda: plan_from_features(state, z_now[None], key)[0], lambda: subgoal)
 
 
 @_replan_where_due.def_vmap
-def _replan_where_due_batched(axis_size, in_batched, replan, state, obs, key, subgoal):
+def _replan_where_due_batched(axis_size, in_batched, replan, state, z_now, key, subgoal):
     # Under vmap a lax.cond turns into a select that plans on EVERY step. Environments of one
     # batched rollout replan together (every 10 steps), so plan only on steps where any env is
     # due, for the whole batch, and keep the old subgoal of the others.
-    replan_b, state_b, obs_b, key_b, subgoal_b = in_batched
+    replan_b, state_b, z_b, key_b, subgoal_b = in_batched
     if any(jax.tree.leaves(state_b)):  # a batch of learner states: no shortcut, plain vmap
-        def one(r, st, o, k, g):
-            return jax.lax.cond(r, lambda: plan(st, common.add_batch_dim(o), k)[0], lambda: g)
+        def one(r, st, z, k, g):
+            return jax.lax.cond(r, lambda: plan_from_features(st, z[None], k)[0], lambda: g)
         axes = [jax.tree.map(lambda b: 0 if b else None, x) for x in in_batched]
-        return jax.vmap(one, in_axes=tuple(axes))(replan, state, obs, key, subgoal), True
+        return jax.vmap(one, in_axes=tuple(axes))(replan, state, z_now, key, subgoal), True
 
     def batch(x, is_batched):
         return jax.tree.map(lambda v, b: v if b else jnp.broadcast_to(v, (axis_size,) + v.shape),
                             x, is_batched)
 
-    replan, obs, key, subgoal = (batch(replan, replan_b), batch(obs, obs_b), batch(key, key_b),
-                                 batch(subgoal, subgoal_b))
+    replan, z_now, key, subgoal = (batch(replan, replan_b), batch(z_now, z_b), batch(key, key_b),
+                                   batch(subgoal, subgoal_b))
 
     def plan_all():
-        fresh = jax.vmap(lambda o, k: plan(state, common.add_batch_dim(o), k)[0])(obs, key)
+        fresh = jax.vmap(lambda z, k: plan_from_features(state, z[None], k)[0])(z_now, key)
         return jnp.where(replan[:, None], fresh, subgoal)
 
     return jax.lax.cond(jnp.any(replan), plan_all, lambda: subgoal), True
 
 
 def initial_policy_state(state: State) -> PolicyState:
-    fdim = _feature_dim(state.value)
-    _, _, actor = _nets(state.config, state.obs_info, state.action_dim, fdim)
+    _, _, actor = _nets(state.config, state.obs_info, state.action_dim, state.feature_dim)
     lstm = jax.tree.map(lambda x: x[0], actor.initial_carry((1,)))
-    return PolicyState(subgoal=jnp.zeros((fdim,)), lstm=lstm, step=jnp.zeros((), jnp.int32))
+    return PolicyState(subgoal=jnp.zeros((state.feature_dim,)), lstm=lstm, step=jnp.zeros((), jnp.int32))
 
 
 def policy_step(state: State, obs, carry: PolicyState, key: jax.Array):
     """One observation (no batch dim) + carry -> (action (A,), new carry)."""
     c = state.config
-    fdim = _feature_dim(state.value)
-    encoder, _, actor = _nets(c, state.obs_info, state.action_dim, fdim)
-    batched = common.add_batch_dim(obs)
+    _, _, actor = _nets(c, state.obs_info, state.action_dim, state.feature_dim)
+    feats = features(state, common.add_batch_dim(obs))  # (1, F): the actor's input and the planner's
     replan = carry.step % c.subgoal_update_interval == 0
-    subgoal = _replan_where_due(replan, state, obs, key, carry.subgoal)
+    subgoal = _replan_where_due(replan, state, feats[0], key, carry.subgoal)
     fresh = jax.tree.map(lambda x: x[0], actor.initial_carry((1,)))
     lstm = jax.tree.map(lambda a, b: jnp.where(carry.step % c.rnn_horizon == 0, a, b), fresh, carry.lstm)
-    feats = common.encode(encoder, state.actor.params["encoder"], batched, False, key, None)  # (1, F)
     x = jnp.concatenate([feats, subgoal[None]], -1)[:, None]  # (1, 1, F + G)
     lstm_b = jax.tree.map(lambda v: v[None], lstm)
     action, lstm_b = actor.apply({"params": state.actor.params["head"]}, x, lstm_b)
