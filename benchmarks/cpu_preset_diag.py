@@ -94,7 +94,9 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--dataset", type=Path, required=True)
     p.add_argument("--algo", default="iris")
-    p.add_argument("--modality", default="object", choices=("object",))
+    # gaussians: a run's encoded_dataset.hdf5, offline probes only (--rollouts 0): rollouts need
+    # the live encoder, which run.py's evaluation has
+    p.add_argument("--modality", default="object", choices=("object", "gaussians"))
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--eval-every", type=int, default=0)
     p.add_argument("--batch", type=int, default=32)
@@ -119,7 +121,9 @@ def main():
     for item in args.sets:
         config = override(config, item)
     seq = pipeline.sequence_length(args.algo, config)
-    keys = modalities.proprio_keys_for("lift") + ("object",)
+    keys = modalities.proprio_keys_for("lift") + (args.modality,)
+    if args.modality == "gaussians" and args.rollouts:
+        raise SystemExit("--modality gaussians runs offline probes only: pass --rollouts 0")
     filter_key = None if args.filter == "none" else args.filter
     sampler = OfflineSampler(args.dataset, keys, SamplerConfig(batch_size=args.batch, seq_length=seq,
                                                                seed=args.seed, filter_key=filter_key))

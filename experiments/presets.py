@@ -104,10 +104,11 @@ CPU = Preset(
     # encode batch x sequence grids), 11 h for the preset's 1000 steps; 16^3 has 64x fewer
     # voxels, as the 32 px images have ~7x fewer pixels than 84 px (session 9).
     voxel_resolution=16,
-    # IRIS on Lift Gaussians cropped to the workspace, seeds 0/1/2: 4/2/3 of 12 at 1000 steps,
-    # 1/1/0 at 2000; longer training overfits (BENCHMARKS, cpu preset, 2026-12-16, session 5).
-    learner_steps=1000,
-    eval_every=500,
+    # IRIS on Lift state with the shared standardized encoder: 17/24 at 1000 steps, 19/24 at
+    # 2000; a set encoder on Gaussians localizes the cube to 5.9 / 2.8 cm after 250 / 500 steps
+    # of 384 sets (BENCHMARKS, "The cpu preset learns Lift"), so the steps the budget allows help.
+    learner_steps=1500,
+    eval_every=750,
     batch_size=32,
     voxel_batch_size=8,
     small_networks=True,

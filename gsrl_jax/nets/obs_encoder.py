@@ -8,7 +8,7 @@ the proprio keys below (robot1_* too for Transport) and exactly one modality key
   "gaussians" (N, 14) float32, `gsrl_jax.types.Gaussians.features()` order
   "low_dim" / "object" (K,) float32, a state-based run (passed through, as robomimic does)
 As in robomimic's ObservationEncoder, low-dimensional keys are concatenated unencoded, and each
-camera view gets its own VisualCore.
+camera view gets its own VisualCore. Sets see their positions in each hand's frame too (set_inputs).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from gsrl_jax.nets.resnet import VisualCore
+from gsrl_jax.nets.set_inputs import set_inputs
 from gsrl_jax.nets.set_transformer import SetTransformer
 from gsrl_jax.nets.voxel_resnet import VoxelResNet
 
@@ -118,7 +119,7 @@ class ObsEncoder(nn.Module):
             x = jnp.concatenate(feats, axis=-1)
         elif self.modality in SET_FEATURES:
             x = SetTransformer(c.feature_dim, c.set_dim, c.set_heads, c.set_inducing, c.set_blocks,
-                               name=self.modality)(x)
+                               name=self.modality)(set_inputs(x, obs, self.proprio_keys))
         elif self.modality == "voxels":
             x = VoxelResNet(c.feature_dim, c.voxel_widths, c.voxel_blocks, name="voxels")(x)
         else:

@@ -11,14 +11,14 @@ goal-conditioned BC-RNN.
 
 Subgoal space (our decision; robomimic only ran IRIS on low-dimensional states, where the subgoal
 is the raw future observation): the subgoal is the FEATURE VECTOR z(s) = [proprio, modality
-features] of IRIS's one observation encoder, the actor's. The actor's behaviour-cloning loss is
-the only loss that trains it: it is dense and says where the object is, while the value's TD
-loss on a sparse reward says little in a few thousand steps. The planner and the value read the
-same features through `stop_gradient`; the value BCQ therefore runs on features (an identity
-encoder). Each update encodes every observation it reads once, in one batched call: the actor's
-sequence, the first transition's next observation and the subgoal observation. For
-"low_dim"/"object" runs the encoder is the identity concatenation, so this is exactly robomimic's
-IRIS on raw states.
+features] of IRIS's one observation encoder. The actor's behaviour-cloning loss and the
+planner's loss train it (planner_trains_encoder): both are dense and depend on where the
+object is, while the value's TD loss on a sparse reward says little in a few thousand steps.
+The value reads the features through `stop_gradient`, so the value BCQ runs on features (an
+identity encoder). Each update encodes every observation it reads once, in one batched call:
+the actor's sequence, the first transition's next observation and the subgoal observation. For
+"low_dim"/"object" runs the encoder is the identity concatenation, so only the standardized
+features and the planner's offset target differ from robomimic's IRIS on raw states.
 
 Batches are sequences (B, T, ...) with T >= H: the planner uses (s_0, s_H), the value BCQ the
 transitions at t = 0, the actor the whole sequence.
@@ -66,6 +66,11 @@ class Config:
     # the decoder learned it ~6x slower (Lift state, 1000 steps: 5.8 cm against 1.0 cm from the
     # true subgoal; BENCHMARKS, "IRIS's planner"). robomimic's low-dim runs feed raw observations.
     standardize_features: bool = True
+    # The planner's loss also trains the encoder (through z(s_0); its targets stay fixed). The
+    # actor alone trains it weakly: its goal z(s_H) holds the hand's future position, which gives
+    # most of the action away, so behaviour cloning needs little of where the object is, while
+    # predicting that future from the present needs exactly that.
+    planner_trains_encoder: bool = True
     feature_momentum: float = 0.01  # the moments' EMA weight once past the first 100 updates
     # scores subgoal features; its own encoder is the identity on them (so `encoder` is unused)
     value: bcq.Config = bcq.Config(share_encoder=True)
@@ -178,35 +183,33 @@ def _update(state: State, batch: Batch):
                              batch.obs, batch.next_obs)
     actions = batch.actions.astype(jnp.float32)
 
-    # Actor: goal-conditioned BC-RNN over the sequence, goal z(s_H) at every step.
-    def actor_loss(params):
+    # Actor: goal-conditioned BC-RNN over the sequence, goal z(s_H) at every step. Planner:
+    # p(z(s_H) | z(s_0)). One loss, so that the planner's gradient can reach the encoder.
+    def losses(params, planner_params):
         raw = common.encode(encoder, params["encoder"], every_obs, True, k_actor, None)  # (B, T + 2, F)
         feats = _standardize(state, raw)
-        goal = jax.lax.stop_gradient(feats[:, seq + 1])
-        goal = jnp.broadcast_to(goal[:, None, :], (feats.shape[0], seq, fdim))
+        z_goal = jax.lax.stop_gradient(feats[:, seq + 1])
+        goal = jnp.broadcast_to(z_goal[:, None, :], (feats.shape[0], seq, fdim))
         pred, _ = actor.apply({"params": params["head"]}, jnp.concatenate([feats[:, :seq], goal], -1),
                               actor.initial_carry(feats.shape[:1]))
-        return jnp.mean((pred - actions) ** 2), (feats, raw)
+        loss_actor = jnp.mean((pred - actions) ** 2)
+        z_now = feats[:, 0] if c.planner_trains_encoder else jax.lax.stop_gradient(feats[:, 0])
+        target = z_goal - jax.lax.stop_gradient(z_now) if c.planner_residual else z_goal
+        loss_plan, recon, kl = planner.apply({"params": planner_params}, target, z_now, k_plan)
+        return loss_actor + loss_plan, (loss_actor, loss_plan, recon, kl, feats, raw)
 
-    (loss_actor, (feats, raw)), grads = jax.value_and_grad(actor_loss, has_aux=True)(state.actor.params)
+    (_, (loss_actor, loss_plan, recon, kl, feats, raw)), (grads, planner_grads) = jax.value_and_grad(
+        losses, argnums=(0, 1), has_aux=True)(state.actor.params, state.planner.params)
     actor_state = state.actor.apply_gradients(grads=grads)
+    planner_state = state.planner.apply_gradients(grads=planner_grads)
     moments = moments_lib.update(state.moments, raw, c.feature_momentum)
     feats = jax.lax.stop_gradient(feats)
-    z_now, z_next, z_goal = feats[:, 0], feats[:, seq], feats[:, seq + 1]
+    z_now, z_next = feats[:, 0], feats[:, seq]
 
     # Value: BCQ on the first transition of every sequence, in feature space.
     first = Batch(_value_obs(z_now), batch.actions[:, 0], batch.rewards[:, 0], _value_obs(z_next),
                   batch.dones[:, 0])
     value_state, value_metrics = bcq._update(state.value, first)
-
-    # Planner: p(z(s_H) | z(s_0)).
-    def planner_loss(params):
-        target = z_goal - z_now if c.planner_residual else z_goal
-        loss, recon, kl = planner.apply({"params": params}, target, z_now, k_plan)
-        return loss, (recon, kl)
-
-    (loss_plan, (recon, kl)), grads = jax.value_and_grad(planner_loss, has_aux=True)(state.planner.params)
-    planner_state = state.planner.apply_gradients(grads=grads)
 
     metrics = {f"value/{k}": v for k, v in value_metrics.items()}
     metrics.update({"planner/loss": loss_plan, "planner/recon": recon, "planner/kl": kl,
