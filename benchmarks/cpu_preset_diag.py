@@ -36,7 +36,12 @@ def override(config, item: str):
         inner = override(getattr(config, names[0]), ".".join(names[1:]) + "=" + text)
         return dataclasses.replace(config, **{names[0]: inner})
     current = getattr(config, names[0])
-    value = type(current)(eval(text)) if isinstance(current, tuple) else type(current)(text)
+    if isinstance(current, bool):  # bool("False") is True
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise SystemExit(f"--set {item}: expected true or false")
+        value = text.lower() in ("true", "1")
+    else:
+        value = type(current)(eval(text)) if isinstance(current, tuple) else type(current)(text)
     return dataclasses.replace(config, **{names[0]: value})
 
 

@@ -46,6 +46,7 @@ def load_revision(rev: str):
     path.write_text(source)
     spec = importlib.util.spec_from_file_location(f"iris_{rev}", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve their module while the file runs
     spec.loader.exec_module(module)
     return module
 

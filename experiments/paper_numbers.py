@@ -1,4 +1,5 @@
-"""The GSRL paper's reported numbers (../shared/paper/gsrl-paper.tex, Tables I-IV), for side-by-side tables."""
+"""The GSRL paper's reported numbers, for side-by-side tables: Tables I-IV of "Reinforcement
+Learning with Generalizable Gaussian Splatting"."""
 
 # Table I: success rate (%) mean, std; keys (task, algo, modality).
 _T1_ROWS = {

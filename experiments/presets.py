@@ -7,6 +7,7 @@ small images and networks, few steps and rollouts, a short horizon.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,4 +188,37 @@ def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:
         if isinstance(value, int) and not isinstance(value, bool) and value < 0:
             raise ValueError(f"--set {item!r}: must be >= 0")
         changes[name] = value
-    return dataclasses.replace(preset, **changes) if changes else preset
+    new = dataclasses.replace(preset, **changes) if changes else preset
+    check(new)
+    return new
+
+
+# Fields that count things the run does at least once (a zero here fails much later, in a
+# division or an empty evaluation list), and those that may be zero.
+AT_LEAST_ONE = ("num_demos", "demo_batch_size", "image_size", "multiview_states", "encoder_image_size",
+                "encoder_raster_capacity", "num_gaussians", "num_points", "learner_steps", "eval_every",
+                "batch_size", "voxel_batch_size", "num_rollouts", "checkpoint_every")
+
+
+def check(preset: Preset) -> None:
+    """Raise ValueError naming the first field whose value no run can use."""
+    for name in AT_LEAST_ONE:
+        if getattr(preset, name) < 1:
+            raise ValueError(f"{name}={getattr(preset, name)}: must be >= 1")
+    for name in ("demo_horizon", "horizon"):
+        value = getattr(preset, name)
+        if value is not None and value < 1:
+            raise ValueError(f"{name}={value}: must be >= 1 or None (the task's horizon)")
+    if preset.voxel_resolution < 2:
+        raise ValueError(f"voxel_resolution={preset.voxel_resolution}: must be >= 2")
+    if preset.multiview_arc_views < 2:
+        raise ValueError(f"multiview_arc_views={preset.multiview_arc_views}: stage 2 needs >= 2 arc views "
+                         "(a target and two sources among the global cameras)")
+    for name in ("learner_lr_floor", "planner_kl_weight"):
+        value = getattr(preset, name)
+        if not math.isfinite(value) or value < 0:
+            raise ValueError(f"{name}={value}: must be a finite number >= 0")
+    if preset.video_envs > preset.num_rollouts:
+        raise ValueError(f"video_envs={preset.video_envs}: must be <= num_rollouts={preset.num_rollouts}")
+    if preset.encoder_image_size % 16:
+        raise ValueError(f"encoder_image_size={preset.encoder_image_size}: the encoder needs a multiple of 16")

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""One command from task to success rate (the data path of DESIGN.md).
+"""One command from task to success rate (dataset -> encoder -> learner -> evaluation).
 
     python experiments/run.py --task lift --algo iris [--modality gaussians] [--preset cpu|gpu]
 

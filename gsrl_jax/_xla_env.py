@@ -4,7 +4,7 @@ XLA's default CPU fusion emitters make MJX compile and run exponentially slower 
 kinematic-chain depth (robosuite Lift: ~1.2 s per kinematics call on a 2-core CPU;
 with the flag off it is ~2 ms per physics step). The flag touches only XLA's CPU
 backend, so it is harmless on a GPU machine and we set it unconditionally.
-Measured in ../shared/DESIGN.md ("MJX / MuJoCo").
+Both figures were measured on the project's 2-core CPU development machine.
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ from robosuite.controllers import load_composite_controller_config  # noqa: E402
 
 ARTIFACTS = pathlib.Path(__file__).resolve().parents[1] / "test_artifacts"
 SIZE = 84
-# robomimic's camera sets (DESIGN.md): agentview + eye-in-hand; Transport: shoulders + both hands.
+# robomimic's camera sets: agentview + eye-in-hand; Transport: shoulders + both hands.
 TASKS = {
     "Lift": ("Panda", ("agentview", "robot0_eye_in_hand")),
     "PickPlaceCan": ("Panda", ("agentview", "robot0_eye_in_hand")),

@@ -26,7 +26,7 @@ from gsrl_jax.types import Batch
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    """robomimic BCQ, image PH paper config (DESIGN.md); bcq_config.py where that is silent."""
+    """robomimic BCQ, image PH paper config (robomimic's published image configs); bcq_config.py where that is silent."""
 
     discount: float = 0.99  # bcq_config algo.discount
     target_tau: float = 5e-4  # image paper config (bcq_config default 0.005)

@@ -31,7 +31,7 @@ from gsrl_jax.types import Batch
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    """robomimic iql_config.py defaults (the paper's IQL settings, DESIGN.md)."""
+    """robomimic iql_config.py defaults (the paper's IQL settings)."""
 
     discount: float = 0.99  # algo.discount
     target_tau: float = 0.01  # algo.target_tau

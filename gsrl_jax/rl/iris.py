@@ -45,7 +45,7 @@ from gsrl_jax.types import Batch
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    """robomimic iris_config.py + the paper settings in DESIGN.md."""
+    """robomimic iris_config.py + the paper's settings (GSRL Sec. V-A) + our own, each marked."""
 
     subgoal_horizon: int = 10  # value_planner.planner.subgoal_horizon
     subgoal_update_interval: int = 10  # algo.subgoal_update_interval
@@ -58,8 +58,8 @@ class Config:
     # The cVAE models the subgoal's offset z(s_H) - z(s_0) rather than z(s_H) itself. Most
     # features barely move in H steps (quaternions, a resting cube), so the absolute target
     # spends its reconstruction loss re-encoding the present; the offset leaves only the motion.
-    # On Lift state (10 demos, 1000 steps) an absolute planner's samples were 5.6 cm from the
-    # true subgoal, as far as the 5.9 cm the hand actually moves (BENCHMARKS, "IRIS's planner").
+    # With standardized features (below) it took the planner's samples on Lift state from 5.6 cm
+    # to 1.1 cm of the true subgoal (the hand moves 5.9 cm; BENCHMARKS, "IRIS's planner").
     planner_residual: bool = True
     # IRIS's networks see the encoder's features standardized by running moments (moments.py):
     # raw, the subgoal's centimetre-scale motion sits beside the cVAE's unit-variance latent, and
@@ -79,7 +79,7 @@ class Config:
     rnn_layers: int = 2  # bc_config rnn.num_layers
     rnn_horizon: int = 10  # bc_config rnn.horizon (LSTM state reset at rollout)
     actor_dims: tuple[int, ...] = (1024, 1024)  # bc_config actor_layer_dims (after the RNN)
-    encoder: EncoderConfig = EncoderConfig()  # IRIS's observation encoder (actor-trained; the subgoal space)
+    encoder: EncoderConfig = EncoderConfig()  # IRIS's one observation encoder (the subgoal space)
 
 
 class RNNActor(nn.Module):

@@ -51,7 +51,8 @@ ROBOSUITE_VERSION = "1.5.1"  # the robosuite the tasks are ported from
 # Bump when any patch below changes, so stale cached models are rebuilt.
 BUILD_VERSION = 13
 
-# Solver iterations for MJX (robosuite: 100 / 50). 10 measured sufficient in ../shared/DESIGN.md.
+# Solver iterations for MJX (robosuite: 100 / 50). 10 keep the port within the trajectory
+# cross-checks against robosuite (BENCHMARKS.md, sim).
 SOLVER_ITERATIONS = 10
 LS_ITERATIONS = 10
 

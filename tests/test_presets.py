@@ -1,0 +1,37 @@
+"""Preset values are checked before any work starts, each bad one named."""
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+
+from presets import PRESETS, apply_overrides, check  # noqa: E402
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_passes_its_own_check(name):
+    check(PRESETS[name])
+
+
+@pytest.mark.parametrize("item, message", [
+    ("learner_steps=0", "learner_steps=0: must be >= 1"),
+    ("eval_every=0", "eval_every=0: must be >= 1"),
+    ("checkpoint_every=0", "checkpoint_every=0: must be >= 1"),
+    ("learner_lr_floor=nan", "learner_lr_floor=nan: must be a finite number >= 0"),
+    ("learner_lr_floor=-1", "learner_lr_floor=-1.0: must be a finite number >= 0"),
+    ("multiview_arc_views=1", "stage 2 needs >= 2 arc views"),
+    ("encoder_image_size=40", "multiple of 16"),
+    ("horizon=0", "horizon=0: must be >= 1 or None"),
+    ("video_envs=99", "video_envs=99: must be <= num_rollouts"),
+])
+def test_bad_values_are_named_before_work_starts(item, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        apply_overrides(PRESETS["cpu"], [item])
+
+
+def test_good_overrides_apply():
+    new = apply_overrides(PRESETS["cpu"], ["learner_steps=7", "horizon=none", "real_depth=true"])
+    assert new == dataclasses.replace(PRESETS["cpu"], learner_steps=7, horizon=None, real_depth=True)
