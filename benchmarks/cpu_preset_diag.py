@@ -70,8 +70,9 @@ def probe(state, sampler, algo, key):
     if c.planner_residual:
         samples = samples + cond
     # subgoals live in IRIS's standardized feature space: back to metres for the distances
-    metres = ((lambda z: z * (jnp.sqrt(state.moments.var) + 1e-3) + state.moments.mean)
-              if c.standardize_features else (lambda z: z))
+    from gsrl_jax.rl import moments
+
+    metres = ((lambda z: moments.unstandardize(state.moments, z)) if c.standardize_features else (lambda z: z))
     samples_m, true_m, planned_m = metres(samples), metres(true_goal), metres(planned)
     err = jnp.linalg.norm(samples_m[..., :3] - true_m[:, None, :3], axis=-1)  # (B, 100)
     print("PROBE_SAMPLES", json.dumps({"one_sample_err_m": float(err[:, 0].mean()),

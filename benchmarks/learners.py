@@ -264,8 +264,8 @@ def main(argv=None) -> int:
                "jax": jax.__version__, "python": platform.python_version(), "quick": args.quick,
                "ours": [], "robomimic": [], "ratio": []}
     # Each (algo, modality) is timed ours-then-robomimic and the JSON rewritten after each, so a
-    # run stopped by a time cap keeps its finished pairs (session 8's 100 s cap ended after
-    # our BCQ, before any robomimic step).
+    # run stopped by a time cap keeps its finished pairs (a 100 s cap can end after our BCQ,
+    # before any robomimic step; BENCHMARKS, "Learners on the GPU").
     for algo in algos:
         for modality in modalities:
             r = time_ours(algo, modality, cfgs[algo], args.quick, steps)

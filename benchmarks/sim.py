@@ -103,7 +103,7 @@ def bench_env(env, batch: int, steps: int, seed: int = 0) -> dict:
 # goes: "no_constraint" keeps collision detection but skips the solver (its share = full - this);
 # "no_contact" also skips collision (kinematics, dynamics and integration are what is left);
 # "no_hand" takes only the grippers' palm meshes out of collision. Their hulls have 102 vertices
-# (the fingers' 18), and on the CPU they took about 80% of collision time (session 10). The Lift expert's
+# (the fingers' 18), and on the CPU they took about 80% of collision time (BENCHMARKS, palm meshes). The Lift expert's
 # palm does touch the cube, so this is a measurement, not a proposed model.
 def _disabled(bits: int):
     def change(mj_model):

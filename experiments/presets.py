@@ -103,7 +103,7 @@ CPU = Preset(
     num_points=512,
     # 64^3 made IRIS take 43 s per step on 2 cores (its actor, planner and value nets each
     # encode batch x sequence grids), 11 h for the preset's 1000 steps; 16^3 has 64x fewer
-    # voxels, as the 32 px images have ~7x fewer pixels than 84 px (session 9).
+    # voxels, as the 32 px images have ~7x fewer pixels than 84 px (BENCHMARKS, cpu preset row).
     voxel_resolution=16,
     # IRIS on Lift state with the shared standardized encoder: 17/24 at 1000 steps, 19/24 at
     # 2000; a set encoder on Gaussians localizes the cube to 5.9 / 2.8 cm after 250 / 500 steps

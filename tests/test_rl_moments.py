@@ -49,3 +49,10 @@ def test_standardize_gives_unit_scale_and_keeps_constant_features_finite():
     assert abs(float(jnp.std(z[:, 0])) - 1.0) < 0.02
     assert np.all(np.asarray(z[:, 1]) == 0.0)
     assert np.all(np.isfinite(np.asarray(z)))
+
+
+def test_unstandardize_inverts_standardize():
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(loc=[1.0, -3.0], scale=[1e-2, 5.0], size=(32, 2)), jnp.float32)
+    m = moments.update(moments.init(2), x)
+    np.testing.assert_allclose(moments.unstandardize(m, moments.standardize(m, x)), x, rtol=1e-5, atol=1e-6)

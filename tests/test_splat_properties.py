@@ -96,7 +96,7 @@ def _degenerate_case(quat0, scale, scale0, means, opacity):
 
 
 @pytest.mark.parametrize("case", [
-    # Two cases hypothesis found (session 10): huge finite colours gave NaN quat / mean gradients.
+    # Two cases hypothesis found: huge finite colours gave NaN quat / mean gradients.
     dict(quat0=1.9948969e-12, scale=1.0, scale0=1.0, means=0.0, opacity=1.0),
     dict(quat0=0.0, scale=0.0, scale0=1e30, means=1.0, opacity=1e30),
 ])

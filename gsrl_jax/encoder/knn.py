@@ -172,8 +172,8 @@ def knn_verified(
     exact arg-min passes, a block of rows per round. A round costs k passes over N per row of
     its block, whether or not the row needs it, so the block follows the misses: N/16 rows a
     round while that many are left, then `redo_block` rows (default max(k, N/256)). The pixel
-    windows miss ~20 rows of 8192 on clean scenes (session 11), which is one small round instead
-    of the N/16-row round (as costly as the counting pass) this once always paid.
+    windows miss ~20 rows of 8192 on clean scenes (BENCHMARKS, "Exact KNN"), which is one small
+    round instead of an N/16-row round, as costly as the counting pass.
     """
     n = points.shape[0]
     if not 0 < k < n:

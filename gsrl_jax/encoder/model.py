@@ -63,9 +63,9 @@ class EncoderConfig:
     #     redone by arg-min passes where wrong: top_k's result.
     #   "auto" (default): "pixel_window_exact" where the kept Gaussians form a pixel grid
     #     (V*H*W / num_gaussians divides W; model.gaussian_grid) that holds the window
-    #     (window_fits), else "top_k". Both exact; on
-    #     an H200 at 2 x 128 x 128 -> 8192 the window KNN took 0.36 ms per cloud against top_k's
-    #     5.3 (BENCHMARKS, session 9).
+    #     (window_fits), else "top_k". Both exact; on an H200 at 2 x 128 x 128 -> 8192 the
+    #     window KNN took 0.36 ms per cloud against top_k's 5.3 (BENCHMARKS, "Encoder KNN
+    #     methods and the refiner on the GPU").
     # The exact methods match top_k up to float32 rounding of near-equal distances (XLA sums
     # x, y, z differently in each program; knn._squared_distances), which can swap their order.
     knn_method: str = "auto"

@@ -110,7 +110,7 @@ class _XyzLinear(nn.Module):
     """A bias-free Dense on 3-vectors, written as three multiply-adds: a dot with a contraction
     of 3 is a poor fit for XLA's matmul kernels, while the multiply-adds fuse into the edge
     layer's elementwise work. Same parameters and init as nn.Dense; the two edge layers ran 1.5x
-    faster on the CPU (N=8192, K=16, session 10)."""
+    faster on the CPU (N=8192, K=16; BENCHMARKS.md)."""
 
     features: int
 

@@ -37,6 +37,14 @@ def update(moments: Moments, x: jax.Array, momentum: float = 0.01) -> Moments:
     return Moments(mean=moments.mean + w * shift, var=var, count=moments.count + 1)
 
 
-def standardize(moments: Moments, x: jax.Array, eps: float = 1e-3) -> jax.Array:
-    """(x - mean) / (std + eps); eps keeps near-constant features (a resting joint) from blowing up."""
+EPS = 1e-3  # added to the std: near-constant features (a resting joint) do not blow up
+
+
+def standardize(moments: Moments, x: jax.Array, eps: float = EPS) -> jax.Array:
+    """(x - mean) / (std + eps)."""
     return (x - moments.mean) / (jnp.sqrt(moments.var) + eps)
+
+
+def unstandardize(moments: Moments, z: jax.Array, eps: float = EPS) -> jax.Array:
+    """The inverse of `standardize`: back to the features' own units."""
+    return z * (jnp.sqrt(moments.var) + eps) + moments.mean

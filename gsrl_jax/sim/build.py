@@ -104,7 +104,7 @@ def category_bits(category: str) -> tuple[int, int]:
 # with (only the can is a colliding mesh; its hull has 96 vertices). An int caps the hull for
 # speed. Build 9 capped it at 64, which set the can down 2.5 mm off robosuite's pose at reset
 # (full hull: 0.01 mm) and doubled the scripted cross-check's divergence; the full hull costs
-# 10-17% per CPU step at B=8 (BENCHMARKS.md, sim, session 6).
+# 10-17% per CPU step at B=8 (BENCHMARKS.md, sim).
 OBJECT_MAX_HULL_VERT: int | None = None
 
 # Why a palm does not collide with the other hand (Transport), measured on the 2-core CPU

@@ -21,7 +21,7 @@ from gsrl_jax.types import Camera, Gaussians
 _MAX_SCALE = 1e4
 # Colours are clipped for the same reason: a colour multiplies every gradient that flows back
 # through alpha, and 1e30 times the normalisation's 1/|q| (|q| = 2e-12) overflowed float32
-# into NaN (hypothesis, session 10). RGB lives in [0, 1]; only absurd inputs reach the clip.
+# into NaN (found by hypothesis). RGB lives in [0, 1]; only absurd inputs reach the clip.
 _MAX_COLOR = 1e6
 
 
