@@ -37,9 +37,12 @@ float dataset rejects NaN, naming the demo, key and step.
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import os
+import shutil
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
@@ -47,7 +50,7 @@ from typing import Any, Iterator, Mapping, Sequence
 import h5py
 import numpy as np
 
-from gsrl_jax.io_utils import atomic_path
+from gsrl_jax.io_utils import DISK_FULL_ERRNOS, DiskFullError, atomic_path
 
 # robomimic's EnvType.ROBOSUITE_TYPE (robomimic/envs/env_base.py).
 ROBOSUITE_ENV_TYPE = 1
@@ -202,8 +205,8 @@ class DatasetWriter:
 
     def __enter__(self) -> "DatasetWriter":
         self._atomic = atomic_path(self.path)
-        tmp = self._atomic.__enter__()
-        self._file = h5py.File(tmp, "w")
+        self._tmp = self._atomic.__enter__()
+        self._file = h5py.File(self._tmp, "w")
         self._data = self._file.create_group("data")
         return self
 
@@ -212,6 +215,36 @@ class DatasetWriter:
         if name in self._names:
             raise DatasetError(f"{self.path}: demo name {name!r} written twice")
         length = _check_demo(name, demo)
+        # a demo that cannot fit stops here, before HDF5 meets the full disk mid-write
+        need = sum(np.asarray(demo[k]).nbytes for k in PER_STEP_DATASETS) + sum(
+            np.asarray(v).nbytes for g in ("obs", "next_obs") for v in demo.get(g, {}).values())
+        free = _free_bytes(self._tmp.parent)
+        if free is not None and need + need // 16 + 2**20 > free:  # HDF5 metadata needs a little more
+            raise self._disk_full(f"a demo needs {need / 2**20:.1f} MiB")
+        hook, sys.unraisablehook = sys.unraisablehook, _count_unraisable
+        try:
+            self._write_demo(name, demo, length)
+            # HDF5 writes cached chunks and metadata later, where a failed write is only printed
+            # as each object is freed: flushing here raises it now
+            self._file.flush()
+        except (OSError, RuntimeError) as err:
+            if _is_disk_full(err):
+                _close_quietly(self._file)  # HDF5 can do nothing more with this file
+                raise self._disk_full(_first_line(err)) from None
+            raise
+        finally:
+            sys.unraisablehook = hook
+        self._names.append(name)
+        self._total += length
+        return name
+
+    def _disk_full(self, detail: str) -> DiskFullError:
+        free = _free_bytes(self._tmp.parent)
+        where = "" if free is None else f", {free / 2**20:.1f} MiB free in {self._tmp.parent}"
+        return DiskFullError(f"disk full writing {self.path} ({detail}{where}); free some space or "
+                             "use another --out (the partial file is removed)")
+
+    def _write_demo(self, name: str, demo: Mapping[str, Any], length: int) -> None:
         grp = self._data.create_group(name)
         for key in PER_STEP_DATASETS:
             grp.create_dataset(key, data=np.asarray(demo[key]))
@@ -230,32 +263,94 @@ class DatasetWriter:
         grp.attrs["model_file"] = demo.get("model_file", "")
         for key, value in demo.get("attrs", {}).items():
             grp.attrs[key] = value
-        self._names.append(name)
-        self._total += length
-        return name
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        try:
-            if exc_type is None:
-                self._data.attrs["total"] = self._total
-                self._data.attrs["env_args"] = json.dumps(self.env_args, indent=4)
-                for key, value in self.attrs.items():
-                    self._data.attrs[key] = value
-                masks = self.masks
-                if masks is None:
-                    num_valid = int(round(self.valid_fraction * len(self._names)))
-                    # robomimic splits with a shuffled permutation; a fixed tail keeps resumed
-                    # runs reproducible, and the demos are i.i.d. anyway.
-                    masks = {"train": self._names[: len(self._names) - num_valid],
-                             "valid": self._names[len(self._names) - num_valid:]}
-                for key, names in masks.items():
-                    unknown = [n for n in names if n not in self._names]
-                    if unknown:
-                        raise DatasetError(f"{self.path}: mask/{key} names unwritten demos {unknown[:5]}")
-                    self._file.create_dataset(f"mask/{key}", data=np.array(names, dtype="S"))
-        finally:
-            self._file.close()
-        return self._atomic.__exit__(exc_type, exc, tb)
+        error = exc
+        if exc_type is None:
+            try:
+                self._write_index()
+            except BaseException as err:  # noqa: BLE001  (re-raised below, after the cleanup)
+                error = err
+        if error is None:
+            try:
+                self._file.close()
+            except OSError as err:
+                error = err
+        else:
+            _close_quietly(self._file)
+        if error is None:
+            return self._atomic.__exit__(None, None, None)
+        if _is_disk_full(error) and not isinstance(error, DiskFullError):
+            error = self._disk_full(_first_line(error))
+        if isinstance(error, DiskFullError):
+            # HDF5 may keep the file's descriptor after a failed close: emptying the file frees its
+            # blocks even then, so a full disk is never left full by this writer
+            try:
+                os.truncate(self._tmp, 0)
+            except OSError:
+                pass
+        self._atomic.__exit__(type(error), error, error.__traceback__)  # removes the partial file
+        if error is exc:
+            return False
+        raise error
+
+    def _write_index(self) -> None:
+        self._data.attrs["total"] = self._total
+        self._data.attrs["env_args"] = json.dumps(self.env_args, indent=4)
+        for key, value in self.attrs.items():
+            self._data.attrs[key] = value
+        masks = self.masks
+        if masks is None:
+            num_valid = int(round(self.valid_fraction * len(self._names)))
+            # robomimic splits with a shuffled permutation; a fixed tail keeps resumed
+            # runs reproducible, and the demos are i.i.d. anyway.
+            masks = {"train": self._names[: len(self._names) - num_valid],
+                     "valid": self._names[len(self._names) - num_valid:]}
+        for key, names in masks.items():
+            unknown = [n for n in names if n not in self._names]
+            if unknown:
+                raise DatasetError(f"{self.path}: mask/{key} names unwritten demos {unknown[:5]}")
+            self._file.create_dataset(f"mask/{key}", data=np.array(names, dtype="S"))
+
+
+def _is_disk_full(err: BaseException) -> bool:
+    # h5py reports a failed write as OSError or RuntimeError whose text carries the driver's errno
+    if isinstance(err, OSError) and err.errno in DISK_FULL_ERRNOS:
+        return True
+    text = str(err)
+    return isinstance(err, (OSError, RuntimeError)) and (
+        "No space left" in text or any(f"errno = {n}," in text for n in DISK_FULL_ERRNOS))
+
+
+def _count_unraisable(info) -> None:
+    """While a demo is written, HDF5 errors from freed objects are dropped: the flush that
+    follows raises the same error once."""
+    del info
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return text[0] if text else type(err).__name__
+
+
+def _free_bytes(folder: Path) -> int | None:
+    try:
+        return shutil.disk_usage(folder).free
+    except OSError:
+        return None
+
+
+def _close_quietly(file: h5py.File) -> None:
+    """Close after a failed write: HDF5's flush of a file on a full disk fails again, and each of
+    its open objects reports that as an 'Exception ignored' traceback while it is freed."""
+    hook, sys.unraisablehook = sys.unraisablehook, lambda *_: None
+    try:
+        file.close()
+    except Exception:  # noqa: BLE001  (the write has already failed; its error is the one raised)
+        pass
+    finally:
+        gc.collect()
+        sys.unraisablehook = hook
 
 
 def write_dataset(path: str | os.PathLike, demos: Sequence[Mapping[str, Any]],

@@ -33,10 +33,16 @@ def _to_saveable(state):
 
 
 def save(directory: Path | str, step: int, state: Any, max_to_keep: int | None = 3) -> None:
-    """Write `state` as checkpoint `step` under `directory` (blocks until it is on disk)."""
+    """Write `state` as checkpoint `step` under `directory` (blocks until it is on disk).
+
+    A checkpoint already at `step` is replaced: the caller has the state of that step now,
+    and the older one is from work it is redoing (orbax would raise StepAlreadyExistsError).
+    """
     if step < 0:
         raise ValueError(f"checkpoint step must be >= 0, got {step}")
     with _manager(directory, max_to_keep) as manager:
+        if step in manager.all_steps():
+            manager.delete(step)
         manager.save(step, args=ocp.args.StandardSave(_to_saveable(state)), force=True)
         manager.wait_until_finished()
 
@@ -46,6 +52,19 @@ def latest_step(directory: Path | str) -> int | None:
         return None
     with _manager(directory) as manager:
         return manager.latest_step()
+
+
+def all_steps(directory: Path | str) -> list[int]:
+    """The steps of the complete checkpoints under `directory`, ascending."""
+    if not Path(directory).is_dir():
+        return []
+    with _manager(directory) as manager:
+        return sorted(manager.all_steps())
+
+
+def delete(directory: Path | str, step: int) -> None:
+    with _manager(directory) as manager:
+        manager.delete(step)
 
 
 def restore(directory: Path | str, template: S, step: int | None = None) -> S:
