@@ -48,6 +48,7 @@ from flax import struct
 
 from gsrl_jax.camera import intrinsics_from_fovy, look_at, pixel_centers
 from gsrl_jax.sim.proxies import RenderScene, build_render_scene  # noqa: F401  (re-exported)
+from gsrl_jax.sim.shading import light_surface, shading_normals
 from gsrl_jax.types import Camera
 
 # Bump when the pixels for the same state change (proxies, shading, culling), so that datasets
@@ -58,6 +59,9 @@ RENDERER = f"gsrl_jax.sim.render v{RENDER_VERSION} (ray-cast convex proxies)"
 
 # OpenCV camera axes in MuJoCo's camera frame (x right, y up, looking down -z).
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
+
+
+SHADINGS = ("flat", "mujoco")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,8 +84,13 @@ class RenderConfig:
     planes_per_step: int = 192  # "view": planes per fused scan step (polytopes = this // planes each)
     pixel_chunk: int | None = None  # "view": pixels per map step (None: all pixels at once)
     opengl_rows: bool = False  # True: rows bottom-to-top, as robosuite's raw "opengl" images
+    # "flat": the fixed look above (light_dir, ambient, diffuse, headlight; one colour per geom).
+    # "mujoco": MuJoCo's own lighting of the model (gsrl_jax.sim.shading), what robosuite renders.
+    shading: str = "flat"
 
     def __post_init__(self):
+        if self.shading not in SHADINGS:
+            raise ValueError(f"RenderConfig.shading must be one of {SHADINGS}, got {self.shading!r}")
         if self.cull not in ("tiles", "view"):
             raise ValueError(f"RenderConfig.cull must be 'tiles' or 'view', got {self.cull!r}")
         for name in ("tile", "step_tests", "planes_per_step"):
@@ -495,7 +504,7 @@ def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = 
     view_w = jnp.einsum("cji,cpj->cpi", rot, jnp.concatenate([rays, jnp.ones_like(rays[..., :1])], -1))
     view_w = view_w / jnp.linalg.norm(view_w, axis=-1, keepdims=True)
 
-    def shaded(g, f):
+    def shaded_flat(g, f):
         gi = jnp.maximum(g, 0)
         normal = normals_w[gi, f]  # (C, P, 3) world-frame outward normal of the entry face
         shade = (
@@ -505,13 +514,35 @@ def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = 
         )
         return jnp.clip(rgb_tab[gi] * shade[..., None], 0.0, 1.0)
 
+    if config.shading == "mujoco":
+        geom_tab = jnp.concatenate([grp.geom for grp in scene.groups], 0)
+        eye = -jnp.einsum("cji,cj->ci", rot, cams.world_to_cam[:, :3, 3].astype(jnp.float32))  # (C, 3)
+        forward = rot[:, 2, :]  # OpenCV +z, world frame
+
+        def shaded(g, f, t):  # noqa: F811  (MuJoCo's lighting replaces the flat look)
+            gi = jnp.maximum(g, 0)
+            ray_w = jnp.einsum("cji,cpj->cpi", rot, jnp.concatenate([rays, jnp.ones_like(rays[..., :1])], -1))
+            p_w = eye[:, None] + jnp.where(jnp.isfinite(t), t, 0.0)[..., None] * ray_w
+            geom = geom_tab[gi]
+            R = jnp.asarray(data.geom_xmat, jnp.float32).reshape(-1, 3, 3)[geom]  # (C, P, 3, 3)
+            x = jnp.asarray(data.geom_xpos, jnp.float32)[geom]
+            p_l = jnp.einsum("cpji,cpj->cpi", R, p_w - x)
+            face_l = jnp.einsum("cpji,cpj->cpi", R, normals_w[gi, f])
+            n_l = shading_normals(scene.shade.surfaces, gi, p_l, face_l, jnp.einsum("cpji,cpj->cpi", R, ray_w))
+            n_w = jnp.einsum("cpij,cpj->cpi", R, n_l)
+            return light_surface(scene.shade.lights, scene.shade.surfaces, gi, p_w, n_w,
+                                 eye[:, None], forward[:, None])
+    else:
+        def shaded(g, f, t):
+            return shaded_flat(g, f)
+
     hit = g >= 0
     background = jnp.asarray(config.background_rgb, jnp.float32) / 255.0
-    color = jnp.where(hit[..., None], shaded(g, f), background)
+    color = jnp.where(hit[..., None], shaded(g, f, t), background)
     # One transparent layer in front of the opaque hit: alpha-blend it, and label it.
     front = (g_tr >= 0) & (t_tr < t)
     a = jnp.where(front, alpha_tab[jnp.maximum(g_tr, 0)], 0.0)[..., None]
-    color = a * shaded(g_tr, f_tr) + (1.0 - a) * color
+    color = a * shaded(g_tr, f_tr, t_tr) + (1.0 - a) * color
     rgb = jnp.round(color * 255.0).astype(jnp.uint8).reshape(C, H, W, 3)
     depth = jnp.where(hit, t, scene.background_depth).astype(jnp.float32).reshape(C, H, W)
     label = jnp.where(front, g_tr, g)
