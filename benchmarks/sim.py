@@ -203,7 +203,7 @@ def scripted_action(task: str, obs: dict, t: int, steps: int, memory: dict | Non
             raise ValueError("scripted_action('transport', ...) needs a per-episode memory dict")
 
         # come down from above: the trash lies in a bin whose walls (top at z 0.951)
-        # the gripper collides with (the port's passed through them before build 12); a slanted approach
+        # the gripper collides with, as in robosuite; a slanted approach
         # swept robot 0's open fingers into the side of the lid handle
         def over(eef, target):
             far = np.linalg.norm(target[:2] - eef[:2]) > 0.01

@@ -5,7 +5,7 @@
 
 `cost` times one control step (25 physics substeps, step1/step2 as env.step runs them, no
 controller) at B envs for three hand-collision variants of the same patched model, built in one
-process and timed in turn: the two hands pass through each other (build 12), every hand pair
+process and timed in turn: the two hands pass through each other, every hand pair
 robosuite collides (palms included), and the build's own choice (fingers and pads only,
 `build.hand_excludes`). `contacts` runs the Transport expert closed loop in robosuite itself and
 counts, after every control step, the contacts between one hand's geoms and the other's.
@@ -56,9 +56,9 @@ def cost(envs: int, repeats: int) -> dict:
     xml = build.robosuite_xml("transport")
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), envs))
     variants = {
-        "hands pass through each other (build 12)": _variant(xml, env.mj_model, palms=False, fingers=False),
+        "hands pass through each other": _variant(xml, env.mj_model, palms=False, fingers=False),
         "every robosuite hand pair, palms included": _variant(xml, env.mj_model, palms=True, fingers=True),
-        "fingers and pads only (build 13)": _variant(xml, env.mj_model, palms=False, fingers=True),
+        "fingers and pads only (the build's choice)": _variant(xml, env.mj_model, palms=False, fingers=True),
     }
     out, runs = {}, {}
     for name, mj in variants.items():

@@ -16,7 +16,7 @@ cameras, masses, joints and actuators are untouched):
   2. Colliding cylinders MJX cannot pair with boxes/meshes become boxes with the same
      half-extents (`CYLINDERS_TO_BOXES`: Square's round peg, the hammer's neck and face).
   3. Colliding object meshes keep MuJoCo's full convex hull unless `OBJECT_MAX_HULL_VERT` caps it
-     (it does not: build 9's cap of 64 moved the can off robosuite's pose).
+     (it does not: a cap of 64 moves the can off robosuite's pose; BENCHMARKS, "Can's collision hull").
   4. Objects robosuite parks far away in single-object modes (Can: milk, bread, cereal;
      Square: round nut) are out of collision and gravity-compensated, so they stay parked.
   5. Body pairs that cannot meet in the task are excluded (`TaskSpec.unreachable`, Transport),

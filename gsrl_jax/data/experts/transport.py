@@ -120,7 +120,7 @@ class TransportExpert:
         target_bin, trash_bin = obs["target_bin_pos"], obs["trash_bin_pos"]
 
         # hovering over an object in a bin, the fingertips (1.3 cm below the grip site) clear
-        # the walls, which the grippers collide with (robosuite, and the port since build 12)
+        # the walls, which the grippers collide with (in robosuite and in the port)
         above_walls = WALL_TOP + 0.03 + p["hover"][0] - 0.06
 
         # --- robot 0
