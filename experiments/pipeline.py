@@ -5,10 +5,22 @@ Every stage caches its product on disk and resumes from it:
   <out>/cache/encoders/   multi-view data and trained Gaussian encoders (per task)
   <out>/<task>_<algo>_<modality>_seed<S>_<preset>/
       learner/ckpt        orbax checkpoints of the learner (params, optimizer, RNG)
-      progress.json       evaluations so far and the sampler's RNG, saved with each checkpoint
+      progress.json       per checkpoint: evaluations so far, the sampler's RNG, stage seconds
+      run.lock            held (flock) by the process working on the folder
+      processes.json      how many processes have worked on the folder
       metrics.csv, tb/    training curves (CSV and TensorBoard events)
       results.json        the run's record (what experiments/table.py reads)
       learning_curve.png, rollouts.gif
+
+Resume. A kill at any point leaves a folder the same command continues, to the same learner and
+evaluations as an uninterrupted run of the seed. Each checkpoint's progress record is written
+before the checkpoint itself, so every checkpoint on disk has its record; a rerun restores the
+latest checkpoint that has one, drops any checkpoint without one, and redoes the steps after it.
+Work after that checkpoint is redone deterministically: an evaluation redone rewrites
+rollouts.gif with the same frames, metrics.csv drops its rows past the resumed step, and the new
+TensorBoard events file starts with a purge at the resumed step, so TensorBoard shows one series
+(each process adds one events file; events past the purge step in older files are hidden).
+`GSRL_JAX_CRASH_AT` injects a crash at a named point (see `crash_point`), for the tests.
 """
 
 from __future__ import annotations
@@ -16,6 +28,8 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import errno
+import fcntl
 import functools
 import hashlib
 import importlib
@@ -36,7 +50,7 @@ from gsrl_jax.compile_clock import CompileClock
 from gsrl_jax.data import modalities
 from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, camera_keys, require_obs
 from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
-from gsrl_jax.io_utils import atomic_path, atomic_write_text
+from gsrl_jax.io_utils import atomic_path, atomic_write_text, current_umask
 from gsrl_jax.nets.obs_encoder import EncoderConfig as ObsEncoderConfig
 from gsrl_jax.rl import checkpoint
 from gsrl_jax.types import Batch
@@ -52,6 +66,76 @@ def task_cameras(task: str) -> tuple[str, ...]:
 
 
 # ------------------------------------------------------------------------------------ helpers
+class InjectedCrash(BaseException):
+    """Raised by `crash_point`; a BaseException, so no `except Exception` of a stage absorbs it."""
+
+
+# The points `GSRL_JAX_CRASH_AT` may name: after each stage's product, in the learner's
+# checkpoint sequence, inside an evaluation and before the run's record.
+CRASH_POINTS = ("dataset", "encoder", "encode_dataset", "evaluate", "progress", "checkpoint", "report")
+
+
+def crash_point(name: str, step: int | None = None) -> None:
+    """Crash here when $GSRL_JAX_CRASH_AT names this point ("name" or "name@step", comma
+    separated): with InjectedCrash, or with SIGKILL when $GSRL_JAX_CRASH_MODE is "kill"."""
+    spec = os.environ.get("GSRL_JAX_CRASH_AT", "")
+    if not spec:
+        return
+    for item in spec.split(","):
+        point, _, at = item.strip().partition("@")
+        if point not in CRASH_POINTS:
+            raise ValueError(f"GSRL_JAX_CRASH_AT: unknown point {point!r}; one of {CRASH_POINTS}")
+        if point == name and (not at or (step is not None and int(at) == step)):
+            print(f"[run] injected crash at {name}" + (f" (step {step})" if step is not None else ""), flush=True)
+            if os.environ.get("GSRL_JAX_CRASH_MODE") == "kill":
+                import signal
+
+                os.kill(os.getpid(), signal.SIGKILL)
+            raise InjectedCrash(f"{name}@{step}")
+
+
+class RunLockedError(RuntimeError):
+    """Another live process holds the run folder's lock."""
+
+
+class RunLock:
+    """An exclusive flock on <workdir>/run.lock. The kernel drops it when its holder exits, so
+    the file a killed process leaves behind never blocks a later run."""
+
+    def __init__(self, workdir: Path):
+        self.path = workdir / "run.lock"
+        self.fd: int | None = None
+
+    def __enter__(self) -> "RunLock":
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise RunLockedError(f"{self.path.parent} is in use by another run (pid {holder}); "
+                                     "wait for it to finish or use another --out") from None
+            raise
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.fd is not None:
+            os.close(self.fd)  # closing releases the flock
+            self.fd = None
+
+
+def count_process(workdir: Path) -> int:
+    """Add this process to <workdir>/processes.json (under the run lock); returns the count."""
+    path = workdir / "processes.json"
+    count = json.loads(path.read_text()).get("count", 0) if path.exists() else 0
+    atomic_write_text(path, json.dumps({"count": count + 1}))
+    return count + 1
+
+
 class Timer:
     """Seconds per stage, this process's and (after a resume) those of the earlier processes."""
 
@@ -60,6 +144,7 @@ class Timer:
         self.t0 = time.time()
         self.previous: dict[str, float] = {}  # progress.json's record of the processes before
         self.clock = clock  # when given, compile seconds are booked to the running stage
+        self.processes: int | None = None  # processes.json's count, this process included
 
     def totals(self, running: dict[str, float] | None = None) -> dict[str, float]:
         """Every process's seconds summed per stage, `total` and the number of `processes`.
@@ -68,7 +153,8 @@ class Timer:
         out = {k: v for k, v in self.previous.items() if k != "processes"}
         for k, v in now.items():
             out[k] = out.get(k, 0.0) + v
-        out["processes"] = int(self.previous.get("processes", 0)) + 1
+        # every process that worked on the folder, also those killed before their first checkpoint
+        out["processes"] = self.processes or int(self.previous.get("processes", 0)) + 1
         return out
 
     def stage(self, name: str):
@@ -397,6 +483,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         with timer.stage("encode_dataset"):
             dataset = encode_dataset(dataset, workdir / "encoded_dataset.hdf5", mod_config, encode_fn,
                                      args.seed, encoder_id=encoder_id)
+        crash_point("encode_dataset")
         train_transform = select_keys(train_keys)
     else:
         train_keys, train_transform = modalities.required_obs_keys(mod_config), transform
@@ -420,17 +507,21 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     ckpt_dir = workdir / "learner" / "ckpt"
     progress_path = workdir / "progress.json"
     start, evaluations = 0, []
-    last = checkpoint.latest_step(ckpt_dir)
     key = {**run_key(args, preset), "encoder_id": encoder_id}
-    if last is not None and progress_path.exists():
+    records = {}
+    if progress_path.exists():
         progress = json.loads(progress_path.read_text())
         check_resumable(progress.get("run_key", key), key, workdir)
-        if progress.get("step") == last:
-            state = checkpoint.restore(ckpt_dir, state, last)
-            sampler._rng.bit_generator.state = progress["sampler_rng"]
-            start, evaluations = last, progress["evaluations"]
-            timer.previous = progress.get("timings_s", {})
-            print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
+        records = progress_records(progress)
+    resume = resume_step(ckpt_dir, records)
+    if resume is not None:
+        record = records[resume]
+        state = checkpoint.restore(ckpt_dir, state, resume)
+        sampler._rng.bit_generator.state = record["sampler_rng"]
+        start, evaluations = resume, record["evaluations"]
+        timer.previous = record.get("timings_s", {})
+        print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
+    records = {s: r for s, r in records.items() if s <= start}
 
     observer = make_observer(env, cams, size, size, depth=bool(set(modalities.required_obs_keys(mod_config))
                                                                 & {camera_keys(c)["depth"] for c in cams}))
@@ -461,6 +552,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
             # written with its evaluation, before the checkpoint of this step, so a process that
             # resumes after the last evaluation still has the video
             write_video(video_path, np.asarray(result.frames))
+        crash_point("evaluate", step)
         print(f"[run] eval @ {step}: success {record['success_rate']:.2f} "
               f"({record['num_rollouts']} rollouts, {record['seconds']:.1f}s)", flush=True)
 
@@ -468,8 +560,14 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     from tqdm import tqdm
 
     csv_path = workdir / "metrics.csv"
-    tb = SummaryWriter(str(workdir / "tb"))
+    truncate_metrics(csv_path, start)
+    tb_dir = workdir / "tb"
+    # events past the resumed step, logged by a process that died before its next checkpoint,
+    # are purged (hidden by TensorBoard) from the older events files
+    resumed_tb = tb_dir.is_dir() and any(tb_dir.iterdir())
+    tb = SummaryWriter(str(tb_dir), purge_step=start + 1 if resumed_tb else None)
     csv_file = open(csv_path, "a", newline="")
+    log_every = min(50, preset.checkpoint_every)  # every checkpoint interval has its rows
     writer = None
     bar = tqdm(total=preset.learner_steps, initial=start, desc=f"{args.algo}/{args.modality}", unit="step")
     t_train = time.time()
@@ -483,7 +581,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         raw = sampler.sample()
         batch = prepare(raw, jax.random.fold_in(data_key, step))
         state, metrics = update(state, batch)
-        if step % 50 == 0 or step == preset.learner_steps:
+        if step % log_every == 0 or step == preset.learner_steps:
             row = {"step": step, **{k: float(v) for k, v in metrics.items()}}
             if writer is None:
                 writer = csv.DictWriter(csv_file, fieldnames=list(row))
@@ -500,10 +598,17 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
                 run_eval(step)
             tb.add_scalar("eval/success_rate", evaluations[-1]["success_rate"], step)
         if step % preset.checkpoint_every == 0 or step == preset.learner_steps:
+            tb.flush()  # the curves up to a checkpoint survive a kill after it
+            # the record first, then the checkpoint: every checkpoint on disk has its record
+            records = {s: r for s, r in records.items() if s in set(checkpoint.all_steps(ckpt_dir))}
+            records[step] = {"step": step, "sampler_rng": sampler._rng.bit_generator.state,
+                             "evaluations": list(evaluations),
+                             "timings_s": timer.totals({"learner_train": learner_seconds()})}
+            atomic_write_text(progress_path, json.dumps(
+                {"step": step, "run_key": key, "records": {str(s): r for s, r in sorted(records.items())}}))
+            crash_point("progress", step)
             checkpoint.save(ckpt_dir, step, state)
-            atomic_write_text(progress_path, json.dumps({
-                "step": step, "sampler_rng": sampler._rng.bit_generator.state, "evaluations": evaluations,
-                "run_key": key, "timings_s": timer.totals({"learner_train": learner_seconds()})}))
+            crash_point("checkpoint", step)
     bar.close()
     csv_file.close()
     tb.close()
@@ -512,6 +617,52 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     video = str(video_path) if video_envs and video_path.exists() else None
     return evaluations, {"obs_spec": {k: list(v.shape) for k, v in obs_spec.items()}, "batch_size": batch_size,
                          "seq_length": seq_len, "learner_config": repr(config), "video": video}
+
+
+def progress_records(progress: dict) -> dict[int, dict]:
+    """progress.json's record per checkpoint step (a single-record file counts as one record)."""
+    if "records" in progress:
+        return {int(s): r for s, r in progress["records"].items()}
+    if "step" in progress and "sampler_rng" in progress:
+        return {int(progress["step"]): progress}
+    return {}
+
+
+def resume_step(ckpt_dir: Path, records: dict[int, dict]) -> int | None:
+    """The latest checkpoint with a progress record. Checkpoints after it (left by a process
+    killed between a checkpoint and its record) are deleted: the rerun makes them again."""
+    steps = checkpoint.all_steps(ckpt_dir)
+    usable = [s for s in steps if s in records]
+    resume = max(usable) if usable else None
+    stale = [s for s in steps if resume is None or s > resume]
+    if stale:
+        print(f"[run] checkpoints {stale} have no progress record; redoing the steps after "
+              f"{resume or 0}", flush=True)
+        for s in stale:
+            checkpoint.delete(ckpt_dir, s)
+    return resume
+
+
+def truncate_metrics(path: Path, step: int) -> None:
+    """Drop metrics.csv's rows past `step` (logged after the checkpoint a run resumes from)."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    header, body = rows[0], rows[1:]
+    kept = [r for r in body if r and int(float(r[0])) <= step]
+    if len(kept) == len(body):
+        return
+    if step == 0 or not kept:
+        path.unlink()
+        return
+    import io
+
+    buf = io.StringIO()
+    csv.writer(buf).writerows([header, *kept])
+    atomic_write_text(path, buf.getvalue())
 
 
 # ------------------------------------------------------------------------------------ stage 4
@@ -547,26 +698,31 @@ def run(args: argparse.Namespace) -> int:
     preset = getattr(args, "preset_obj", None) or PRESETS[args.preset]
     workdir = run_dir(args, preset)
     workdir.mkdir(parents=True, exist_ok=True)
-    done = workdir / "results.json"
-    if done.exists():
-        previous = json.loads(done.read_text())
-        if (previous.get("config", {}).get("preset") == dataclasses.asdict(preset)
-                and previous.get("config", {}).get("dataset_arg") == run_key(args, preset)["dataset"]):
-            print(f"[run] already complete: best success {100 * previous['best_success_rate']:.1f}% "
-                  f"-> {done} (delete it to rerun)", flush=True)
-            return 0
-    with CompileClock() as clock:
-        return _run(args, preset, workdir, Timer(clock))
+    with RunLock(workdir):
+        done = workdir / "results.json"
+        if done.exists():
+            previous = json.loads(done.read_text())
+            if (previous.get("config", {}).get("preset") == dataclasses.asdict(preset)
+                    and previous.get("config", {}).get("dataset_arg") == run_key(args, preset)["dataset"]):
+                print(f"[run] already complete: best success {100 * previous['best_success_rate']:.1f}% "
+                      f"-> {done} (delete it to rerun)", flush=True)
+                return 0
+        with CompileClock() as clock:
+            timer = Timer(clock)
+            timer.processes = count_process(workdir)
+            return _run(args, preset, workdir, timer)
 
 
 def _run(args, preset: Preset, workdir: Path, timer: Timer) -> int:
     size = obs_image_size(args.modality, preset)
     with timer.stage("dataset"):
         dataset = ensure_dataset(args, preset, size)
+    crash_point("dataset")
     encode_fn, encoder_info = None, None
     if args.modality == "gaussians":
         with timer.stage("encoder"):
             params, encoder_info = ensure_encoder(args, preset, dataset, size)
+        crash_point("encoder")
         from gsrl_jax.encoder.model import encode
 
         encode_fn = functools.partial(encode, params, is_hand=encoder_is_hand(args.task))
@@ -592,6 +748,7 @@ def _run(args, preset: Preset, workdir: Path, timer: Timer) -> int:
                       "metrics_csv": str(workdir / "metrics.csv"), "tensorboard": str(workdir / "tb")},
     }
     plot_curve(workdir / "learning_curve.png", evaluations, f"{args.task} {args.algo} {args.modality}")
+    crash_point("report")
     atomic_write_text(workdir / "results.json", json.dumps(results, indent=2, default=str))
     print(f"[run] {args.task}/{args.algo}/{args.modality} seed {args.seed}: best success "
           f"{100 * best['success_rate']:.1f}% (step {best['step']}), final "

@@ -70,6 +70,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override one preset field (see experiments/presets.py), e.g. --set learner_steps=5000")
     p.add_argument("--devices", type=_positive_int, default=1,
                    help="data-parallel devices: the batch and the eval envs are sharded over a mesh")
+    # robosuite backend (gsrl_jax/robosuite_eval.py, experiments/eval_robosuite.py)
+    p.add_argument("--backend", choices=("mjx", "robosuite"), default="mjx",
+                   help="where the trained policy is scored: mjx (the batched evaluations during training) "
+                   "or robosuite: after training, the final policy also acts in robosuite 1.5.1 itself "
+                   "from the MJX evaluation's initial states; RUN_DIR/robosuite_eval.json gets both "
+                   "success rates and the per-rollout agreement")
+    p.add_argument("--robosuite-workers", type=_non_negative_int, default=2,
+                   help="--backend robosuite: worker processes of the robosuite rollouts")
     return p
 
 
@@ -90,6 +98,51 @@ def _positive_int(text: str) -> int:
     return value
 
 
+# A run folder needs at least this much free space (the tiny preset's dataset, checkpoints and
+# reports take about 6 MiB); larger presets are checked demo by demo as the dataset is written.
+MIN_FREE_BYTES = 32 * 2**20
+
+
+def check_out(out: Path) -> str | None:
+    """Why --out cannot hold a run (a file, not creatable, not writable, full), or None."""
+    import shutil
+    import tempfile
+
+    if out.exists() and not out.is_dir():
+        return f"--out {out} is a file, not a folder"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        return f"--out {out}: cannot create the folder ({err.strerror})"
+    try:
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as err:
+        return f"--out {out} is not writable ({err.strerror})"
+    free = shutil.disk_usage(out).free
+    if free < MIN_FREE_BYTES:
+        return (f"--out {out} has {free / 2**20:.1f} MiB free; a run needs at least "
+                f"{MIN_FREE_BYTES // 2**20} MiB")
+    return None
+
+
+def file_system_error(err: OSError) -> str | None:
+    """A one-line message for the file-system errors a user can fix (full disk, read-only or
+    forbidden folder), or None for the others (a bug: they keep their traceback)."""
+    import errno
+
+    from gsrl_jax.io_utils import DiskFullError
+
+    if isinstance(err, DiskFullError):
+        return str(err)
+    fixable = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM,
+               errno.ENOTDIR, errno.EISDIR)
+    if err.errno not in fixable:
+        return None
+    where = f": {err.filename}" if err.filename else ""
+    return f"{err.strerror or err}{where}"
+
+
 def missing_stages() -> list[tuple[str, str]]:
     return [(name, mod) for name, mod in STAGE_MODULES if importlib.util.find_spec(mod) is None]
 
@@ -98,6 +151,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.dataset is not None and not args.dataset.is_file():
         print(f"run.py: error: --dataset {args.dataset} is not a file", file=sys.stderr)
+        return 2
+    problem = check_out(args.out)
+    if problem:
+        print(f"run.py: error: {problem}", file=sys.stderr)
         return 2
     from presets import PRESETS as PRESET_TABLE, apply_overrides
 
@@ -132,10 +189,20 @@ def main(argv: list[str] | None = None) -> int:
     pipeline = importlib.import_module("pipeline")
     from gsrl_jax.data.robomimic_io import DatasetError
 
+    eval_robosuite = importlib.import_module("eval_robosuite")
     try:
-        return pipeline.run(args)
-    except (DatasetError, pipeline.StaleRunError) as err:
+        rc = pipeline.run(args)
+        if rc == 0 and args.backend == "robosuite":  # the robosuite backend scores the final checkpoint
+            eval_robosuite.evaluate_run(pipeline.run_dir(args, args.preset_obj), workers=args.robosuite_workers)
+        return rc
+    except (DatasetError, pipeline.StaleRunError, pipeline.RunLockedError, eval_robosuite.RunFolderError) as err:
         print(f"run.py: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        message = file_system_error(err)
+        if message is None:
+            raise
+        print(f"run.py: error: {message}", file=sys.stderr)
         return 2
 
 

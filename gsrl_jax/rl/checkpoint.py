@@ -77,6 +77,19 @@ def restore(directory: Path | str, template: S, step: int | None = None) -> S:
     with _manager(directory) as manager:
         restored = manager.restore(step, args=ocp.args.StandardRestore(abstract))
     return jax.tree.map(
-        lambda t, r: jax.random.wrap_key_data(r, impl=jax.random.key_impl(t)) if _is_typed_key(t) else r,
+        lambda t, r: jax.random.wrap_key_data(r, impl=jax.random.key_impl(t)) if _is_typed_key(t) else _weak_like(t, r),
         template, restored,
     )
+
+
+def _weak_like(template: Any, restored: Any) -> Any:
+    """`restored` weakly typed where `template` is: orbax restores every array strongly typed,
+    which changes the traced programs (a resumed process would compile its update and rollout
+    again, and type promotion against a weak scalar could differ from the uninterrupted run's)."""
+    if not getattr(template, "weak_type", False) or getattr(restored, "weak_type", True):
+        return restored
+    try:
+        from jax._src.lax.lax import _convert_element_type
+    except ImportError:  # a jax without it: the strong array is still the same values
+        return restored
+    return _convert_element_type(restored, restored.dtype, weak_type=True)
