@@ -114,7 +114,9 @@ def metrics(ours: np.ndarray, ref: np.ndarray) -> dict:
 
 
 def shading_config(name: str) -> RenderConfig:
-    return RenderConfig(shading=name)
+    """"flat", "mujoco", or "mujoco:K" for RenderConfig(shading="mujoco", supersample=K)."""
+    shading, _, k = name.partition(":")
+    return RenderConfig(shading=shading, supersample=int(k or 1))
 
 
 def speed(shadings, envs=24, size=32, reps=3) -> list[dict]:
@@ -159,7 +161,7 @@ def main(argv=None):
     ap.add_argument("--tasks", default="lift,can,square,transport")
     ap.add_argument("--sizes", default="32,84,128")
     ap.add_argument("--states", type=int, default=20)
-    ap.add_argument("--shadings", default="flat", help="comma list of RenderConfig.shading values")
+    ap.add_argument("--shadings", default="flat", help="comma list: flat, mujoco, mujoco:K (supersample K)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--speed", action="store_true", help="also time the cpu preset's render per shading")
     ap.add_argument("--out", default=DEFAULT_OUT)

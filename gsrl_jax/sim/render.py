@@ -49,6 +49,7 @@ from flax import struct
 from gsrl_jax.camera import intrinsics_from_fovy, look_at, pixel_centers
 from gsrl_jax.sim.proxies import RenderScene, build_render_scene  # noqa: F401  (re-exported)
 from gsrl_jax.sim.shading import light_surface, shading_normals
+from gsrl_jax.sim.textures import sample as sample_texture
 from gsrl_jax.types import Camera
 
 # Bump when the pixels for the same state change (proxies, shading, culling), so that datasets
@@ -87,13 +88,15 @@ class RenderConfig:
     # "flat": the fixed look above (light_dir, ambient, diffuse, headlight; one colour per geom).
     # "mujoco": MuJoCo's own lighting of the model (gsrl_jax.sim.shading), what robosuite renders.
     shading: str = "flat"
+    # Colour samples per pixel side (k x k, box-filtered); depth and labels keep one at the centre.
+    supersample: int = 1
 
     def __post_init__(self):
         if self.shading not in SHADINGS:
             raise ValueError(f"RenderConfig.shading must be one of {SHADINGS}, got {self.shading!r}")
         if self.cull not in ("tiles", "view"):
             raise ValueError(f"RenderConfig.cull must be 'tiles' or 'view', got {self.cull!r}")
-        for name in ("tile", "step_tests", "planes_per_step"):
+        for name in ("tile", "step_tests", "planes_per_step", "supersample"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"RenderConfig.{name} must be >= 1, got {getattr(self, name)}")
 
@@ -480,9 +483,33 @@ def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = 
     rgb uint8 (C, H, W, 3), depth float32 metres along the optical axis (C, H, W)
     (`scene.background_depth` where nothing is hit) and segmentation int32 (C, H, W), the
     MuJoCo body id of the visible geom or -1. vmap it over a batch of `data`.
+
+    With `config.supersample` k > 1 the colour is the mean of k x k samples per pixel (a k-times
+    finer image of the same cameras, box-filtered): robosuite's 4x MSAA blends the colours along
+    silhouettes, k = 2 samples as many points. Depth and labels stay one sample at the pixel
+    centre; a caller that keeps only rgb does not pay for that cast (XLA drops it).
     """
     if cams.K.ndim != 3:
         raise ValueError(f"render_views expects a batch of cameras with K of shape (C, 3, 3), got {cams.K.shape}")
+    k = int(config.supersample)
+    if k == 1:
+        color, depth, seg = _render_views(scene, data, cams, config)
+    else:
+        scale = jnp.asarray([k, k, 1.0], jnp.float32)[:, None]
+        fine = Camera(K=cams.K.astype(jnp.float32) * scale, world_to_cam=cams.world_to_cam,
+                      height=cams.height * k, width=cams.width * k)
+        color = _render_views(scene, data, fine, config)[0]
+        C, H, W = color.shape[0], cams.height, cams.width
+        color = color.reshape(C, H, k, W, k, 3).mean(axis=(2, 4))
+        _, depth, seg = _render_views(scene, data, cams, config)
+    rgb = jnp.round(color * 255.0).astype(jnp.uint8)
+    if config.opengl_rows:
+        rgb, depth, seg = rgb[:, ::-1], depth[:, ::-1], seg[:, ::-1]
+    return rgb, depth, seg
+
+
+def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
+    """render_views at one sample per pixel, colour as float in [0, 1], rows top-first."""
     H, W = cams.height, cams.width
     C = cams.K.shape[0]
     rays, rot, n_all = _camera_geometry(scene, data, cams)
@@ -518,6 +545,7 @@ def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = 
         geom_tab = jnp.concatenate([grp.geom for grp in scene.groups], 0)
         eye = -jnp.einsum("cji,cj->ci", rot, cams.world_to_cam[:, :3, 3].astype(jnp.float32))  # (C, 3)
         forward = rot[:, 2, :]  # OpenCV +z, world frame
+        focal = cams.K[:, 0, 0].astype(jnp.float32)
 
         def shaded(g, f, t):  # noqa: F811  (MuJoCo's lighting replaces the flat look)
             gi = jnp.maximum(g, 0)
@@ -530,8 +558,12 @@ def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = 
             face_l = jnp.einsum("cpji,cpj->cpi", R, normals_w[gi, f])
             n_l = shading_normals(scene.shade.surfaces, gi, p_l, face_l, jnp.einsum("cpji,cpj->cpi", R, ray_w))
             n_w = jnp.einsum("cpij,cpj->cpi", R, n_l)
+            # Metres of surface under the pixel, for the texture's mip level.
+            cos_in = jnp.abs(jnp.sum(normals_w[gi, f] * ray_w, -1)) / jnp.linalg.norm(ray_w, axis=-1)
+            footprint = jnp.where(jnp.isfinite(t), t, 0.0) / focal[:, None] / jnp.maximum(cos_in, 1e-3)
+            tex = sample_texture(scene.shade.textures, gi, p_l, footprint, scene.shade.surfaces.tex_mean[gi])
             return light_surface(scene.shade.lights, scene.shade.surfaces, gi, p_w, n_w,
-                                 eye[:, None], forward[:, None])
+                                 eye[:, None], forward[:, None], tex)
     else:
         def shaded(g, f, t):
             return shaded_flat(g, f)
@@ -543,13 +575,10 @@ def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = 
     front = (g_tr >= 0) & (t_tr < t)
     a = jnp.where(front, alpha_tab[jnp.maximum(g_tr, 0)], 0.0)[..., None]
     color = a * shaded(g_tr, f_tr, t_tr) + (1.0 - a) * color
-    rgb = jnp.round(color * 255.0).astype(jnp.uint8).reshape(C, H, W, 3)
     depth = jnp.where(hit, t, scene.background_depth).astype(jnp.float32).reshape(C, H, W)
     label = jnp.where(front, g_tr, g)
     seg = jnp.where(label >= 0, body_tab[jnp.maximum(label, 0)], -1).astype(jnp.int32).reshape(C, H, W)
-    if config.opengl_rows:
-        rgb, depth, seg = rgb[:, ::-1], depth[:, ::-1], seg[:, ::-1]
-    return rgb, depth, seg
+    return color.reshape(C, H, W, 3), depth, seg
 
 
 def render_cameras(

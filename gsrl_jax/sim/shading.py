@@ -36,6 +36,8 @@ import mujoco
 import numpy as np
 from flax import struct
 
+from gsrl_jax.sim.textures import Textures, build_textures, texture_image
+
 # mjtGeom (mujoco/include/mujoco/mjmodel.h)
 _PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH = 0, 2, 3, 4, 5, 6, 7
 # How a polytope's shading normal is found.
@@ -95,6 +97,7 @@ class Lights:
 class ShadeModel:
     surfaces: Surfaces
     lights: Lights
+    textures: Textures
 
 
 def _material(m: mujoco.MjModel, geom: int):
@@ -110,12 +113,7 @@ def _material(m: mujoco.MjModel, geom: int):
     tex = int(np.asarray(m.mat_texid).reshape(m.nmat, -1)[mat, _TEXROLE_RGB])
     mean = np.ones(3, np.float32)
     if tex >= 0:
-        nch = int(m.tex_nchannel[tex])
-        n = int(m.tex_width[tex] * m.tex_height[tex])
-        adr = int(m.tex_adr[tex])
-        data = np.asarray(m.tex_data[adr : adr + n * nch]).reshape(n, nch).astype(np.float32) / 255.0
-        if nch >= 3:
-            mean = data[:, :3].mean(0)
+        mean = texture_image(m, tex).reshape(-1, 3).mean(0).astype(np.float32)
     return rgb, mean, spec, shin, emis
 
 
@@ -224,7 +222,7 @@ def build_shade_model(m: mujoco.MjModel, groups, grid_cells: int = 8, candidates
         grid_step=f32("grid_step"), samp_pos=jnp.asarray(np.stack(grid_p)), samp_nrm=jnp.asarray(np.stack(grid_n)),
         samp_w=jnp.asarray(np.stack(grid_ok).astype(np.float32)), grid_cells=grid_cells,
     )
-    return ShadeModel(surfaces=surfaces, lights=build_lights(m))
+    return ShadeModel(surfaces=surfaces, lights=build_lights(m), textures=build_textures(m, groups))
 
 
 def build_lights(m: mujoco.MjModel) -> Lights:
