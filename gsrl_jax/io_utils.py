@@ -22,6 +22,19 @@ class DiskFullError(OSError):
     """A write ran out of space; the message is one line naming the file and the free space."""
 
 
+def disk_full(path: str | os.PathLike, detail: str) -> DiskFullError:
+    """The one-line error for a write of `path` that ran out of space."""
+    import shutil
+
+    folder = Path(path).parent
+    try:
+        free = f", {shutil.disk_usage(folder).free / 2**20:.1f} MiB free in {folder}"
+    except OSError:
+        free = ""
+    return DiskFullError(f"disk full writing {path} ({detail}{free}); free some space or use another "
+                         "--out (the partial file is removed)")
+
+
 def cache_dir(*parts: str) -> Path:
     """The per-machine cache ($GSRL_JAX_CACHE, default ~/.cache/gsrl_jax), created on demand."""
     root = Path(os.environ.get("GSRL_JAX_CACHE", Path.home() / ".cache" / "gsrl_jax"))
@@ -106,6 +119,10 @@ def atomic_path(final: str | os.PathLike) -> Iterator[Path]:
         fsync_file(tmp_path)
         os.replace(tmp_path, final)
         fsync_dir(final.parent)
+    except OSError as err:
+        if err.errno in DISK_FULL_ERRNOS and not isinstance(err, DiskFullError):
+            raise disk_full(final, err.strerror or str(err)) from err
+        raise
     finally:
         if tmp_path.exists():
             tmp_path.unlink()

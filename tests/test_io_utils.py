@@ -1,3 +1,4 @@
+import errno
 import os
 import stat
 import subprocess
@@ -5,7 +6,7 @@ import sys
 
 import pytest
 
-from gsrl_jax.io_utils import atomic_path, atomic_write_text, cache_dir
+from gsrl_jax.io_utils import DiskFullError, atomic_path, atomic_write_text, cache_dir
 
 
 def test_atomic_write_replaces_only_on_success(tmp_path):
@@ -61,3 +62,13 @@ def test_partials_of_dead_writers_are_removed(tmp_path):
     atomic_write_text(tmp_path / "data.hdf5", "new")
     assert not stale.exists() and live.exists() and other.exists()
     assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == ["data.hdf5"]
+
+
+def test_disk_full_inside_a_write_is_one_line(tmp_path):
+    target = tmp_path / "part.npz"
+    with pytest.raises(DiskFullError) as info:
+        with atomic_path(target) as tmp:
+            tmp.write_bytes(b"half")
+            raise OSError(errno.ENOSPC, "No space left on device")
+    assert str(info.value).startswith(f"disk full writing {target} (No space left on device, ")
+    assert "\n" not in str(info.value) and list(tmp_path.iterdir()) == []

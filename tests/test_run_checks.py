@@ -190,6 +190,12 @@ def test_checkpoint_without_a_record_is_redone(tmp_path):
     checkpoint.save(ckpt, 4, {"w": state["w"] * 41})  # the same step again replaces it
     np.testing.assert_array_equal(checkpoint.restore(ckpt, state, 4)["w"], state["w"] * 41)
     assert pipeline.resume_step(ckpt, {}) is None and checkpoint.all_steps(ckpt) == []
+    # a save killed mid-write leaves orbax's temporary folder; the next save removes it
+    killed = ckpt / "6.orbax-checkpoint-tmp-1734000000000000" / "default"
+    killed.mkdir(parents=True)
+    (killed / "half").write_bytes(b"\0" * 100)
+    checkpoint.save(ckpt, 6, state)
+    assert sorted(p.name for p in ckpt.iterdir()) == ["6"]
 
 
 def test_progress_file_with_one_record_still_resumes():

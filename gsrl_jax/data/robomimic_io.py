@@ -50,7 +50,7 @@ from typing import Any, Iterator, Mapping, Sequence
 import h5py
 import numpy as np
 
-from gsrl_jax.io_utils import DISK_FULL_ERRNOS, DiskFullError, atomic_path
+from gsrl_jax.io_utils import DISK_FULL_ERRNOS, DiskFullError, atomic_path, disk_full
 
 # robomimic's EnvType.ROBOSUITE_TYPE (robomimic/envs/env_base.py).
 ROBOSUITE_ENV_TYPE = 1
@@ -239,10 +239,7 @@ class DatasetWriter:
         return name
 
     def _disk_full(self, detail: str) -> DiskFullError:
-        free = _free_bytes(self._tmp.parent)
-        where = "" if free is None else f", {free / 2**20:.1f} MiB free in {self._tmp.parent}"
-        return DiskFullError(f"disk full writing {self.path} ({detail}{where}); free some space or "
-                             "use another --out (the partial file is removed)")
+        return disk_full(self.path, detail)
 
     def _write_demo(self, name: str, demo: Mapping[str, Any], length: int) -> None:
         grp = self._data.create_group(name)

@@ -18,8 +18,8 @@ import orbax.checkpoint as ocp
 S = TypeVar("S")
 
 
-def _manager(directory: Path | str, max_to_keep: int | None = None) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+def _manager(directory: Path | str, max_to_keep: int | None = None, cleanup: bool = False) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True, cleanup_tmp_directories=cleanup)
     return ocp.CheckpointManager(Path(directory).absolute(), options=options)
 
 
@@ -37,10 +37,12 @@ def save(directory: Path | str, step: int, state: Any, max_to_keep: int | None =
 
     A checkpoint already at `step` is replaced: the caller has the state of that step now,
     and the older one is from work it is redoing (orbax would raise StepAlreadyExistsError).
+    The temporary folders of saves that were killed are removed: the caller is the folder's only
+    writer (experiments/pipeline.py holds the run folder's lock).
     """
     if step < 0:
         raise ValueError(f"checkpoint step must be >= 0, got {step}")
-    with _manager(directory, max_to_keep) as manager:
+    with _manager(directory, max_to_keep, cleanup=True) as manager:
         if step in manager.all_steps():
             manager.delete(step)
         manager.save(step, args=ocp.args.StandardSave(_to_saveable(state)), force=True)
