@@ -240,7 +240,7 @@ def obs_spec_of(tree: dict) -> tuple[tuple[str, tuple[int, ...], str], ...]:
 class LearnerPolicy:
     def __init__(self, algo, state, transform, reads: Sequence[str]):
         self.state, self.reads = state, tuple(reads)
-        self.carry0 = algo.initial_policy_state(state)
+        self.carry0, self._carry0 = algo.initial_policy_state(state), None
 
         def act(learner_state, obs, carry, obs_key, policy_key):
             return algo.policy_step(learner_state, transform(obs, obs_key), carry, policy_key)
@@ -248,11 +248,23 @@ class LearnerPolicy:
         self._act = jax.jit(act)
 
     def start(self, obs: dict, step_key) -> Any:
-        return self.carry0
+        if self._carry0 is None:
+            # the initial carry as the later steps pass it, the output of a jitted call: the same
+            # types, and committed to the device (jit compiles again for arguments that differ
+            # in either), so every step runs one compiled program
+            k = jnp.zeros((2,), jnp.uint32)
+            _, out = jax.eval_shape(self._act, self.state, self._inputs(obs), self.carry0, k, k)
+            device = jax.local_devices()[0]
+            self._carry0 = jax.tree.map(lambda x, a: jax.device_put(np.asarray(x).astype(a.dtype), device),
+                                        self.carry0, out)
+        return self._carry0
+
+    def _inputs(self, obs: dict) -> dict:
+        # only the keys the transform reads: the same jit signature every step
+        return {k: obs[k] for k in self.reads}
 
     def act(self, carry, obs: dict, t: int, obs_key, policy_key):
-        # only the keys the transform reads: the same jit signature every step, one compile
-        action, carry = self._act(self.state, {k: obs[k] for k in self.reads}, carry, obs_key, policy_key)
+        action, carry = self._act(self.state, self._inputs(obs), carry, obs_key, policy_key)
         return np.asarray(action, np.float64), carry
 
 
