@@ -114,9 +114,9 @@ def metrics(ours: np.ndarray, ref: np.ndarray) -> dict:
 
 
 def shading_config(name: str) -> RenderConfig:
-    """"flat", "mujoco", or "mujoco:K" for RenderConfig(shading="mujoco", supersample=K)."""
+    """"flat", "mujoco" (4 samples), or "NAME:K" for RenderConfig(shading=NAME, samples=K)."""
     shading, _, k = name.partition(":")
-    return RenderConfig(shading=shading, supersample=int(k or 1))
+    return RenderConfig(shading=shading, samples=int(k) if k else None)
 
 
 def speed(shadings, envs=24, size=32, reps=3) -> list[dict]:
@@ -161,10 +161,11 @@ def main(argv=None):
     ap.add_argument("--tasks", default="lift,can,square,transport")
     ap.add_argument("--sizes", default="32,84,128")
     ap.add_argument("--states", type=int, default=20)
-    ap.add_argument("--shadings", default="flat", help="comma list: flat, mujoco, mujoco:K (supersample K)")
+    ap.add_argument("--shadings", default="flat", help="comma list: flat, mujoco, NAME:K (K colour samples a pixel)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--speed", action="store_true", help="also time the cpu preset's render per shading")
     ap.add_argument("--out", default=DEFAULT_OUT)
+    ap.add_argument("--append", action="store_true", help="keep the rows (and runs) already in --out")
     args = ap.parse_args(argv)
     tasks = args.tasks.split(",")
     sizes = [int(s) for s in args.sizes.split(",")]
@@ -197,24 +198,30 @@ def main(argv=None):
                 t0 = time.perf_counter()
                 ours = port_frames(scene, poses, cams, s, cfg)
                 for c, cam in enumerate(cams):
-                    row = {"task": task, "camera": cam, "size": s, "shading": name,
+                    row = {"task": task, "camera": cam, "size": s, "shading": name, "states": len(poses),
                            **metrics(ours[:, c], refs[(cam, s)])}
                     rows.append(row)
                     print(f"{task:9s} {cam:18s} {s:3d}px {name:7s} mean abs {row['rgb_mean_abs']:6.2f}  "
                           f"PSNR {row['psnr']:5.2f} dB (worst {row['psnr_worst_frame']:5.2f})  "
                           f"mean {row['mean_rgb_port']:.1f} vs {row['mean_rgb_robosuite']:.1f}", flush=True)
                 print(f"  ({time.perf_counter() - t0:.1f} s)", flush=True)
-    out = {
-        "meta": {"command": " ".join([os.path.basename(__file__)] + (argv if argv is not None else sys.argv[1:])),
+    meta = {"command": " ".join([os.path.basename(__file__)] + (argv if argv is not None else sys.argv[1:])),
                  "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                  "states": args.states, "seed": args.seed, "renderer": RENDERER,
                  "mujoco": mujoco.__version__, "jax": jax.__version__, "backend": jax.default_backend(),
                  "machine": platform.processor() or platform.machine(), "MUJOCO_GL": os.environ.get("MUJOCO_GL"),
-                 "reference": "robosuite env.sim.render (MjRenderContextOffscreen, model vis settings: 4x MSAA)"},
-        "rows": rows,
-    }
+                 "reference": "robosuite env.sim.render (MjRenderContextOffscreen, model vis settings: 4x MSAA)",
+                 "tasks": tasks, "sizes": sizes, "shadings": shadings}
+    out = {"runs": [meta], "rows": rows}
     if args.speed:
         out["speed"] = speed(shadings)
+    if args.append and os.path.exists(args.out):
+        with open(args.out) as f:
+            old = json.load(f)
+        out["runs"] = old.get("runs", []) + out["runs"]
+        out["rows"] = old.get("rows", []) + rows
+        if "speed" in old:
+            out["speed"] = old["speed"] + out.get("speed", [])
     atomic_write_text(args.out, json.dumps(out, indent=1))
     print(f"wrote {args.out}")
 

@@ -6,8 +6,10 @@ is the depth along the optical axis, and a plane n . p <= d of a polytope bounds
 t (n . r) <= d: an entry bound where n . r < 0, an exit bound where n . r > 0. The ray hits
 the polytope at t_in = max(entry bounds) when t_in <= min(exit bounds) and t_in lies beyond the
 near clip. The nearest hit over polytopes gives depth, the body id and the colour; the normal
-of the entry plane gives Lambert shading. A camera inside a polytope sees out of it, as
-MuJoCo's back-face-culled OpenGL renderer does.
+of the entry plane gives Lambert shading ("flat"), or, with RenderConfig(shading="mujoco"), the
+hit point, its surface normal and texture go through MuJoCo's lighting (gsrl_jax.sim.shading,
+gsrl_jax.sim.textures). A camera inside a polytope sees out of it, as MuJoCo's
+back-face-culled OpenGL renderer does.
 
 Culling ("tiles", the default). The image is cut into `tile` x `tile` pixel tiles. A tile's
 rays lie in a pyramid of four planes through the camera; a polytope whose bounding box or
@@ -52,22 +54,29 @@ from gsrl_jax.sim.shading import light_surface, shading_normals
 from gsrl_jax.sim.textures import sample as sample_texture
 from gsrl_jax.types import Camera
 
-# Bump when the pixels for the same state change (proxies, shading, culling), so that datasets
-# and multi-view caches rendered by an older renderer are told apart (they store RENDERER).
-# 2: greedy hull simplification, 192-plane hands, convex pieces (2026-12-14).
-RENDER_VERSION = 2
-RENDERER = f"gsrl_jax.sim.render v{RENDER_VERSION} (ray-cast convex proxies)"
+# RENDER_VERSION / RENDERER (set below RenderConfig, from its default): bump when the pixels for
+# the same state change (proxies, shading, culling), so that datasets and multi-view caches
+# rendered by an older renderer are told apart (they store RENDERER). 2: greedy hull
+# simplification, 192-plane hands, convex pieces, flat shading. 3: shading "mujoco".
 
 # OpenCV camera axes in MuJoCo's camera frame (x right, y up, looking down -z).
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
 
 
 SHADINGS = ("flat", "mujoco")
+# Sample points (x right, y down, pixel units from the pixel's top-left corner) of 4x MSAA: the
+# standard rotated grid (0.375, 0.125), (0.875, 0.375), (0.125, 0.625), (0.625, 0.875), counted
+# from the bottom-left as OpenGL counts, so y is mirrored for top-first rows. Measured on Lift
+# at 32 px (3 states, shading "mujoco"): hand camera 2.89/255 and 28.1 dB with this set,
+# 3.40 and 26.7 dB unmirrored, 3.76 and 25.8 dB with a 2 x 2 grid (agentview 5.9, 6.3, 5.8).
+_MSAA4 = ((0.375, 0.875), (0.875, 0.625), (0.125, 0.375), (0.625, 0.125))
 
 
 @dataclasses.dataclass(frozen=True)
 class RenderConfig:
-    """Shading and chunking. Defaults give a neutral, readable look; none come from robosuite."""
+    """Shading and chunking. The default shading ("flat") is a neutral, readable look whose
+    constants come from nowhere; shading="mujoco" lights the model as robosuite's MuJoCo renderer
+    does (gsrl_jax.sim.shading: model lights and headlight, materials, textures, 4x MSAA)."""
 
     light_dir: tuple[float, float, float] = (0.3, 0.2, 1.0)  # direction towards a fixed light (world)
     ambient: float = 0.35
@@ -88,17 +97,39 @@ class RenderConfig:
     # "flat": the fixed look above (light_dir, ambient, diffuse, headlight; one colour per geom).
     # "mujoco": MuJoCo's own lighting of the model (gsrl_jax.sim.shading), what robosuite renders.
     shading: str = "flat"
-    # Colour samples per pixel side (k x k, box-filtered); depth and labels keep one at the centre.
-    supersample: int = 1
+    # Colour samples per pixel: 1 (the centre) or 4 (robosuite's 4x MSAA, `_MSAA4`); depth and
+    # labels keep the centre sample either way. 4 costs four casts per frame. None: 4 with
+    # shading "mujoco", 1 with "flat" (`num_samples`).
+    samples: int | None = None
 
     def __post_init__(self):
         if self.shading not in SHADINGS:
             raise ValueError(f"RenderConfig.shading must be one of {SHADINGS}, got {self.shading!r}")
         if self.cull not in ("tiles", "view"):
             raise ValueError(f"RenderConfig.cull must be 'tiles' or 'view', got {self.cull!r}")
-        for name in ("tile", "step_tests", "planes_per_step", "supersample"):
+        if self.samples not in (None, 1, 4):
+            raise ValueError(f"RenderConfig.samples must be None, 1 or 4, got {self.samples}")
+        for name in ("tile", "step_tests", "planes_per_step"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"RenderConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+
+    @property
+    def num_samples(self) -> int:
+        if self.samples is not None:
+            return int(self.samples)
+        return 4 if self.shading == "mujoco" else 1
+
+
+def renderer_id(config: "RenderConfig") -> tuple[int, str]:
+    """(RENDER_VERSION, RENDERER) of the pixels a config makes; datasets and caches store them."""
+    if config.shading == "flat" and config.num_samples == 1:
+        return 2, "gsrl_jax.sim.render v2 (ray-cast convex proxies)"
+    return 3, f"gsrl_jax.sim.render v3 (ray-cast convex proxies, {config.shading} shading, {config.num_samples} samples)"
+
+
+# What the default RenderConfig renders, which is what the data pipeline uses.
+RENDER_VERSION, RENDERER = renderer_id(RenderConfig())
 
 
 @struct.dataclass
@@ -484,23 +515,22 @@ def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = 
     (`scene.background_depth` where nothing is hit) and segmentation int32 (C, H, W), the
     MuJoCo body id of the visible geom or -1. vmap it over a batch of `data`.
 
-    With `config.supersample` k > 1 the colour is the mean of k x k samples per pixel (a k-times
-    finer image of the same cameras, box-filtered): robosuite's 4x MSAA blends the colours along
-    silhouettes, k = 2 samples as many points. Depth and labels stay one sample at the pixel
-    centre; a caller that keeps only rgb does not pay for that cast (XLA drops it).
+    With `config.samples` = 4 the colour is the mean of four casts at the sample points of 4x
+    multisampling (`_MSAA4`), as robosuite's offscreen buffer resolves it. Depth and labels stay
+    one sample at the pixel centre; a caller that keeps only rgb does not pay for that cast (XLA
+    drops it).
     """
     if cams.K.ndim != 3:
         raise ValueError(f"render_views expects a batch of cameras with K of shape (C, 3, 3), got {cams.K.shape}")
-    k = int(config.supersample)
-    if k == 1:
+    if config.num_samples == 1:
         color, depth, seg = _render_views(scene, data, cams, config)
     else:
-        scale = jnp.asarray([k, k, 1.0], jnp.float32)[:, None]
-        fine = Camera(K=cams.K.astype(jnp.float32) * scale, world_to_cam=cams.world_to_cam,
-                      height=cams.height * k, width=cams.width * k)
-        color = _render_views(scene, data, fine, config)[0]
-        C, H, W = color.shape[0], cams.height, cams.width
-        color = color.reshape(C, H, k, W, k, 3).mean(axis=(2, 4))
+        color = 0.0
+        for ox, oy in _MSAA4:
+            # The pixel centre's ray moves to the sample: shift the principal point the other way.
+            K = cams.K.astype(jnp.float32).at[:, 0, 2].add(0.5 - ox).at[:, 1, 2].add(0.5 - oy)
+            shifted = Camera(K=K, world_to_cam=cams.world_to_cam, height=cams.height, width=cams.width)
+            color = color + _render_views(scene, data, shifted, config)[0] / len(_MSAA4)
         _, depth, seg = _render_views(scene, data, cams, config)
     rgb = jnp.round(color * 255.0).astype(jnp.uint8)
     if config.opengl_rows:

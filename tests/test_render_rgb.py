@@ -1,0 +1,121 @@
+"""RGB of the port's renderer against robosuite's own (MuJoCo's OpenGL renderer, MUJOCO_GL=egl or
+osmesa on the CPU), Lift at 32 px: RenderConfig(shading="mujoco", samples=4) is close to it, and
+the default "flat" shading is not (so the thresholds can fail).
+
+Thresholds sit between the two, from benchmarks/render_rgb_fidelity.py on these states (3
+states, seed 1): "mujoco" x4 agentview 5.9/255 and 23.9 dB, hand camera 2.9/255 and 28.1 dB;
+"flat" 11.8 and 21.5 dB, 16.4 and 19.6 dB. robosuite's frames are rendered before any JAX work
+(an EGL context read back after jitted CPU work was seen returning garbage in one process).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from gsrl_jax.sim.render import RenderConfig, poses_from_mjdata, render_cameras
+
+pytest.importorskip("robosuite")
+
+SIZE = 32
+CAMERAS = ("agentview", "robot0_eye_in_hand")
+# camera: (max mean abs difference /255, min PSNR dB)
+THRESHOLDS = {"agentview": (7.0, 22.8), "robot0_eye_in_hand": (3.6, 27.0)}
+
+
+def _states(m, d0, n, seed):
+    """Arm joints +-0.3 rad about robosuite's reset, fingers anywhere in range, the cube slid and turned."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        q = d0.qpos.copy()
+        for j in range(m.njnt):
+            adr, jtype = int(m.jnt_qposadr[j]), int(m.jnt_type[j])
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or ""
+            if jtype == mujoco.mjtJoint.mjJNT_HINGE and name.startswith("robot"):
+                q[adr] += rng.uniform(-0.3, 0.3)
+                if m.jnt_limited[j]:
+                    q[adr] = np.clip(q[adr], *m.jnt_range[j])
+            elif jtype == mujoco.mjtJoint.mjJNT_SLIDE and m.jnt_limited[j]:
+                q[adr] = rng.uniform(*m.jnt_range[j])
+            elif jtype == mujoco.mjtJoint.mjJNT_FREE:
+                q[adr : adr + 2] += rng.uniform(-0.08, 0.08, 2)
+                yaw, quat = np.zeros(4), np.zeros(4)
+                mujoco.mju_axisAngle2Quat(yaw, np.array([0.0, 0.0, 1.0]), rng.uniform(-np.pi, np.pi))
+                mujoco.mju_mulQuat(quat, yaw, q[adr + 3 : adr + 7])
+                q[adr + 3 : adr + 7] = quat
+        out.append(q)
+    return out
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """robosuite's frames first, then the port's in both shadings, for 3 states of Lift."""
+    from gsrl_jax.sim.build import make_robosuite_env
+    from gsrl_jax.sim.proxies import build_render_scene
+
+    env = make_robosuite_env("lift", seed=0, has_offscreen_renderer=True)
+    env.reset()
+    m, d = env.sim.model._model, env.sim.data._data
+    refs, poses = {c: [] for c in CAMERAS}, []
+    for q in _states(m, d, 3, seed=1):
+        d.qpos[:] = q
+        mujoco.mj_forward(m, d)
+        for c in CAMERAS:
+            refs[c].append(env.sim.render(camera_name=c, width=SIZE, height=SIZE)[::-1].copy())
+        poses.append(poses_from_mjdata(d))
+    refs = {c: np.stack(v) for c, v in refs.items()}
+    for c, v in refs.items():
+        assert v.std() > 5.0, f"robosuite's {c} frames are blank: broken GL context?"
+    scene = build_render_scene(m)
+    batch = jax.tree.map(lambda *a: jnp.stack(a), *poses)
+    ours = {}
+    for name, cfg in (("mujoco", RenderConfig(shading="mujoco", samples=4)), ("flat", RenderConfig())):
+        fn = jax.jit(jax.vmap(lambda p, cfg=cfg: render_cameras(scene, p, CAMERAS, SIZE, SIZE, cfg)[0]))
+        ours[name] = np.asarray(fn(batch))
+    return refs, ours
+
+
+def _metrics(ours, ref):
+    diff = ours.astype(np.float64) - ref.astype(np.float64)
+    return float(np.abs(diff).mean()), float(10 * np.log10(255.0**2 / max(float(np.mean(diff**2)), 1e-12)))
+
+
+@pytest.mark.parametrize("camera", CAMERAS)
+def test_mujoco_shading_matches_robosuite_rgb(frames, camera):
+    refs, ours = frames
+    c = CAMERAS.index(camera)
+    max_abs, min_psnr = THRESHOLDS[camera]
+    mean_abs, psnr = _metrics(ours["mujoco"][:, c], refs[camera])
+    assert mean_abs <= max_abs, f"{camera}: mean abs difference {mean_abs:.2f}/255 > {max_abs}"
+    assert psnr >= min_psnr, f"{camera}: PSNR {psnr:.2f} dB < {min_psnr}"
+
+
+@pytest.mark.parametrize("camera", CAMERAS)
+def test_flat_shading_fails_the_thresholds(frames, camera):
+    """The thresholds discriminate: the default shading misses both of them."""
+    refs, ours = frames
+    c = CAMERAS.index(camera)
+    max_abs, min_psnr = THRESHOLDS[camera]
+    mean_abs, psnr = _metrics(ours["flat"][:, c], refs[camera])
+    assert mean_abs > max_abs and psnr < min_psnr, (camera, mean_abs, psnr)
+
+
+def test_config_rejects_unknown_shading_and_samples():
+    with pytest.raises(ValueError, match="shading"):
+        RenderConfig(shading="phong")
+    with pytest.raises(ValueError, match="samples"):
+        RenderConfig(samples=2)
+    assert RenderConfig(shading="mujoco").num_samples == 4 and RenderConfig().num_samples == 1
+
+
+def test_renderer_id_follows_the_default_config():
+    """Cached data keep their renderer id while the default shading is "flat"; "mujoco" is v3."""
+    from gsrl_jax.sim.render import RENDER_VERSION, RENDERER, renderer_id
+
+    assert renderer_id(RenderConfig()) == (RENDER_VERSION, RENDERER)
+    assert renderer_id(RenderConfig(shading="flat")) == (2, "gsrl_jax.sim.render v2 (ray-cast convex proxies)")
+    assert renderer_id(RenderConfig(shading="mujoco"))[0] == 3
