@@ -165,6 +165,8 @@ class Observer:
     def __call__(self, obs: dict) -> dict:
         out = {k: np.asarray(v, np.float32) for k, v in obs.items()
                if isinstance(v, np.ndarray) and v.ndim <= 1 and not k.endswith(("_image", "_depth"))}
+        if "object-state" in out:  # robomimic's EnvRobosuite names it "object", as the port does
+            out["object"] = out["object-state"]
         rows = slice(None, None, -1) if self.flip else slice(None)
         for cam in self.cams:
             keys = camera_keys(cam)
