@@ -89,25 +89,24 @@ def evaluation_key(seed: int, step: int):
     return jax.random.fold_in(eval_key, step)
 
 
-def evaluate_run(run_dir: Path, rollouts: int | None = None, workers: int = 2, checkpoint: str = "final",
-                 horizon: int | None = None, write: bool = True) -> dict:
-    """Both backends on one finished run; returns (and writes) the report."""
+def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None, horizon: int | None = None,
+            workers: int = 2):
+    """Everything both backends need for one run at one checkpoint step: the MJX rollout as the
+    run's evaluation builds it (observer, transform, make_rollout), the restored learner, the
+    evaluation key, and the robosuite side's picklable configs."""
+    import types
+
     import jax
-    import numpy as np
 
     from gsrl_jax import evaluate
     from gsrl_jax import robosuite_eval as rse
+    from gsrl_jax.data.observe import make_observer
     from gsrl_jax.data.robomimic_io import camera_keys
-    from gsrl_jax.io_utils import atomic_write_text
     from gsrl_jax.sim.env import EnvConfig, make_env
 
     import pipeline
     from presets import Preset
 
-    run_dir = Path(run_dir)
-    results = read_run(run_dir)
-    ckpt_dir = run_dir / "learner" / "ckpt"
-    step = choose_step(results, checkpoint_steps(ckpt_dir), checkpoint, ckpt_dir)
     try:
         preset = Preset(**results["config"]["preset"])
     except TypeError as err:
@@ -124,11 +123,8 @@ def evaluate_run(run_dir: Path, rollouts: int | None = None, workers: int = 2, c
     encoder_dir = str(Path(results["encoder"]["workdir"]) / "encoder") if modality == "gaussians" else None
     is_hand = pipeline.encoder_is_hand(task) if modality == "gaussians" else None
     learner_config = pipeline.learner_config(algo_name, preset)
-    print(f"[eval_robosuite] {run_dir.name}: step {step}, {n} rollouts of {horizon} steps, {workers} workers",
-          flush=True)
+    ckpt_dir = Path(run_dir) / "learner" / "ckpt"
 
-    # MJX: the run's evaluation, rebuilt from the same pieces (observer, transform, make_rollout)
-    t0 = time.time()
     transform = rse.policy_transform(mod, encoder_dir, is_hand)
     observe = rse.make_mjx_observe(env, mod, transform, size)
     state0 = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
@@ -138,52 +134,89 @@ def evaluate_run(run_dir: Path, rollouts: int | None = None, workers: int = 2, c
         raise RunFolderError(f"{run_dir}: the run trained on observations {trained}, but this code makes "
                              f"{ {k: list(s) for k, s, _ in obs_spec} }")
     algo, state = rse.restore_learner(algo_name, learner_config, obs_spec, env.action_dim, str(ckpt_dir), step)
-    key = evaluation_key(seed, step)
-    observer_frames = None
-    video_envs = min(preset.video_envs, n)
-    if video_envs:  # the run's rollout carried frames; the same program (and its compile cache)
-        from gsrl_jax.data.observe import make_observer
-
+    frame_fn, video_envs = None, min(preset.video_envs, n)
+    if video_envs:  # the run's rollout carried frames: the same program, so its compile cache serves
         frame_observer = make_observer(env, cams, size, size, depth=rse.needs_depth(mod))
-        observer_frames = lambda s: frame_observer(env.flat_state(s))[camera_keys(cams[0])["image"]]  # noqa: E731
+        frame_fn = lambda s: frame_observer(env.flat_state(s))[camera_keys(cams[0])["image"]]  # noqa: E731
     rollout = evaluate.make_rollout(env, observe, algo.policy_step, algo.initial_policy_state,
                                     evaluate.EvalConfig(num_rollouts=n, horizon=horizon, video_envs=video_envs),
-                                    frame_fn=observer_frames)
-    mjx = rollout(state, key)
-    mjx_success = np.asarray(mjx.success)
-    mjx_s = time.time() - t0
-    recorded = next((e for e in results["evaluations"] if e.get("step") == step), None)
-    reproduces = None
-    if recorded is not None and n == preset.num_rollouts and horizon == (preset.horizon or env.horizon):
-        reproduces = bool(abs(recorded["success_rate"] - float(mjx_success.mean())) < 1e-9)
-    print(f"[eval_robosuite] mjx: {int(mjx_success.sum())}/{n} ({mjx_s:.0f} s incl. compile); the run recorded "
-          f"{recorded['success_rate'] if recorded else None} at step {step}", flush=True)
-
-    # robosuite: the same initial states and per-step keys
-    flats, keys = rse.initial_states(env, key, n)
+                                    frame_fn=frame_fn)
     spec = rse.LearnerPolicySpec(algo=algo_name, learner_config=learner_config, obs_spec=obs_spec,
                                  action_dim=env.action_dim, checkpoint_dir=str(ckpt_dir), step=step,
                                  modality=mod, encoder_dir=encoder_dir, encoder_is_hand=is_hand)
     backend = rse.BackendConfig(task=task, image_size=size, depth=rse.needs_depth(mod), horizon=horizon,
                                 camera_names=cams, compilation_cache_dir=rse.default_compilation_cache())
-    t1 = time.time()
-    rows = rse.run_rollouts(backend, spec, flats, keys, workers=workers, progress=lambda r: print(
-        f"[eval_robosuite] robosuite rollout {r['index']}: success {r['success']} "
-        f"({r['episode_length']} steps, {r['seconds']:.1f} s)", flush=True))
-    rs_wall = time.time() - t1
+    return types.SimpleNamespace(preset=preset, task=task, algo=algo_name, modality=modality, seed=seed, n=n,
+                                 horizon=horizon, env=env, cams=cams, size=size, state=state, rollout=rollout,
+                                 key=evaluation_key(seed, step), spec=spec, backend=backend, step=step)
+
+
+def evaluate_run(run_dir: Path, rollouts: int | None = None, workers: int = 2, checkpoint: str = "final",
+                 horizon: int | None = None, write: bool = True) -> dict:
+    """Both backends on one finished run; returns (and writes) the report."""
+    import threading
+
+    import numpy as np
+
+    from gsrl_jax import evaluate
+    from gsrl_jax import robosuite_eval as rse
+    from gsrl_jax.io_utils import atomic_write_text
+
+    import pipeline
+
+    run_dir = Path(run_dir)
+    results = read_run(run_dir)
+    ckpt_dir = run_dir / "learner" / "ckpt"
+    step = choose_step(results, checkpoint_steps(ckpt_dir), checkpoint, ckpt_dir)
+    ctx = prepare(run_dir, results, step, rollouts, horizon, workers)
+    n, horizon = ctx.n, ctx.horizon
+    print(f"[eval_robosuite] {run_dir.name}: step {step}, {n} rollouts of {horizon} steps, {workers} workers",
+          flush=True)
+
+    # robosuite, from the MJX evaluation's initial states and per-step keys; its workers start
+    # (build, compile) while this process compiles and runs the MJX rollout
+    flats, keys = rse.initial_states(ctx.env, ctx.key, n)
+    box: dict = {}
+
+    def robosuite_side():
+        t1 = time.time()
+        try:
+            box["rows"] = rse.run_rollouts(ctx.backend, ctx.spec, flats, keys, workers=workers, progress=lambda r: print(
+                f"[eval_robosuite] robosuite rollout {r['index']}: success {r['success']} "
+                f"({r['episode_length']} steps, {r['seconds']:.1f} s)", flush=True))
+        except BaseException as err:  # re-raised in the main thread
+            box["error"] = err
+        box["wall_s"] = time.time() - t1
+
+    thread = threading.Thread(target=robosuite_side, daemon=True)
+    thread.start()
+    t0 = time.time()
+    mjx = ctx.rollout(ctx.state, ctx.key)
+    mjx_success = np.asarray(mjx.success)
+    mjx_s = time.time() - t0
+    recorded = next((e for e in results["evaluations"] if e.get("step") == step), None)
+    reproduces = None
+    if recorded is not None and n == ctx.preset.num_rollouts and horizon == (ctx.preset.horizon or ctx.env.horizon):
+        reproduces = bool(abs(recorded["success_rate"] - float(mjx_success.mean())) < 1e-9)
+    print(f"[eval_robosuite] mjx: {int(mjx_success.sum())}/{n} ({mjx_s:.0f} s incl. compile); the run recorded "
+          f"{recorded['success_rate'] if recorded else None} at step {step}", flush=True)
+    thread.join()
+    if "error" in box:
+        raise box["error"]
+    rows = box["rows"]
     rs_summary = rse.summarize(rows)
     agree = rse.agreement(mjx_success, [r["success"] for r in rows])
     for row, r, length in zip(agree["table"], rows, np.asarray(mjx.episode_length)):
         row.update(mjx_episode_length=int(length), robosuite_episode_length=int(r["episode_length"]),
                    robosuite_seconds=round(float(r["seconds"]), 3))
     report = {
-        "run_dir": str(run_dir.resolve()), "task": task, "algo": algo_name, "modality": modality, "seed": seed,
-        "preset": preset.name, "checkpoint_step": step, "num_rollouts": n, "horizon": horizon,
-        "image_size": size, "cameras": list(cams), "evaluation_key": np.asarray(key).tolist(),
+        "run_dir": str(run_dir.resolve()), "task": ctx.task, "algo": ctx.algo, "modality": ctx.modality,
+        "seed": ctx.seed, "preset": ctx.preset.name, "checkpoint_step": step, "num_rollouts": n, "horizon": horizon,
+        "image_size": ctx.size, "cameras": list(ctx.cams), "evaluation_key": np.asarray(ctx.key).tolist(),
         "mjx": {**evaluate.summarize(mjx), "seconds_incl_compile": mjx_s,
                 "recorded_success_rate_at_step": recorded["success_rate"] if recorded else None,
                 "reproduces_recorded": reproduces},
-        "robosuite": {**rs_summary, "wall_s": rs_wall, "workers_requested": workers},
+        "robosuite": {**rs_summary, "wall_s": box["wall_s"], "workers_requested": workers},
         "agreement": agree,
         "versions": {**pipeline.versions(), **rse.robosuite_versions()},
         "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
