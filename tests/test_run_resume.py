@@ -36,7 +36,7 @@ WORKDIR = "lift_bcq_points_seed0_tiny"
 PROCESS_FIELDS = ("seconds", "process", "includes_compile", "env_steps_per_s")
 
 
-def _main(out: Path, crash: str | None = None) -> str:
+def _main(out: Path, crash: str | None = None, args=ARGS) -> str:
     """run.py on `out` (crashing at `crash` when given); returns what it printed."""
     buf = io.StringIO()
     if crash:
@@ -45,9 +45,9 @@ def _main(out: Path, crash: str | None = None) -> str:
         with contextlib.redirect_stdout(buf):
             if crash:
                 with pytest.raises(pipeline.InjectedCrash):
-                    run_py.main([*ARGS, "--out", str(out)])
+                    run_py.main([*args, "--out", str(out)])
             else:
-                assert run_py.main([*ARGS, "--out", str(out)]) == 0
+                assert run_py.main([*args, "--out", str(out)]) == 0
     finally:
         os.environ.pop("GSRL_JAX_CRASH_AT", None)
     return buf.getvalue()
