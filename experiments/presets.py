@@ -88,8 +88,12 @@ GPU = Preset(
 
 CPU = Preset(
     name="cpu",
-    num_demos=10,
-    demo_batch_size=12,  # the experts succeed >= 95%: one batch usually suffices
+    # IRIS on the true Lift state scores 17/24 at 1000 steps from 10 demos, 21/24 at 750 and
+    # 23/24 at 1500 from 40: with 10, the policy sees 10 cube placements and generalizes poorly
+    # to the rest (BENCHMARKS, "More demos"). The expert rollouts and the encoded dataset grow
+    # with it; the learner's steps do not.
+    num_demos=40,
+    demo_batch_size=44,  # the experts succeed >= 95%: one batch of 44 usually suffices
     demo_horizon=120,  # the evaluation horizon below
     image_size=32,
     multiview_states=24,
