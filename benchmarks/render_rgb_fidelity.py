@@ -3,12 +3,15 @@
     python benchmarks/render_rgb_fidelity.py                                  # 4 tasks, 20 states, 32/84/128 px
     python benchmarks/render_rgb_fidelity.py --tasks lift --sizes 32 --states 3 --out /tmp/f.json
     python benchmarks/render_rgb_fidelity.py --shadings flat,mujoco --speed   # + CPU cost per frame
+    python benchmarks/render_rgb_fidelity.py --tasks can --sizes 84 --states 4 --append  # add rows to --out
 
 For each task, `--states` random states (robot joints moved about robosuite's reset pose, the
 fingers anywhere in their range, free objects slid and turned on their support) are rendered by
 robosuite (`env.sim.render`, its MjRenderContextOffscreen: 4x MSAA, the model's lights and the
 headlight, MUJOCO_GL=egl or osmesa) for each of the task's cameras at each size, and then by the
-port from the same MjModel / MjData poses, once per `--shadings` entry (RenderConfig.shading).
+port from the same MjModel / MjData poses, once per `--shadings` entry: "flat" (the default
+RenderConfig, the "before"), "mujoco" (4 colour samples) or "NAME:K" (RenderConfig(shading=NAME,
+samples=K)).
 Rows are (task, camera, size, shading) with the mean absolute difference over pixels, channels
 and states (in 0-255 units) and the PSNR of the pooled mean squared error (dB, peak 255); the
 worst single frame's PSNR is given too. All robosuite frames are rendered before any JAX work:
@@ -206,12 +209,12 @@ def main(argv=None):
                           f"mean {row['mean_rgb_port']:.1f} vs {row['mean_rgb_robosuite']:.1f}", flush=True)
                 print(f"  ({time.perf_counter() - t0:.1f} s)", flush=True)
     meta = {"command": " ".join([os.path.basename(__file__)] + (argv if argv is not None else sys.argv[1:])),
-                 "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                 "states": args.states, "seed": args.seed, "renderer": RENDERER,
-                 "mujoco": mujoco.__version__, "jax": jax.__version__, "backend": jax.default_backend(),
-                 "machine": platform.processor() or platform.machine(), "MUJOCO_GL": os.environ.get("MUJOCO_GL"),
-                 "reference": "robosuite env.sim.render (MjRenderContextOffscreen, model vis settings: 4x MSAA)",
-                 "tasks": tasks, "sizes": sizes, "shadings": shadings}
+            "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "states": args.states, "seed": args.seed, "renderer": RENDERER,
+            "mujoco": mujoco.__version__, "jax": jax.__version__, "backend": jax.default_backend(),
+            "machine": platform.processor() or platform.machine(), "MUJOCO_GL": os.environ.get("MUJOCO_GL"),
+            "reference": "robosuite env.sim.render (MjRenderContextOffscreen, model vis settings: 4x MSAA)",
+            "tasks": tasks, "sizes": sizes, "shadings": shadings}
     out = {"runs": [meta], "rows": rows}
     if args.speed:
         out["speed"] = speed(shadings)
