@@ -41,8 +41,7 @@ import numpy as np  # noqa: E402
 
 from gsrl_jax.io_utils import atomic_write_text  # noqa: E402
 from gsrl_jax.sim.build import TASK_SPECS, make_robosuite_env  # noqa: E402
-from gsrl_jax.sim.proxies import build_render_scene  # noqa: E402
-from gsrl_jax.sim.render import RENDERER, RenderConfig, poses_from_mjdata, render_cameras  # noqa: E402
+from gsrl_jax.sim.render import RENDERER, RenderConfig, build_render_scene, poses_from_mjdata, render_cameras  # noqa: E402
 
 DEFAULT_OUT = os.path.join(os.path.dirname(__file__), "results", "render_rgb_fidelity_20261222.json")
 
@@ -129,7 +128,7 @@ def speed(shadings, envs=24, size=32, reps=3) -> list[dict]:
     m, _ = load_model("lift")
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
-    scene = build_render_scene(m)
+    scene = build_render_scene(m, shading="mujoco")
     states = random_states(m, d, envs, seed=1)
     poses = []
     for q in states:
@@ -194,7 +193,7 @@ def main(argv=None):
 
     rows = []
     for task, (m, cams, poses, refs) in cases.items():
-        scene = build_render_scene(m)
+        scene = build_render_scene(m, shading="mujoco")
         for name in shadings:
             cfg = shading_config(name)
             for s in sizes:

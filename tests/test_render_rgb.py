@@ -55,7 +55,7 @@ def _states(m, d0, n, seed):
 def frames():
     """robosuite's frames first, then the port's in both shadings, for 3 states of Lift."""
     from gsrl_jax.sim.build import make_robosuite_env
-    from gsrl_jax.sim.proxies import build_render_scene
+    from gsrl_jax.sim.render import build_render_scene
 
     env = make_robosuite_env("lift", seed=0, has_offscreen_renderer=True)
     env.reset()
@@ -70,7 +70,7 @@ def frames():
     refs = {c: np.stack(v) for c, v in refs.items()}
     for c, v in refs.items():
         assert v.std() > 5.0, f"robosuite's {c} frames are blank: broken GL context?"
-    scene = build_render_scene(m)
+    scene = build_render_scene(m, shading="mujoco")
     batch = jax.tree.map(lambda *a: jnp.stack(a), *poses)
     ours = {}
     for name, cfg in (("mujoco", RenderConfig(shading="mujoco", samples=4)), ("flat", RenderConfig())):

@@ -38,8 +38,6 @@ import numpy as np
 from flax import struct
 from scipy.spatial import ConvexHull, QhullError
 
-from gsrl_jax.sim.shading import build_shade_model
-
 # mjtGeom values (mujoco/include/mujoco/mjmodel.h).
 _PLANE, _HFIELD, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH = 0, 1, 2, 3, 4, 5, 6, 7
 # mjtTextureRole mjTEXROLE_RGB (mjmodel.h): the colour texture slot of mat_texid.
@@ -98,7 +96,8 @@ class RenderScene:
     near_depth: float = struct.field(pytree_node=False)  # near clip (m): nothing closer is drawn
     camera_names: tuple[str, ...] = struct.field(pytree_node=False)
     ngeom: int = struct.field(pytree_node=False)
-    # Materials, normal models and lights for RenderConfig(shading="mujoco") (gsrl_jax.sim.shading).
+    # Materials, normal models and lights for RenderConfig(shading="mujoco"), built on request by
+    # gsrl_jax.sim.render.build_render_scene (gsrl_jax.sim.shading.build_shade_model); None here.
     shade: object = None
 
     @property
@@ -404,7 +403,6 @@ def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConf
         near_depth=near,
         camera_names=names,
         ngeom=int(m.ngeom),
-        shade=build_shade_model(m, tuple(groups)),
     )
 
 

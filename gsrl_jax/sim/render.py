@@ -49,8 +49,9 @@ import numpy as np
 from flax import struct
 
 from gsrl_jax.camera import intrinsics_from_fovy, look_at, pixel_centers
-from gsrl_jax.sim.proxies import RenderScene, build_render_scene  # noqa: F401  (re-exported)
-from gsrl_jax.sim.shading import light_surface, shading_normals
+from gsrl_jax.sim import proxies
+from gsrl_jax.sim.proxies import ProxyConfig, RenderScene
+from gsrl_jax.sim.shading import build_shade_model, light_surface, shading_normals
 from gsrl_jax.sim.textures import sample as sample_texture
 from gsrl_jax.types import Camera
 
@@ -130,6 +131,17 @@ def renderer_id(config: "RenderConfig") -> tuple[int, str]:
 
 # What the default RenderConfig renders, which is what the data pipeline uses.
 RENDER_VERSION, RENDERER = renderer_id(RenderConfig())
+
+
+def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConfig(),
+                       shading: str | None = None) -> RenderScene:
+    """`gsrl_jax.sim.proxies.build_render_scene`, plus the shade model (materials, normals, lights,
+    textures) when `shading` (default: RenderConfig()'s) is "mujoco": that part takes minutes on a
+    CPU (mesh surface sampling), so "flat" scenes do without it."""
+    scene = proxies.build_render_scene(mj_model, config)
+    if (shading or RenderConfig().shading) == "mujoco":
+        scene = scene.replace(shade=build_shade_model(mj_model, scene.groups))
+    return scene
 
 
 @struct.dataclass
@@ -572,6 +584,9 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
         return jnp.clip(rgb_tab[gi] * shade[..., None], 0.0, 1.0)
 
     if config.shading == "mujoco":
+        if scene.shade is None:
+            raise ValueError('RenderConfig(shading="mujoco") needs a scene built with '
+                             'gsrl_jax.sim.render.build_render_scene(model, shading="mujoco")')
         geom_tab = jnp.concatenate([grp.geom for grp in scene.groups], 0)
         eye = -jnp.einsum("cji,cj->ci", rot, cams.world_to_cam[:, :3, 3].astype(jnp.float32))  # (C, 3)
         forward = rot[:, 2, :]  # OpenCV +z, world frame
