@@ -378,17 +378,27 @@ class Runner:
 
 
 _RUNNER: Runner | None = None
+_INIT_ERROR: str | None = None
 
 
 def _worker_init(config: BackendConfig, policy_spec) -> None:
-    global _RUNNER
-    if config.compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", config.compilation_cache_dir)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-    _RUNNER = Runner(config, policy_spec)
+    # a failing initializer would make multiprocessing.Pool start new workers forever: the error
+    # is kept and raised by the worker's first job, which hands it to the parent
+    global _RUNNER, _INIT_ERROR
+    try:
+        if config.compilation_cache_dir:
+            jax.config.update("jax_compilation_cache_dir", config.compilation_cache_dir)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+        _RUNNER = Runner(config, policy_spec)
+    except Exception:
+        import traceback
+
+        _INIT_ERROR = traceback.format_exc()
 
 
 def _worker_run(job) -> dict:
+    if _INIT_ERROR is not None:
+        raise RuntimeError(f"a robosuite worker failed to start:\n{_INIT_ERROR}")
     index, flat_state, step_key = job
     out = _RUNNER.run(flat_state, step_key)
     return {"index": index, **out, "worker": os.getpid(), "worker_setup_s": _RUNNER.setup_s,
@@ -410,6 +420,8 @@ def run_rollouts(config: BackendConfig, policy_spec, flat_states: np.ndarray, st
     os.environ.setdefault("MUJOCO_GL", "egl")  # robosuite's offscreen renderer, in the workers too
     if workers == 0:
         _worker_init(config, policy_spec)
+        if _INIT_ERROR is not None:
+            raise RuntimeError(f"the robosuite runner failed to start:\n{_INIT_ERROR}")
         try:
             for job in jobs:
                 rows.append(_worker_run(job))

@@ -264,3 +264,13 @@ def test_checkpoint_choice_names_the_kept_steps(tmp_path):
         eval_robosuite.choose_step({"best_step": 750}, steps, "best", ckpt)
     with pytest.raises(eval_robosuite.RunFolderError, match="expected final, best or a step"):
         eval_robosuite.choose_step({}, steps, "last", ckpt)
+
+
+def test_a_worker_that_cannot_start_raises_instead_of_hanging(tmp_path, mjx_expert):
+    flats, keys, *_ = mjx_expert
+    spec = rse.LearnerPolicySpec(algo="bcq", learner_config=None, obs_spec=(), action_dim=7,
+                                 checkpoint_dir=str(tmp_path / "no_checkpoint"), step=1,
+                                 modality=rse.modalities.ModalityConfig())
+    config = rse.BackendConfig("lift", SIZE, depth=False, horizon=2, camera_names=CAMS)
+    with pytest.raises(RuntimeError, match="failed to start"):
+        rse.run_rollouts(config, spec, flats[:1], keys[:1], workers=1)
