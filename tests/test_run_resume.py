@@ -149,7 +149,14 @@ CASES = {
 }
 
 
-@pytest.fixture(scope="module", params=sorted(CASES))
+# Each case is two tiny runs (~1.5 min each on 2 cores, the rollout compiles per run), so the
+# default suite keeps the two windows that lost work before (a checkpoint without its record, a
+# crash inside an evaluation); GSRL_JAX_ALL_RESUME_CASES=1 runs every case.
+DEFAULT_CASES = ("checkpoint_without_record", "inside_last_evaluation")
+RUN_CASES = sorted(CASES) if os.environ.get("GSRL_JAX_ALL_RESUME_CASES") == "1" else list(DEFAULT_CASES)
+
+
+@pytest.fixture(scope="module", params=RUN_CASES)
 def crashed(request, tmp_path_factory, dataset_crash):
     point, expect, change = CASES[request.param]
     out = tmp_path_factory.mktemp(request.param)

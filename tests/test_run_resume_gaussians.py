@@ -9,12 +9,19 @@ import json
 import sys
 from pathlib import Path
 
+import os
+
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 from test_run_resume import _main as _main_points, _stamp  # noqa: E402
+
+# Three Gaussians runs with their encoder compiles (~8 min on 2 cores): opt-in, beside the
+# points cases of test_run_resume.py; tests/test_run_gpu_fast.py runs the Gaussians path end to end.
+pytestmark = pytest.mark.skipif(os.environ.get("GSRL_JAX_ALL_RESUME_CASES") != "1",
+                                reason="set GSRL_JAX_ALL_RESUME_CASES=1 to run the Gaussians resume case")
 
 ARGS = ["--task", "lift", "--algo", "bcq", "--modality", "gaussians", "--preset", "tiny"]
 WORKDIR = "lift_bcq_gaussians_seed0_tiny"
