@@ -88,12 +88,12 @@ GPU = Preset(
 
 CPU = Preset(
     name="cpu",
-    # IRIS on the true Lift state scores 17/24 at 1000 steps from 10 demos, 21/24 at 750 and
-    # 23/24 at 1500 from 40: with 10, the policy sees 10 cube placements and generalizes poorly
-    # to the rest (BENCHMARKS, "More demos"). The expert rollouts and the encoded dataset grow
-    # with it; the learner's steps do not.
-    num_demos=40,
-    demo_batch_size=44,  # the experts succeed >= 95%: one batch of 44 usually suffices
+    # 40 demos raise IRIS on the true Lift state from 17/24 (10 demos, 1000 steps) to 21-23/24,
+    # but not IRIS on Gaussians (seed 0: 6/24 at both evaluations, against 10-demo seeds at
+    # 7-14/24 at their best), and they cost the expert rollouts and the dataset encoding about
+    # 4x (BENCHMARKS, "More demos"): the 20-minute budget keeps 10.
+    num_demos=10,
+    demo_batch_size=12,  # the experts succeed >= 95%: one batch usually suffices
     demo_horizon=120,  # the evaluation horizon below
     image_size=32,
     multiview_states=24,
