@@ -89,8 +89,8 @@ GPU = Preset(
 CPU = Preset(
     name="cpu",
     # 40 demos raise IRIS on the true Lift state from 17/24 (10 demos, 1000 steps) to 21-23/24,
-    # but not IRIS on Gaussians (seed 0: 6/24 at both evaluations, against 10-demo seeds at
-    # 7-14/24 at their best), and they cost the expert rollouts and the dataset encoding about
+    # but not IRIS on Gaussians (seeds 0 and 1: 6/24 at best, against 10-demo seeds at 7-14/24
+    # at their best), and they cost the expert rollouts and the dataset encoding about
     # 4x (BENCHMARKS, "More demos"): the 20-minute budget keeps 10.
     num_demos=10,
     demo_batch_size=12,  # the experts succeed >= 95%: one batch usually suffices
