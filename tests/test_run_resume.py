@@ -151,8 +151,9 @@ CASES = {
 
 # Each case is two tiny runs (~1.5 min each on 2 cores, the rollout compiles per run), so the
 # default suite keeps the window that broke folders for good (a checkpoint without its record);
-# GSRL_JAX_ALL_RESUME_CASES=1 runs every case. test_curves_are_one_series failed once in five
-# runs of the evaluation-crash case (TensorBoard series), not yet explained; it stays opt-in.
+# GSRL_JAX_ALL_RESUME_CASES=1 runs every case. The evaluation-crash case's
+# test_curves_are_one_series (TensorBoard series) has failed once and passed on its reruns,
+# not yet explained, so it stays opt-in too.
 DEFAULT_CASES = ("checkpoint_without_record",)
 RUN_CASES = sorted(CASES) if os.environ.get("GSRL_JAX_ALL_RESUME_CASES") == "1" else list(DEFAULT_CASES)
 
