@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from gsrl_jax.sim.random_states import random_states
 from gsrl_jax.sim.render import RenderConfig, poses_from_mjdata, render_cameras
 
 pytest.importorskip("robosuite")
@@ -24,31 +25,6 @@ SIZE = 32
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 # camera: (max mean abs difference /255, min PSNR dB)
 THRESHOLDS = {"agentview": (7.0, 22.8), "robot0_eye_in_hand": (3.6, 27.0)}
-
-
-def _states(m, d0, n, seed):
-    """Arm joints +-0.3 rad about robosuite's reset, fingers anywhere in range, the cube slid and turned."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n):
-        q = d0.qpos.copy()
-        for j in range(m.njnt):
-            adr, jtype = int(m.jnt_qposadr[j]), int(m.jnt_type[j])
-            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or ""
-            if jtype == mujoco.mjtJoint.mjJNT_HINGE and name.startswith("robot"):
-                q[adr] += rng.uniform(-0.3, 0.3)
-                if m.jnt_limited[j]:
-                    q[adr] = np.clip(q[adr], *m.jnt_range[j])
-            elif jtype == mujoco.mjtJoint.mjJNT_SLIDE and m.jnt_limited[j]:
-                q[adr] = rng.uniform(*m.jnt_range[j])
-            elif jtype == mujoco.mjtJoint.mjJNT_FREE:
-                q[adr : adr + 2] += rng.uniform(-0.08, 0.08, 2)
-                yaw, quat = np.zeros(4), np.zeros(4)
-                mujoco.mju_axisAngle2Quat(yaw, np.array([0.0, 0.0, 1.0]), rng.uniform(-np.pi, np.pi))
-                mujoco.mju_mulQuat(quat, yaw, q[adr + 3 : adr + 7])
-                q[adr + 3 : adr + 7] = quat
-        out.append(q)
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +37,7 @@ def frames():
     env.reset()
     m, d = env.sim.model._model, env.sim.data._data
     refs, poses = {c: [] for c in CAMERAS}, []
-    for q in _states(m, d, 3, seed=1):
+    for q in random_states(m, d, 3, seed=1):
         d.qpos[:] = q
         mujoco.mj_forward(m, d)
         for c in CAMERAS:
