@@ -108,7 +108,8 @@ def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None
     from presets import Preset
 
     try:
-        preset = Preset(**results["config"]["preset"])
+        # runs from before the field existed resampled the cropped Gaussians
+        preset = Preset(**{"gaussian_crop_fill": "resample", **results["config"]["preset"]})
     except TypeError as err:
         raise RunFolderError(f"{run_dir}/results.json: config.preset is not a preset of this version ({err})") from None
     task, algo_name, modality, seed = results["task"], results["algo"], results["modality"], int(results["seed"])

@@ -325,7 +325,7 @@ def encode_dataset(dataset: Path, out: Path, mod: modalities.ModalityConfig, enc
     """
     crop = [list(mod.workspace.low), list(mod.workspace.high)] if mod.crop_gaussians else None
     made_from = {"source": dataset_fingerprint(dataset), "encoder_id": encoder_id, "num_gaussians": mod.num_points,
-                 "seed": seed, "cropped_to": crop, "real_depth": mod.real_depth}
+                 "seed": seed, "cropped_to": crop, "real_depth": mod.real_depth, "crop_fill": mod.crop_fill}
     if out.exists():
         import h5py
 
@@ -462,7 +462,7 @@ def modality_config(modality: str, task: str, cameras: tuple, preset: Preset) ->
         modality=modality, camera_names=cameras, proprio_keys=modalities.proprio_keys_for(task),
         num_points=preset.num_points if modality == "points" else preset.num_gaussians,
         voxel_resolution=preset.voxel_resolution, workspace=modalities.WORKSPACES[task],
-        real_depth=preset.real_depth and modality == "gaussians")
+        real_depth=preset.real_depth and modality == "gaussians", crop_fill=preset.gaussian_crop_fill)
 
 
 def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn, workdir: Path, timer: Timer,

@@ -33,6 +33,9 @@ class Preset:
     # Paper Table IV "real depth" ablation: the encoder trains and acts on the cameras' true
     # depth instead of its predicted depth. Every preset keeps the paper's method (False).
     real_depth: bool
+    # What replaces the Gaussians the workspace crop removes (modalities.ModalityConfig.crop_fill):
+    # "empty" slots keep the policy's set a fixed function of the images; "resample" redraws kept ones.
+    gaussian_crop_fill: str
     num_points: int  # point-cloud modality size (same as the Gaussians)
     voxel_resolution: int  # voxel modality grid side (paper Sec. V-A: 64)
     # learner (robomimic image protocol: 600 epochs x 500 steps, batch 100; voxels 32)
@@ -71,6 +74,7 @@ GPU = Preset(
     encoder_raster_capacity=2048,
     num_gaussians=8192,  # paper Table II largest (Table I setting)
     real_depth=False,
+    gaussian_crop_fill="empty",  # ours; see the CPU preset
     num_points=8192,
     voxel_resolution=64,  # paper Sec. V-A: 64^3
     learner_steps=300_000,  # robomimic: 600 epochs x 500 gradient steps
@@ -104,6 +108,7 @@ CPU = Preset(
     encoder_raster_capacity=1024,  # RasterConfig's default; 32 px sources hold 2048 Gaussians
     num_gaussians=512,
     real_depth=False,
+    gaussian_crop_fill="empty",
     num_points=512,
     # 64^3 made IRIS take 43 s per step on 2 cores (its actor, planner and value nets each
     # encode batch x sequence grids), 11 h for the preset's 1000 steps; 16^3 has 64x fewer
@@ -222,6 +227,8 @@ def check(preset: Preset) -> None:
         value = getattr(preset, name)
         if not math.isfinite(value) or value < 0:
             raise ValueError(f"{name}={value}: must be a finite number >= 0")
+    if preset.gaussian_crop_fill not in ("resample", "empty"):
+        raise ValueError(f"gaussian_crop_fill={preset.gaussian_crop_fill!r}: must be 'resample' or 'empty'")
     if preset.video_envs > preset.num_rollouts:
         raise ValueError(f"video_envs={preset.video_envs}: must be <= num_rollouts={preset.num_rollouts}")
     if preset.encoder_image_size % 16:

@@ -215,3 +215,33 @@ def test_gaussians_cropped_to_workspace(crop):
         assert len(np.unique(x)) == 128  # drawn without replacement: 30% of 1536 are inside
     else:
         assert not inside.all()  # uniform over [-1, 1]: ~30% inside
+
+
+def test_gaussians_crop_fill_empty_keeps_the_encoders_order():
+    """crop_fill='empty': the encoder's Gaussians in their order, those the crop (or zero opacity)
+    removes as zero rows; the same for every key; a count mismatch is refused."""
+    obs = synthetic_obs(0.0)
+    n = 2 * H * W
+
+    def line_encode(images, cameras):  # as above: centres on a line through BOX
+        x = jnp.linspace(-1.0, 1.0, n)
+        means = jnp.stack([x, jnp.zeros(n), jnp.full(n, 1.0)], -1)
+        opacity = jnp.where(jnp.arange(n) % 7 == 0, 0.0, 0.5)[:, None]
+        return Gaussians(means=means, quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (n, 1)),
+                         scales=jnp.full((n, 3), 0.01), colors=images.reshape(n, 3), opacities=opacity)
+
+    cfg = ModalityConfig(modality="gaussians", camera_names=CAMS, num_points=n, workspace=BOX,
+                         crop_fill="empty")
+    fn = jax.jit(make_transform(cfg, line_encode))
+    out = np.asarray(fn(obs, jax.random.PRNGKey(3))["gaussians"])
+    np.testing.assert_array_equal(out, np.asarray(fn(obs, jax.random.PRNGKey(4))["gaussians"]))
+    full = np.asarray(line_encode(jnp.zeros((2, H, W, 3)), None).features())
+    x = np.linspace(-1.0, 1.0, n)
+    kept = (x >= BOX.low[0]) & (x <= BOX.high[0]) & (np.arange(n) % 7 != 0)
+    np.testing.assert_allclose(out[kept, :3], full[kept, :3], atol=1e-6)
+    assert np.all(out[~kept] == 0.0) and np.all(out[kept, -1] > 0)
+    with pytest.raises(ValueError, match="num_points"):
+        make_transform(ModalityConfig(modality="gaussians", camera_names=CAMS, num_points=128,
+                                      workspace=BOX, crop_fill="empty"), line_encode)(obs, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="crop_fill"):
+        ModalityConfig(modality="gaussians", crop_fill="pad")

@@ -131,6 +131,35 @@ def test_set_transformer_is_permutation_invariant():
     np.testing.assert_allclose(module.apply(params, x), module.apply(params, x[:, perm]), rtol=1e-4, atol=1e-5)
 
 
+
+def test_set_transformer_mask_ignores_empty_slots():
+    """A set padded with masked-out slots of any content encodes as the set alone."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 12, 14))
+    module = SetTransformer(feature_dim=8, dim=8, num_heads=2, num_inducing=4, num_blocks=2)
+    params = module.init(jax.random.PRNGKey(1), x)
+    junk = 50.0 * jax.random.normal(jax.random.PRNGKey(3), (2, 8, 14))
+    padded = jnp.concatenate([junk[:, :3], x, junk[:, 3:]], axis=1)
+    mask = jnp.concatenate([jnp.zeros((2, 3), bool), jnp.ones((2, 12), bool), jnp.zeros((2, 5), bool)], 1)
+    alone = module.apply(params, x)
+    np.testing.assert_allclose(module.apply(params, padded, mask), alone, rtol=1e-4, atol=1e-5)
+    # unmasked, the junk changes the encoding: the mask is what removes it
+    assert float(jnp.max(jnp.abs(module.apply(params, padded) - alone))) > 1e-2
+    with pytest.raises(ValueError, match="mask must have shape"):
+        module.apply(params, padded, mask[:, :-1])
+
+
+def test_gaussians_of_zero_opacity_are_empty_slots():
+    """ObsEncoder on Gaussians: rows of zero opacity (the padding of a cropped set) do not count."""
+    obs = example_obs(dict(PROPRIO, gaussians=jax.ShapeDtypeStruct((16, 14), jnp.float32)), (2,))
+    g = jax.random.uniform(jax.random.PRNGKey(0), (2, 10, 14), minval=0.1, maxval=1.0)
+    module = ObsEncoder("gaussians", tuple(PROPRIO), SMALL)
+    params = module.init(jax.random.PRNGKey(1), {**obs, "gaussians": g})
+    empty = jnp.concatenate([jax.random.normal(jax.random.PRNGKey(2), (2, 6, 13)), jnp.zeros((2, 6, 1))], -1)
+    padded = jnp.concatenate([g[:, :4], empty, g[:, 4:]], axis=1)
+    np.testing.assert_allclose(module.apply(params, {**obs, "gaussians": padded}),
+                               module.apply(params, {**obs, "gaussians": g}), rtol=1e-4, atol=1e-5)
+
+
 @pytest.mark.parametrize(
     "spec, message",
     [

@@ -27,6 +27,7 @@ from gsrl_jax.data.robomimic_io import camera_keys
 from gsrl_jax.types import Camera, Gaussians
 
 MODALITIES = ("image", "points", "voxels", "gaussians")
+CROP_FILLS = ("resample", "empty")
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,14 @@ class ModalityConfig:
     # The paper does not say; uncropped, a quarter of Lift's Gaussians are floor, walls and the
     # robot base, and fewer samples land on the cube (seed-1 cpu data: 10-18 of 512 within 3.5 cm).
     crop_gaussians: bool = True
+    # What fills the slots of the Gaussians that the crop (or zero opacity) removes:
+    #   "resample": draw num_points of the kept ones (masked_sample), repeating them when fewer
+    #     are kept; each draw is random, so one state gives a different set every time;
+    #   "empty": keep the encoder's own Gaussians in their fixed order and leave the removed ones
+    #     as zero rows, which the policy's set encoder masks out (zero opacity): one state always
+    #     gives the same set, and no Gaussian counts twice. Needs num_points equal to the
+    #     encoder's Gaussian count.
+    crop_fill: str = "resample"
     # Paper Table IV "real depth": the encoder places its Gaussians at the cameras' true depth
     # instead of its predicted depth (needs depth observations). An ablation, off by default.
     real_depth: bool = False
@@ -75,6 +84,8 @@ class ModalityConfig:
                              f"{self.num_points}, {self.voxel_resolution}")
         if not self.camera_names:
             raise ValueError("camera_names must name at least one camera")
+        if self.crop_fill not in CROP_FILLS:
+            raise ValueError(f"crop_fill must be one of {CROP_FILLS}, got {self.crop_fill!r}")
 
 
 def proprio_keys_for(task: str) -> tuple[str, ...]:
@@ -213,7 +224,8 @@ def gaussian_features(obs: Mapping[str, Any], key: jax.Array, config: ModalityCo
     `functools.partial(gsrl_jax.encoder.model.encode, params)`; only it knows the encoder.
     With `config.real_depth` it is called with `depths=` (V, H, W) metres as well.
     Gaussians with zero opacity are treated as empty slots, and with `config.crop_gaussians`
-    so are those outside the workspace box; with none left the rows are zeros.
+    so are those outside the workspace box; `config.crop_fill` says what fills them; with none
+    left the rows are zeros.
     """
     images = jnp.stack([jnp.asarray(_require(obs, camera_keys(c)["image"]))
                         for c in config.camera_names]).astype(jnp.float32) / 255.0
@@ -228,6 +240,11 @@ def gaussian_features(obs: Mapping[str, Any], key: jax.Array, config: ModalityCo
     mask = features[:, -1] > 0.0
     if config.crop_gaussians:
         mask &= in_workspace(features[:, :3], config.workspace)
+    if config.crop_fill == "empty":
+        if features.shape[0] != config.num_points:
+            raise ValueError(f"crop_fill='empty' keeps the encoder's {features.shape[0]} Gaussians, but "
+                             f"num_points is {config.num_points}: make them equal")
+        return jnp.where(mask[:, None], features, 0.0)
     sampled, _ = masked_sample(key, features, mask, config.num_points)
     return sampled
 

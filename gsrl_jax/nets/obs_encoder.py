@@ -8,7 +8,8 @@ the proprio keys below (robot1_* too for Transport) and exactly one modality key
   "gaussians" (N, 14) float32, `gsrl_jax.types.Gaussians.features()` order
   "low_dim" / "object" (K,) float32, a state-based run (passed through, as robomimic does)
 As in robomimic's ObservationEncoder, low-dimensional keys are concatenated unencoded, and each
-camera view gets its own VisualCore. Sets see their positions in each hand's frame too (set_inputs).
+camera view gets its own VisualCore. Sets see their positions in each hand's frame too (set_inputs);
+a Gaussian of zero opacity is an empty slot, which the set encoder does not attend to.
 """
 
 from __future__ import annotations
@@ -118,8 +119,10 @@ class ObsEncoder(nn.Module):
             ]
             x = jnp.concatenate(feats, axis=-1)
         elif self.modality in SET_FEATURES:
+            # Gaussians with zero opacity are empty slots (a set padded to its static size)
+            mask = x[..., -1] > 0.0 if self.modality == "gaussians" else None
             x = SetTransformer(c.feature_dim, c.set_dim, c.set_heads, c.set_inducing, c.set_blocks,
-                               name=self.modality)(set_inputs(x, obs, self.proprio_keys))
+                               name=self.modality)(set_inputs(x, obs, self.proprio_keys), mask)
         elif self.modality == "voxels":
             x = VoxelResNet(c.feature_dim, c.voxel_widths, c.voxel_blocks, name="voxels")(x)
         else:

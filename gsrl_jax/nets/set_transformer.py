@@ -3,6 +3,11 @@
 Induced set attention blocks (ISAB) attend from M learned inducing points to the N set elements
 and back, so the cost is O(N * M) rather than O(N^2); pooling by multihead attention (PMA) with one
 learned seed gives a permutation-invariant feature vector.
+
+An optional (B, N) bool `mask` marks the elements that exist: masked-out elements are never
+attended to (as keys of the inducing points or of the pooling seed), so a set padded to a static
+N with empty slots encodes exactly as the set of its real elements; a set with none encodes as
+if it were all padding (attention over nothing is uniform).
 """
 
 from __future__ import annotations
@@ -19,9 +24,11 @@ class MAB(nn.Module):
     num_heads: int
 
     @nn.compact
-    def __call__(self, queries: jax.Array, keys: jax.Array) -> jax.Array:
+    def __call__(self, queries: jax.Array, keys: jax.Array, key_mask: jax.Array | None = None) -> jax.Array:
+        # (B, K) -> (B, 1 head, 1 query, K): flax's mask broadcast over heads and queries
+        mask = None if key_mask is None else key_mask[..., None, None, :]
         attended = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, qkv_features=self.dim)(
-            queries, keys
+            queries, keys, mask=mask
         )
         h = nn.LayerNorm()(queries + attended)
         ff = nn.Dense(self.dim)(nn.relu(nn.Dense(self.dim)(h)))
@@ -36,17 +43,18 @@ class ISAB(nn.Module):
     num_inducing: int
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
         inducing = self.param(
             "inducing", nn.initializers.xavier_uniform(), (self.num_inducing, self.dim)
         )
         inducing = jnp.broadcast_to(inducing, x.shape[:-2] + inducing.shape)
-        summary = MAB(self.dim, self.num_heads, name="to_inducing")(inducing, x)
+        summary = MAB(self.dim, self.num_heads, name="to_inducing")(inducing, x, mask)
         return MAB(self.dim, self.num_heads, name="from_inducing")(x, summary)
 
 
 class SetTransformer(nn.Module):
-    """(B, N, F) float -> (B, feature_dim), invariant to the order of the N elements."""
+    """(B, N, F) float [+ (B, N) bool mask] -> (B, feature_dim), invariant to the order of the N
+    elements and blind to the masked-out ones."""
 
     feature_dim: int = 64  # same width as robomimic's per-camera visual feature
     dim: int = 128
@@ -55,13 +63,15 @@ class SetTransformer(nn.Module):
     num_blocks: int = 2
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
         if x.ndim != 3:
             raise ValueError(f"SetTransformer expects (B, N, F), got shape {x.shape}")
+        if mask is not None and mask.shape != x.shape[:2]:
+            raise ValueError(f"SetTransformer mask must have shape {x.shape[:2]}, got {mask.shape}")
         h = nn.Dense(self.dim, name="embed")(x.astype(jnp.float32))
         for i in range(self.num_blocks):
-            h = ISAB(self.dim, self.num_heads, self.num_inducing, name=f"isab_{i}")(h)
+            h = ISAB(self.dim, self.num_heads, self.num_inducing, name=f"isab_{i}")(h, mask)
         seed = self.param("seed", nn.initializers.xavier_uniform(), (1, self.dim))
         seed = jnp.broadcast_to(seed, h.shape[:-2] + seed.shape)
-        pooled = MAB(self.dim, self.num_heads, name="pool")(seed, nn.relu(nn.Dense(self.dim)(h)))
+        pooled = MAB(self.dim, self.num_heads, name="pool")(seed, nn.relu(nn.Dense(self.dim)(h)), mask)
         return nn.Dense(self.feature_dim, name="out")(pooled[..., 0, :])
