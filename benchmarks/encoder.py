@@ -394,8 +394,10 @@ def bench_oracle(args) -> dict:
                 "psnr_source_rerendered": metrics.psnr(own.rgb, to_unit(item["src_rgb"][0]))}
 
     rows = []
-    for footprint, opacity, eps2d in itertools.product(args.footprints, args.opacities, args.eps2d):
-        raster = RasterConfig(capacity=args.capacity, eps2d=eps2d)
+    combos = itertools.product(args.footprints, args.opacities, args.eps2d, args.antialiased)
+    for footprint, opacity, eps2d, antialiased in combos:
+        antialiased = antialiased == "on"
+        raster = RasterConfig(capacity=args.capacity, eps2d=eps2d, antialiased=antialiased)
         fn = jax.jit(jax.vmap(functools.partial(scores, footprint=footprint, opacity=opacity, raster=raster)))
         got: dict = {}
         for i in range(0, len(pairs), 8):
@@ -405,7 +407,8 @@ def bench_oracle(args) -> dict:
             items = [heldout.stage2_item(s, t) for s, t in chunk]
             for key, value in fn({k: np.stack([it[k] for it in items]) for k in items[0]}).items():
                 got.setdefault(key, []).extend(np.asarray(value)[:keep].tolist())
-        row = {"footprint_px": footprint, "opacity": opacity, "eps2d": eps2d, "num_views": len(pairs),
+        row = {"footprint_px": footprint, "opacity": opacity, "eps2d": eps2d, "antialiased": antialiased,
+               "num_views": len(pairs),
                **{key: float(np.mean(v)) for key, v in got.items()}}
         print(json.dumps(row), flush=True)
         rows.append(row)
@@ -474,6 +477,8 @@ def main():
     p.add_argument("--opacities", type=float, nargs="+", default=[0.99], help="oracle: opacity of every Gaussian")
     p.add_argument("--eps2d", type=float, nargs="+", default=[0.3],
                    help="oracle: rasterizer low-pass dilation (0.3: gsplat / Inria, the encoder's)")
+    p.add_argument("--antialiased", nargs="+", choices=["off", "on"], default=["off"],
+                   help="oracle: RasterConfig.antialiased (opacity scaled so the dilation adds no energy)")
     p.add_argument("--ablations", nargs="+", default=list(ABLATIONS), choices=list(ABLATIONS))
     args = p.parse_args()
     t0 = time.time()

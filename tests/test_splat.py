@@ -60,8 +60,10 @@ def to_jax(scene, cam, dtype):
     return g, c
 
 
-def reference_render(scene, cam, bg, height=H, width=W):
-    """Dense float64 rasterizer: (rgb, depth normalised by alpha, alpha)."""
+def reference_render(scene, cam, bg, height=H, width=W, eps2d=0.3, antialiased=False):
+    """Dense float64 rasterizer: (rgb, depth normalised by alpha, alpha). With `antialiased`,
+    each opacity is scaled by sqrt(det S / det(S + eps2d I)) (Mip-Splatting's 2D filter, gsplat's
+    "antialiased" mode), 0 for a splat with det S <= 0."""
     q = scene["quats"] / np.linalg.norm(scene["quats"], axis=-1, keepdims=True)
     w, x, y, z = q.T
     rot = np.stack(
@@ -88,8 +90,13 @@ def reference_render(scene, cam, bg, height=H, width=W):
     jac[:, 1, 1] = fy / zz
     jac[:, 1, 2] = -fy * tyz / zz
     tj = jac @ r_w
-    cov2 = tj @ cov @ np.swapaxes(tj, 1, 2) + 0.3 * np.eye(2)
+    cov2_raw = tj @ cov @ np.swapaxes(tj, 1, 2)
+    cov2 = cov2_raw + eps2d * np.eye(2)
     inv = np.linalg.inv(cov2)
+    opacities = scene["opacities"][:, 0]
+    if antialiased:
+        ratio = np.maximum(np.linalg.det(cov2_raw), 0.0) / np.linalg.det(cov2)
+        opacities = opacities * np.sqrt(ratio)
     uv = np.stack([fx * p[:, 0] / zz + cx, fy * p[:, 1] / zz + cy], -1)
     vv, uu = np.meshgrid(np.arange(height) + 0.5, np.arange(width) + 0.5, indexing="ij")
     pix = np.stack([uu, vv], -1).reshape(-1, 2)
@@ -102,7 +109,7 @@ def reference_render(scene, cam, bg, height=H, width=W):
             continue
         d = uv[i] - pix
         sigma = 0.5 * np.einsum("pi,ij,pj->p", d, inv[i], d)
-        alpha = np.minimum(0.99, scene["opacities"][i, 0] * np.exp(-sigma))
+        alpha = np.minimum(0.99, opacities[i] * np.exp(-sigma))
         use = (sigma >= 0) & (alpha >= 1 / 255) & ~done
         new_t = trans * (1 - alpha)
         stop = use & (new_t < 1e-4)

@@ -5,7 +5,8 @@
     batch = jax.vmap(render, in_axes=(0, 0, None))(...)  # scenes x cameras, any nesting
 
 Pipeline (gsplat's split; each stage is its own module):
-  project.py    3D -> screen: EWA covariance, clamped Jacobian, +0.3 dilation, culling flags.
+  project.py    3D -> screen: EWA covariance, clamped Jacobian, +0.3 dilation (energy-preserving
+                with `antialiased=True`), culling flags.
   tiles.py      each 16x16 tile keeps its `capacity` nearest overlapping Gaussians (static
                 shapes); tiles with more report in `RenderOutput.num_overflow_tiles`.
   composite.py  front-to-back alpha compositing with the Inria/gsplat thresholds.

@@ -24,6 +24,11 @@ class RasterConfig:
     far: float = 1e10
     # Low-pass dilation of the 2D covariance diagonal: gsplat `eps2d=0.3`, Inria `+ 0.3f`.
     eps2d: float = 0.3
+    # Anti-aliased splats (Mip-Splatting's 2D filter; gsplat `rasterize_mode="antialiased"`):
+    # each opacity is scaled by sqrt(det S / det(S + eps2d I)), S the projected covariance, so
+    # the dilation widens a splat without adding energy (sum of alpha over the image). Off
+    # keeps the Inria / gsplat "classic" rasterization.
+    antialiased: bool = False
     # alpha = min(max_alpha, o * exp(-sigma)): Inria and gsplat clamp at 0.99.
     max_alpha: float = 0.99
     # Contributions with alpha < 1/255 are skipped (gsplat ALPHA_THRESHOLD, Inria `1.0f / 255.0f`).

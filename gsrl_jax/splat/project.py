@@ -128,13 +128,27 @@ def project_gaussians(gaussians: Gaussians, camera: Camera, config: RasterConfig
     cov_world = rs @ jnp.swapaxes(rs, -1, -2)
     t = jac @ rot_w  # J W
     cov2d = t @ cov_world @ jnp.swapaxes(t, -1, -2)
-    a = cov2d[:, 0, 0] + config.eps2d
     b = cov2d[:, 0, 1]
+    det_orig = cov2d[:, 0, 0] * cov2d[:, 1, 1] - b * b
+    a = cov2d[:, 0, 0] + config.eps2d
     c = cov2d[:, 1, 1] + config.eps2d
     det = a * c - b * b
     det_ok = det > 0.0
     det_s = jnp.where(det_ok, det, 1.0)
     conic = jnp.stack([c / det_s, -b / det_s, a / det_s], axis=-1)
+
+    if config.antialiased:
+        # Energy-preserving dilation: o' = o sqrt(det S / det S'), S' = S + eps2d I. Source of
+        # the formula: gsplat's `add_blur` (gsplat/cuda/include/utils.cuh), compensation =
+        # sqrt(max(0, det_orig / det_blur)), which its projection multiplies into the opacity
+        # before the alpha-threshold cull and the opacity-aware extent, as here (Mip-Splatting,
+        # Yu et al. 2024, 2D Mip filter). det S <= 0 means a splat of zero screen area (or the
+        # rounding of one): its energy o 2 pi sqrt(det S) is 0, so the factor is 0 and the splat
+        # is culled, the limit of det S -> 0+. The two `where`s keep the sqrt's infinite slope
+        # at 0 out of the gradient.
+        comp_ok = det_ok & (det_orig > 0.0)
+        ratio = jnp.where(comp_ok, det_orig / det_s, 1.0)
+        opac = opac * jnp.where(comp_ok, jnp.sqrt(ratio), 0.0)
 
     mean2d = jnp.stack([fx * p_cam[:, 0] / zs + cx, fy * p_cam[:, 1] / zs + cy], axis=-1)
 
