@@ -300,7 +300,13 @@ def parse_variant(spec: str) -> RasterConfig:
         field = RasterConfig.__dataclass_fields__.get(key)
         if field is None:
             raise SystemExit(f"unknown RasterConfig field {key!r} in variant {spec!r}")
-        kwargs[key] = type(getattr(RasterConfig(), key))(value)
+        default = getattr(RasterConfig(), key)
+        if isinstance(default, bool):  # bool("False") is True
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise SystemExit(f"variant {spec!r}: {key} must be true or false, got {value!r}")
+            kwargs[key] = value.lower() in ("true", "1")
+        else:
+            kwargs[key] = type(default)(value)
     return RasterConfig(**kwargs)
 
 
