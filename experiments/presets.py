@@ -108,6 +108,9 @@ CPU = Preset(
     encoder_raster_capacity=1024,  # RasterConfig's default; 32 px sources hold 2048 Gaussians
     num_gaussians=512,
     real_depth=False,
+    # Over seeds 0-2: best 45.8% (final 36.1%) against 43.1% (36.1%) with "resample", which is
+    # no measured difference at 24 rollouts; "empty" costs nothing and gives one set per state
+    # (BENCHMARKS, "without resampling").
     gaussian_crop_fill="empty",
     num_points=512,
     # 64^3 made IRIS take 43 s per step on 2 cores (its actor, planner and value nets each
