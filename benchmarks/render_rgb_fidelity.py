@@ -40,7 +40,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gsrl_jax.io_utils import atomic_write_text  # noqa: E402
-from gsrl_jax.sim.build import TASK_SPECS, make_robosuite_env  # noqa: E402
+from gsrl_jax.sim.build import make_robosuite_env  # noqa: E402
+from gsrl_jax.sim.specs import TASK_SPECS  # noqa: E402
 from gsrl_jax.sim.random_states import random_states  # noqa: E402
 from gsrl_jax.sim.render import RENDERER, RenderConfig, build_render_scene, poses_from_mjdata, render_cameras  # noqa: E402
 
@@ -133,7 +134,7 @@ def speed(shadings, envs=24, size=32, reps=3) -> list[dict]:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--tasks", default="lift,can,square,transport")
+    ap.add_argument("--tasks", default=",".join(TASK_SPECS))
     ap.add_argument("--sizes", default="32,84,128")
     ap.add_argument("--states", type=int, default=20)
     ap.add_argument("--shadings", default="flat", help="comma list: flat, mujoco, NAME:K (K colour samples a pixel)")

@@ -45,10 +45,11 @@ from gsrl_jax.encoder.model import encode
 from gsrl_jax.encoder.train import load_encoder
 from gsrl_jax.io_utils import atomic_write_text
 from gsrl_jax.nets.obs_encoder import EncoderConfig, ObsEncoder
+from gsrl_jax.sim.specs import TASK_SPECS, is_eye_in_hand
 
 TARGET = "gripper_to_cube_pos"  # robosuite Lift's object observation, metres
-PROPRIO = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
-CAMERAS = ("agentview", "robot0_eye_in_hand")
+PROPRIO = TASK_SPECS["lift"].proprio_keys
+CAMERAS = TASK_SPECS["lift"].camera_names
 ENCODER_KEYS = ("encoder_gaussians",)
 MODALITY_KEYS = ("floor", "num_gaussians", "resample", "masked")
 NET_KEYS = ("set_dim", "set_heads", "set_inducing", "set_blocks", "feature_dim")
@@ -86,7 +87,7 @@ def encode_all(steps: dict, encoder_dir: Path, encoder_gaussians: int | None, ch
     if encoder_gaussians is not None:
         params = dataclasses.replace(params, config=dataclasses.replace(
             params.config, num_gaussians=encoder_gaussians or None))
-    is_hand = tuple("eye_in_hand" in c for c in CAMERAS)
+    is_hand = tuple(is_eye_in_hand(c) for c in CAMERAS)
 
     @jax.jit
     @jax.vmap

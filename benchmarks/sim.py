@@ -52,6 +52,7 @@ from mujoco import mjx  # noqa: E402
 from gsrl_jax.io_utils import atomic_write_text  # noqa: E402
 from gsrl_jax.sim import build  # noqa: E402
 from gsrl_jax.sim.env import EnvConfig, make_env, step1, step2  # noqa: E402
+from gsrl_jax.sim.specs import TASKS  # noqa: E402
 
 # The object whose divergence is reported, per task (robosuite observation key).
 OBJECT_KEY = {"lift": "cube_pos", "can": "Can_pos", "square": "SquareNut_pos", "transport": "payload_pos"}
@@ -387,7 +388,7 @@ def rest_drift(task: str, steps: int, batch: int, cone: str | None, settle: int 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tasks", default=",".join(build.TASKS))
+    p.add_argument("--tasks", default=",".join(TASKS))
     p.add_argument("--batch-sizes", default="1,256,1024,4096")
     p.add_argument("--steps", type=int, default=20, help="control steps per timed rollout")
     p.add_argument("--robosuite-steps", type=int, default=200)

@@ -27,6 +27,7 @@ from mujoco import mjx
 from gsrl_jax.io_utils import atomic_write_text
 from gsrl_jax.sim import build
 from gsrl_jax.sim import env as envmod
+from gsrl_jax.sim.specs import TASK_SPECS
 
 def _variant(xml: str, live: mujoco.MjModel, palms: bool, fingers: bool) -> mujoco.MjModel:
     """The port's Transport model with the palm / finger-and-pad pairs across hands toggled."""
@@ -105,7 +106,7 @@ def contacts(episodes: int, seed: int) -> dict:
         key, k = jax.random.split(key)
         state = init(k, _to_jax(obs))
         touching, pairs, success, steps = 0, {}, False, 0
-        for _ in range(build.TASK_SPECS["transport"].horizon):
+        for _ in range(TASK_SPECS["transport"].horizon):
             key, k = jax.random.split(key)
             action, state = act(state, _to_jax(obs), k)
             obs, _, _, _ = env.step(np.asarray(action, np.float64))

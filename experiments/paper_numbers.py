@@ -1,6 +1,8 @@
 """The GSRL paper's reported numbers, for side-by-side tables: Tables I-IV of "Reinforcement
 Learning with Generalizable Gaussian Splatting"."""
 
+from gsrl_jax.sim.specs import TASKS  # Table I's rows, in the registry's order
+
 # Table I: success rate (%) mean, std; keys (task, algo, modality).
 _T1_ROWS = {
     "image": [(98.0, 2.0), (97.0, 1.0), (100.0, 0.0), (71.0, 2.0), (75.0, 2.0), (98.0, 0.0),
@@ -12,7 +14,6 @@ _T1_ROWS = {
     "gaussians": [(98.5, 1.5), (99.0, 1.0), (100.0, 0.0), (70.0, 2.0), (76.5, 1.5), (98.5, 0.5),
                   (48.5, 3.5), (0.0, 0.0), (70.0, 3.0), (0.0, 0.0), (0.0, 0.0), (36.0, 2.0)],
 }
-TASKS = ("lift", "can", "square", "transport")
 ALGOS = ("bcq", "iql", "iris")
 MODALITIES = ("image", "points", "voxels", "gaussians")
 

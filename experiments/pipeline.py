@@ -53,6 +53,7 @@ from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
 from gsrl_jax.io_utils import atomic_path, atomic_write_text, current_umask
 from gsrl_jax.nets.obs_encoder import EncoderConfig as ObsEncoderConfig
 from gsrl_jax.rl import checkpoint
+from gsrl_jax.sim.specs import TASK_SPECS
 from gsrl_jax.types import Batch
 
 from presets import PRESETS, Preset
@@ -60,9 +61,7 @@ from presets import PRESETS, Preset
 
 
 def task_cameras(task: str) -> tuple[str, ...]:
-    from gsrl_jax.sim.build import TASK_SPECS
-
-    return tuple(TASK_SPECS[task].camera_names)
+    return TASK_SPECS[task].camera_names
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -234,7 +233,7 @@ def check_resumable(old: dict, new: dict, workdir: Path) -> None:
 
 def encoder_is_hand(task: str) -> tuple[bool, ...]:
     """Per task camera: is it an eye-in-hand view (the encoder's hand depth net)?"""
-    return tuple("eye_in_hand" in c for c in task_cameras(task))
+    return TASK_SPECS[task].eye_in_hand
 
 
 def run_dir(args, preset: Preset) -> Path:
@@ -461,7 +460,7 @@ def modality_config(modality: str, task: str, cameras: tuple, preset: Preset) ->
     return modalities.ModalityConfig(
         modality=modality, camera_names=cameras, proprio_keys=modalities.proprio_keys_for(task),
         num_points=preset.num_points if modality == "points" else preset.num_gaussians,
-        voxel_resolution=preset.voxel_resolution, workspace=modalities.WORKSPACES[task],
+        voxel_resolution=preset.voxel_resolution, workspace=TASK_SPECS[task].workspace,
         real_depth=preset.real_depth and modality == "gaussians", crop_fill=preset.gaussian_crop_fill)
 
 

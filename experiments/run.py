@@ -20,7 +20,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import gsrl_jax  # noqa: E402  (sets XLA flags before jax starts)
 
-TASKS = ("lift", "can", "square", "transport")
+from gsrl_jax.sim.specs import TASKS  # noqa: E402
+
 ALGOS = ("bcq", "iql", "iris")
 MODALITIES = ("image", "points", "voxels", "gaussians")
 PRESETS = ("cpu", "gpu", "gpu_fast", "tiny")

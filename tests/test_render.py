@@ -17,6 +17,7 @@ import pytest
 
 from gsrl_jax.camera import project, unproject_depth
 from gsrl_jax.sim.proxies import ProxyConfig, build_render_scene, simplified_hull_planes
+from gsrl_jax.sim.specs import TASK_SPECS
 from gsrl_jax.sim.render import (
     RenderConfig,
     arc_cameras,
@@ -31,15 +32,10 @@ from robosuite.controllers import load_composite_controller_config  # noqa: E402
 
 ARTIFACTS = pathlib.Path(__file__).resolve().parents[1] / "test_artifacts"
 SIZE = 84
-# robomimic's camera sets: agentview + eye-in-hand; Transport: shoulders + both hands.
+# robosuite env name -> (robots, robomimic's cameras), from the task registry.
 TASKS = {
-    "Lift": ("Panda", ("agentview", "robot0_eye_in_hand")),
-    "PickPlaceCan": ("Panda", ("agentview", "robot0_eye_in_hand")),
-    "NutAssemblySquare": ("Panda", ("agentview", "robot0_eye_in_hand")),
-    "TwoArmTransport": (
-        ["Panda", "Panda"],
-        ("shouldercamera0", "shouldercamera1", "robot0_eye_in_hand", "robot1_eye_in_hand"),
-    ),
+    spec.env_name: ("Panda" if spec.num_robots == 1 else ["Panda"] * spec.num_robots, spec.camera_names)
+    for spec in TASK_SPECS.values()
 }
 
 

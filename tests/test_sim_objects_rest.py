@@ -6,7 +6,7 @@ which MuJoCo C (float64) does not show on the same model:
   start bin's wall and floor) and threw it, the lid and the bin off by up to 2 m;
 - Square: the nut (five condim-4 boxes) turned 40-177 degrees and slid 13-22 mm on the table in
   40 control steps with nothing touching it, which failed the expert 5 times in 8.
-Both tasks use the pyramidal cone now (build.TaskSpec.pyramidal_cone). The check runs on the
+Both tasks use the pyramidal cone now (build.PortPatch.pyramidal_cone). The check runs on the
 task's own patched model (build.patch_spec on robosuite's MJCF) with the robots taken out, so
 that MJX compiles in about a minute; the robots touch none of these objects at rest.
 """

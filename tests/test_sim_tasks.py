@@ -13,7 +13,7 @@ import pytest
 from gsrl_jax.sim import build
 from gsrl_jax.sim.env import make_env
 
-PORTED = ["lift", "can", "square", "transport"]
+PORTED = list(build.PORT_PATCHES)
 OBS_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "robot0_joint_pos", "object"]
 TWO_ARM_KEYS = ["robot1_eef_pos", "robot1_eef_quat", "robot1_gripper_qpos", "robot1_joint_pos"]
 
@@ -241,7 +241,7 @@ def _colliding_pairs(m) -> set[frozenset]:
 
 def test_kept_geoms_collide_as_in_robosuite(task_pair):
     """The port adds no collision robosuite lacks, and every robosuite collision between two
-    geoms the port keeps is there too, unless its bodies cannot meet (TaskSpec.unreachable), are
+    geoms the port keeps is there too, unless its bodies cannot meet (PortPatch.unreachable), are
     one hand's own or a palm and the other hand (build.hand_excludes) or its category pair is one
     of build.DROPPED_PAIRS.
     Builds <= 11 failed this: the gripper passed through Can's and Transport's bin walls; build

@@ -45,6 +45,7 @@ from gsrl_jax.data.robomimic_io import (
 )
 from gsrl_jax.io_utils import atomic_path
 from gsrl_jax.sim.render import RENDERER
+from gsrl_jax.sim.specs import TASKS
 
 
 def _split_per_env(keys):
@@ -358,7 +359,7 @@ def expert_success_rate(task: str, num_episodes: int, batch_size: int = 16, seed
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--task", required=True, choices=["lift", "can", "square", "transport"])
+    p.add_argument("--task", required=True, choices=TASKS)
     p.add_argument("--num-demos", type=int, default=GenerateConfig.num_demos)
     p.add_argument("--out", required=True)
     p.add_argument("--image-size", type=int, default=GenerateConfig.image_size)

@@ -24,38 +24,22 @@ import jax.numpy as jnp
 
 from gsrl_jax.camera import unproject_depth
 from gsrl_jax.data.robomimic_io import camera_keys
+from gsrl_jax.sim.specs import TASK_SPECS, WorkspaceBox
 from gsrl_jax.types import Camera, Gaussians
 
 MODALITIES = ("image", "points", "voxels", "gaussians")
 CROP_FILLS = ("resample", "empty")
 
 
-@dataclass(frozen=True)
-class WorkspaceBox:
-    """Axis-aligned world-frame crop (metres). Defaults cover each robosuite task's table(s)."""
-
-    low: tuple[float, float, float]
-    high: tuple[float, float, float]
-
-
-# Tables from robosuite 1.5.1: Lift table 0.8 x 0.8 top at z = 0.8 (lift.py table_offset);
-# PickPlace bins at (0.1, -0.25, 0.8) / (0.1, 0.28, 0.8), bin table 0.39 x 0.49 (pick_place.py);
-# NutAssembly table top at z = 0.82 (nut_assembly.py); Transport tables 0.8 x 1.2 boundary at
-# y = +-0.45, z = 0.8 (two_arm_transport.py). The box keeps 1 cm of table surface (the paper's
-# points come from raw GT depth; no foreground mask) and ~0.5 m above it for the arm.
-WORKSPACES: dict[str, WorkspaceBox] = {
-    "lift": WorkspaceBox((-0.4, -0.4, 0.79), (0.4, 0.4, 1.3)),
-    "can": WorkspaceBox((-0.15, -0.55, 0.79), (0.35, 0.55, 1.3)),
-    "square": WorkspaceBox((-0.4, -0.4, 0.81), (0.4, 0.4, 1.3)),
-    "transport": WorkspaceBox((-0.4, -0.75, 0.79), (0.4, 0.75, 1.3)),
-}
+# Each task's crop box (`TaskSpec.workspace`, where the tables it covers are measured).
+WORKSPACES: dict[str, WorkspaceBox] = {task: spec.workspace for task, spec in TASK_SPECS.items()}
 
 
 @dataclass(frozen=True)
 class ModalityConfig:
     modality: str = "image"
-    camera_names: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")  # robomimic image PH
-    proprio_keys: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+    camera_names: tuple[str, ...] = TASK_SPECS["lift"].camera_names  # robomimic image PH
+    proprio_keys: tuple[str, ...] = TASK_SPECS["lift"].proprio_keys
     num_points: int = 4096  # paper Table II: 2048 / 4096 / 8192; 4096 performs as well as 8192
     voxel_resolution: int = 64  # paper Sec. V-A: V in R^{64^3}
     workspace: WorkspaceBox = WORKSPACES["lift"]
@@ -89,8 +73,7 @@ class ModalityConfig:
 
 
 def proprio_keys_for(task: str) -> tuple[str, ...]:
-    arms = ("robot0", "robot1") if task == "transport" else ("robot0",)
-    return tuple(f"{a}_{k}" for a in arms for k in ("eef_pos", "eef_quat", "gripper_qpos"))
+    return TASK_SPECS[task].proprio_keys
 
 
 def _require(obs: Mapping[str, Any], key: str) -> Any:

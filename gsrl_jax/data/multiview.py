@@ -28,6 +28,7 @@ import numpy as np
 from gsrl_jax.data.robomimic_io import TASK_OF_ENV
 from gsrl_jax.io_utils import atomic_path
 from gsrl_jax.sim.render import RENDERER
+from gsrl_jax.sim.specs import is_eye_in_hand
 
 MULTIVIEW_KEYS = ("rgb", "depth", "K", "world_to_cam", "is_hand", "camera_names")
 
@@ -94,7 +95,7 @@ def make_multiview_renderer(env, config: MultiviewConfig):
         return {"rgb": rgb, "depth": depth, "K": batch.K, "world_to_cam": batch.world_to_cam}
 
     names = task_cams + tuple(f"arc{i}" for i in range(config.num_arc_views))
-    is_hand = np.array(["eye_in_hand" in n for n in names])
+    is_hand = np.array([is_eye_in_hand(n) for n in names])
     return render, names, is_hand
 
 

@@ -689,15 +689,16 @@ class RobomimicDataset:
         """Raise naming the mismatch when this file is not of `task` (its env_name, its states'
         width against the task model's 1 + nq + nv, its action width)."""
         from gsrl_jax.sim import build
+        from gsrl_jax.sim.specs import TASK_SPECS
 
         build.check_task(task)
-        spec = build.TASK_SPECS[task]
+        spec = TASK_SPECS[task]
         if self.env_name != spec.env_name:
             raise DatasetError(f"{self.path}: a file of another task: env_name {self.env_name!r} "
                                f"(task {self.task!r}), not {spec.env_name!r} of the {task!r} task")
         model, _ = build.load_model(task)
         width = 1 + model.nq + model.nv
-        actions = 7 * spec.num_robots
+        actions = spec.action_dim
         for info in self.demos.values():
             states = info.shapes.get("states")
             if states is not None and (len(states) != 2 or states[1] != width):

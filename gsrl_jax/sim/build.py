@@ -19,12 +19,12 @@ cameras, masses, joints and actuators are untouched):
      (it does not: a cap of 64 moves the can off robosuite's pose; BENCHMARKS, "Can's collision hull").
   4. Objects robosuite parks far away in single-object modes (Can: milk, bread, cereal;
      Square: round nut) are out of collision and gravity-compensated, so they stay parked.
-  5. Body pairs that cannot meet in the task are excluded (`TaskSpec.unreachable`, Transport),
+  5. Body pairs that cannot meet in the task are excluded (`PortPatch.unreachable`, Transport),
      and so are the bodies of one hand among themselves and a palm against the other hand
      (`hand_excludes`); the fingers and pads of two hands collide.
   6. Solver: `SOLVER_ITERATIONS` Newton iterations and `LS_ITERATIONS` line-search steps
      instead of robosuite's 100/50; same timestep (2 ms), Euler, impratio 20, and robosuite's
-     elliptic cone except where `TaskSpec.pyramidal_cone` says why not (Transport, Square).
+     elliptic cone except where `PortPatch.pyramidal_cone` says why not (Transport, Square).
 
 Bodies that robosuite moves in its compiled model at reset (PickPlace's bins and visual target
 objects) take their poses from robosuite's live model. Building needs robosuite (seconds); the
@@ -44,8 +44,8 @@ import mujoco
 import numpy as np
 
 from gsrl_jax.io_utils import atomic_path, atomic_write_text, cache_dir
+from gsrl_jax.sim.specs import TASK_SPECS, TASKS, task_spec
 
-TASKS = ("lift", "can", "square", "transport")
 ROBOSUITE_VERSION = "1.5.1"  # the robosuite the tasks are ported from
 
 # Bump when any patch below changes, so stale cached models are rebuilt.
@@ -119,13 +119,10 @@ _GRIPPER_GEOMS = {"gripper": [r"gripper\d_right_(hand|finger1_pad|finger2_pad)_c
                   "finger": [r"gripper\d_right_(finger1|finger2)_collision"]}
 
 @dataclasses.dataclass(frozen=True)
-class TaskSpec:
-    """How robosuite makes a task, and which of its geoms collide in the port."""
+class PortPatch:
+    """Which of robosuite's geoms collide in the port, and the solver changes (the task's
+    robosuite facts, cameras and horizon are `specs.TASK_SPECS`)."""
 
-    env_name: str  # robosuite environment class (robomimic's env_name)
-    num_robots: int
-    camera_names: tuple[str, ...]  # robomimic's cameras for the task
-    horizon: int  # robomimic evaluation horizon
     collision: dict[str, list[str]]  # category -> regexes over geom names, or "@" + body name regex
     # bodies robosuite parks out of the scene (single-object modes): out of collision and
     # gravity-compensated, so that they stay parked instead of falling forever
@@ -135,16 +132,11 @@ class TaskSpec:
     # (body regex, body regex) pairs that cannot meet in the task: <exclude>d, so MJX's static
     # pair list drops them (no effect on the physics, only on the work per step)
     unreachable: tuple[tuple[str, str], ...] = ()
-    extra_kwargs: dict = dataclasses.field(default_factory=dict)
+    extra_kwargs: dict = dataclasses.field(default_factory=dict)  # more robosuite.make kwargs
 
 
-# Horizons and cameras: robomimic's image datasets (ARISE-Initiative/robomimic, dataset env_args).
-TASK_SPECS: dict[str, TaskSpec] = {
-    "lift": TaskSpec(
-        env_name="Lift",
-        num_robots=1,
-        camera_names=("agentview", "robot0_eye_in_hand"),
-        horizon=400,
+PORT_PATCHES: dict[str, PortPatch] = {
+    "lift": PortPatch(
         collision={
             "ground": ["floor"],
             "static": ["table_collision"],
@@ -152,11 +144,7 @@ TASK_SPECS: dict[str, TaskSpec] = {
             **_GRIPPER_GEOMS,
         },
     ),
-    "can": TaskSpec(
-        env_name="PickPlaceCan",
-        num_robots=1,
-        camera_names=("agentview", "robot0_eye_in_hand"),
-        horizon=400,
+    "can": PortPatch(
         collision={
             "ground": ["floor"],
             "static": ["@bin1[0]", "@bin2[0]"],  # bin floors (unnamed; first colliding geom)
@@ -167,11 +155,7 @@ TASK_SPECS: dict[str, TaskSpec] = {
         # single_object_mode=2 parks the milk, bread and cereal at (10, 10, 10)
         parked_bodies=("Milk_main", "Bread_main", "Cereal_main"),
     ),
-    "square": TaskSpec(
-        env_name="NutAssemblySquare",
-        num_robots=1,
-        camera_names=("agentview", "robot0_eye_in_hand"),
-        horizon=400,
+    "square": PortPatch(
         collision={
             "ground": ["floor"],
             "static": ["table_collision", "@peg1", "@peg2"],
@@ -185,11 +169,7 @@ TASK_SPECS: dict[str, TaskSpec] = {
         # keep it still (tests/test_sim_objects_rest.py, BENCHMARKS.md "Square's friction cone").
         pyramidal_cone=True,
     ),
-    "transport": TaskSpec(
-        env_name="TwoArmTransport",
-        num_robots=2,
-        camera_names=("shouldercamera0", "shouldercamera1", "robot0_eye_in_hand", "robot1_eye_in_hand"),
-        horizon=700,
+    "transport": PortPatch(
         collision={
             "ground": ["floor"],
             "static": ["table0_collision", "table1_collision"],
@@ -229,10 +209,9 @@ CYLINDERS_TO_BOXES: dict[str, list[str]] = {
 
 
 def check_task(task: str) -> None:
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
-    if task not in TASK_SPECS:
-        raise NotImplementedError(f"task {task!r} is not ported yet; ported: {tuple(TASK_SPECS)}")
+    task_spec(task)
+    if task not in PORT_PATCHES:
+        raise NotImplementedError(f"task {task!r} is not ported yet; ported: {tuple(PORT_PATCHES)}")
 
 
 def controller_config() -> dict:
@@ -260,7 +239,7 @@ def robosuite_env_kwargs(task: str, image_size: int = 84, controller_configs: di
         camera_widths=image_size,
         camera_depths=False,
         reward_shaping=False,
-        **spec.extra_kwargs,
+        **PORT_PATCHES[task].extra_kwargs,
     )
 
 
@@ -316,7 +295,7 @@ def _category(label: str, body_name: str, index: int, collision: dict[str, list[
 
 def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
     """Apply the MJX changes to robosuite's MjSpec in place; return a record of them."""
-    task_spec = TASK_SPECS[task]
+    patch = PORT_PATCHES[task]
     kept, removed, hulls, matched, gripper_bodies, palm_bodies = {}, [], {}, set(), set(), set()
     cyl_to_box = set(CYLINDERS_TO_BOXES.get(task, []))
     meshes = {mesh.name: mesh for mesh in spec.meshes}
@@ -324,7 +303,7 @@ def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
         colliding = [g for g in body.geoms if g.contype != 0 or g.conaffinity != 0]  # others: visual
         for index, geom in enumerate(colliding):
             label = geom.name or f"@{body.name}[{index}]"
-            category = _category(geom.name, body.name, index, task_spec.collision)
+            category = _category(geom.name, body.name, index, patch.collision)
             if category is None:
                 geom.contype, geom.conaffinity = 0, 0
                 removed.append(label)
@@ -351,32 +330,32 @@ def patch_spec(spec: mujoco.MjSpec, task: str) -> dict:
         raise ValueError(f"{task}: cylinders to convert not found: {sorted(cyl_to_box - matched)}")
     excluded = []
     body_names = [b.name for b in spec.bodies]
-    for pattern1, pattern2 in task_spec.unreachable:
+    for pattern1, pattern2 in patch.unreachable:
         for b1 in body_names:
             for b2 in body_names:
                 if re.fullmatch(pattern1, b1) and re.fullmatch(pattern2, b2):
                     spec.add_exclude(bodyname1=b1, bodyname2=b2)
                     excluded.append((b1, b2))
-    if task_spec.unreachable and not excluded:
+    if patch.unreachable and not excluded:
         raise ValueError(f"{task}: no bodies match the unreachable pairs")
     own_hand, palm_cross = hand_excludes(spec, gripper_bodies, palm_bodies)
-    for name in task_spec.parked_bodies:
+    for name in patch.parked_bodies:
         body = spec.body(name)
         if body is None:
             raise ValueError(f"{task}: parked body {name!r} not in model")
         body.gravcomp = 1.0
     spec.option.iterations = SOLVER_ITERATIONS
     spec.option.ls_iterations = LS_ITERATIONS
-    if task_spec.pyramidal_cone:
+    if patch.pyramidal_cone:
         spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
     return {
         "kept": kept,
         "removed": removed,
         "cylinders_to_boxes": sorted(cyl_to_box),
         "max_hull_vert": hulls,
-        "parked_gravcomp": list(task_spec.parked_bodies),
+        "parked_gravcomp": list(patch.parked_bodies),
         "iterations": [SOLVER_ITERATIONS, LS_ITERATIONS],
-        "cone": "pyramidal" if task_spec.pyramidal_cone else "elliptic",
+        "cone": "pyramidal" if patch.pyramidal_cone else "elliptic",
         "excluded_body_pairs": excluded,
         "own_hand_body_pairs": own_hand,
         "palm_other_hand_body_pairs": palm_cross,

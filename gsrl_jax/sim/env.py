@@ -26,6 +26,7 @@ from flax import struct
 from mujoco import mjx
 
 from gsrl_jax.sim import build, osc
+from gsrl_jax.sim.specs import TASK_SPECS
 from gsrl_jax.sim.tasks import common, make_task
 
 # robosuite: control_freq 20 Hz, macros.SIMULATION_TIMESTEP 2 ms
@@ -43,7 +44,7 @@ class EnvConfig:
     solver_iterations: int | None = None
     ls_iterations: int | None = None
     # None: the built model's friction cone (robosuite's elliptic; Transport and Square pyramidal, see
-    # build.TaskSpec). "pyramidal" / "elliptic" override it, e.g. to time the cone's cost.
+    # build.PortPatch). "pyramidal" / "elliptic" override it, e.g. to time the cone's cost.
     cone: str | None = None
 
 
@@ -63,7 +64,7 @@ class Env:
     def __init__(self, task: str, config: EnvConfig | None = None):
         build.check_task(task)
         self.config = config or EnvConfig()
-        spec = build.TASK_SPECS[task]
+        spec = TASK_SPECS[task]
         self.task = task
         self.horizon = self.config.horizon or spec.horizon
         self.camera_names = spec.camera_names
@@ -272,5 +273,5 @@ def physics_control_step(m, robots, d, arm_actions, gripper_command, initial_joi
 
 
 def make_env(task: str, config: EnvConfig | None = None) -> Env:
-    """The MJX environment for `task` (one of gsrl_jax.sim.build.TASKS)."""
+    """The MJX environment for `task` (one of gsrl_jax.sim.specs.TASKS)."""
     return Env(task, config)

@@ -7,7 +7,9 @@
 
 from __future__ import annotations
 
-EXPERT_TASKS = ("lift", "can", "square", "transport")
+from gsrl_jax.sim.specs import TASKS
+
+EXPERT_TASKS = TASKS  # every task has a scripted expert
 
 
 def make_expert(task: str):

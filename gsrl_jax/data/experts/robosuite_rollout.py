@@ -10,6 +10,7 @@ import numpy as np
 from tqdm import tqdm
 
 from gsrl_jax.data.experts import make_expert
+from gsrl_jax.sim.specs import TASK_SPECS
 
 
 def robosuite_success_rate(task: str, num_episodes: int, seed: int = 0, horizon: int | None = None,
@@ -75,22 +76,22 @@ def run_robosuite_episode(env, init, act, key, horizon: int) -> tuple[jax.Array,
 
 
 # robomimic's env names and rollout horizons for the image datasets.
-ENV_NAMES = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare",
-             "transport": "TwoArmTransport"}
-HORIZONS = {"lift": 400, "can": 400, "square": 400, "transport": 700}
+ENV_NAMES = {task: spec.env_name for task, spec in TASK_SPECS.items()}
+HORIZONS = {task: spec.horizon for task, spec in TASK_SPECS.items()}
 
 
 def make_robosuite_task(task: str, seed: int = 0):
     """robosuite's environment for the task, via the port's builder where the task is ported."""
     from gsrl_jax.sim import build
 
-    if task in build.TASK_SPECS:
+    if task in build.PORT_PATCHES:
         return build.make_robosuite_env(task, seed=seed)
     import robosuite
 
     np.random.seed(seed)
-    robots = ["Panda", "Panda"] if task == "transport" else ["Panda"]
-    extra = {"env_configuration": "single-arm-opposed"} if task == "transport" else {}
+    two_arms = TASK_SPECS[task].num_robots == 2
+    robots = ["Panda"] * TASK_SPECS[task].num_robots
+    extra = {"env_configuration": "single-arm-opposed"} if two_arms else {}
     return robosuite.make(ENV_NAMES[task], robots=robots, controller_configs=build.controller_config(),
                           has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
                           ignore_done=True, reward_shaping=False, control_freq=20, hard_reset=False,
