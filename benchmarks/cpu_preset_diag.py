@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 from gsrl_jax import evaluate  # noqa: E402
 from gsrl_jax.data import modalities  # noqa: E402
 from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig  # noqa: E402
+from gsrl_jax.rl.registry import learner  # noqa: E402
 
 
 def override(config, item: str):
@@ -122,7 +123,7 @@ def main():
     from presets import CPU
     from gsrl_jax.sim.env import EnvConfig, make_env
 
-    algo = pipeline.learner_module(args.algo)
+    algo = learner(args.algo)
     config = pipeline.learner_config(args.algo, CPU)
     for item in args.sets:
         config = override(config, item)

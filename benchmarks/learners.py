@@ -32,10 +32,11 @@ import numpy as np  # noqa: E402
 from gsrl_jax.io_utils import atomic_write_text  # noqa: E402
 from gsrl_jax.nets.obs_encoder import EncoderConfig  # noqa: E402
 from gsrl_jax.rl import bcq, iql, iris  # noqa: E402
+from gsrl_jax.rl.registry import LEARNERS  # noqa: E402
 from gsrl_jax.rl.vae import VAEConfig  # noqa: E402
 from gsrl_jax.types import Batch  # noqa: E402
 
-ALGOS = {"bcq": bcq, "iql": iql, "iris": iris}
+ALGOS = LEARNERS
 MODALITIES = ("image", "points", "voxels", "gaussians", "low_dim")
 PROPRIO = {"robot0_eef_pos": (3,), "robot0_eef_quat": (4,), "robot0_gripper_qpos": (2,)}
 ACTION_DIM = 7

@@ -32,7 +32,6 @@ import errno
 import fcntl
 import functools
 import hashlib
-import importlib
 import json
 import os
 import platform
@@ -53,6 +52,7 @@ from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
 from gsrl_jax.io_utils import atomic_path, atomic_write_text, current_umask
 from gsrl_jax.nets.obs_encoder import EncoderConfig as ObsEncoderConfig
 from gsrl_jax.rl import checkpoint
+from gsrl_jax.rl.registry import learner
 from gsrl_jax.sim.specs import TASK_SPECS
 from gsrl_jax.types import Batch
 
@@ -371,10 +371,6 @@ def select_keys(keys: tuple[str, ...]):
 
 
 # ------------------------------------------------------------------------------------ stage 3
-def learner_module(algo: str):
-    return importlib.import_module(f"gsrl_jax.rl.{algo}")
-
-
 def _rewrite_fields(config, rewrite):
     """`config` with `rewrite(name, value)` applied to each of its fields, descending into nested
     config dataclasses wherever `rewrite` leaves a field as it was."""
@@ -418,8 +414,7 @@ def learner_config(algo: str, preset: Preset):
 
 
 def _network_config(algo: str, preset: Preset):
-    module = learner_module(algo)
-    config = module.Config()
+    config = learner(algo).Config()
     if not preset.small_networks:
         return config
     small = config.encoder.small()
@@ -469,7 +464,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     from gsrl_jax.data.observe import make_observer
     from gsrl_jax.sim.env import EnvConfig, make_env
 
-    algo = learner_module(args.algo)
+    algo = learner(args.algo)
     config = learner_config(args.algo, preset)
     seq_len = sequence_length(args.algo, config)
     env = make_env(args.task, EnvConfig(horizon=preset.horizon))
@@ -490,8 +485,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
                              SamplerConfig(batch_size=batch_size, seq_length=seq_len, seed=args.seed))
     prepare = jax.jit(make_batch_transform(train_transform, seq_len > 1))
     mesh = parallel.make_mesh(args.devices) if args.devices > 1 else None
-    update = parallel.data_parallel_update(algo.update.__wrapped__ if hasattr(algo.update, "__wrapped__")
-                                           else algo.update, mesh)
+    update = parallel.data_parallel_update(algo.update_step, mesh)
 
     # Observation spec from one transformed sample.
     key = jax.random.PRNGKey(args.seed)
@@ -516,7 +510,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     if resume is not None:
         record = records[resume]
         state = checkpoint.restore(ckpt_dir, state, resume)
-        sampler._rng.bit_generator.state = record["sampler_rng"]
+        sampler.set_rng_state(record["sampler_rng"])
         start, evaluations = resume, record["evaluations"]
         timer.previous = record.get("timings_s", {})
         print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
@@ -600,7 +594,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
             tb.flush()  # the curves up to a checkpoint survive a kill after it
             # the record first, then the checkpoint: every checkpoint on disk has its record
             records = {s: r for s, r in records.items() if s in set(checkpoint.all_steps(ckpt_dir))}
-            records[step] = {"step": step, "sampler_rng": sampler._rng.bit_generator.state,
+            records[step] = {"step": step, "sampler_rng": sampler.rng_state(),
                              "evaluations": list(evaluations),
                              "timings_s": timer.totals({"learner_train": learner_seconds()})}
             atomic_write_text(progress_path, json.dumps(

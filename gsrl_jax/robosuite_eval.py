@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib
 import multiprocessing
 import os
 import time
@@ -220,8 +219,9 @@ def restore_learner(algo_name: str, learner_config, obs_spec, action_dim: int, c
     """(learner module, learner state restored from checkpoint `step`); the template is built by
     the learner's own init from the config and observation spec it was trained with."""
     from gsrl_jax.rl import checkpoint
+    from gsrl_jax.rl.registry import learner
 
-    algo = importlib.import_module(f"gsrl_jax.rl.{algo_name}")
+    algo = learner(algo_name)
     spec = {k: jax.ShapeDtypeStruct(tuple(s), jnp.dtype(d)) for k, s, d in obs_spec}
     template = algo.init(jax.random.PRNGKey(0), spec, action_dim, learner_config)
     return algo, checkpoint.restore(checkpoint_dir, template, step)

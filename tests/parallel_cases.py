@@ -114,8 +114,8 @@ def learner_updates():
     ):
         state = module.init(jax.random.PRNGKey(1), spec, 7, config)
         mesh = parallel.make_mesh(4)
-        single = parallel.data_parallel_update(module.update.__wrapped__, None)
-        sharded = parallel.data_parallel_update(module.update.__wrapped__, mesh)
+        single = parallel.data_parallel_update(module.update_step, None)
+        sharded = parallel.data_parallel_update(module.update_step, mesh)
         s1, s4 = state, parallel.replicate(state, mesh)
         for step in range(3):
             batch = _random_batch(jax.random.PRNGKey(10 + step), 16, spec)

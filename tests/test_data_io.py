@@ -214,3 +214,14 @@ def test_sampler_sequences_pad_with_last_step(dataset_path, demos, budget):
 def test_sampler_names_missing_key(dataset_path):
     with pytest.raises(DatasetError, match=r"data/demo_0: missing 'obs/shouldercamera0_image'"):
         OfflineSampler(dataset_path, ("shouldercamera0_image",))
+
+
+def test_sampler_resumes_its_draws_from_a_saved_rng_state(dataset_path):
+    cfg = SamplerConfig(batch_size=8, seed=5)
+    first = OfflineSampler(dataset_path, KEYS, cfg)
+    first.sample()
+    saved = json.loads(json.dumps(first.rng_state()))  # as progress.json stores it
+    expected = first.sample()
+    resumed = OfflineSampler(dataset_path, KEYS, cfg)
+    resumed.set_rng_state(saved)
+    np.testing.assert_array_equal(resumed.sample().actions, expected.actions)

@@ -52,7 +52,7 @@ def test_an_update_encodes_every_observation_once(monkeypatch):
     monkeypatch.setattr(obs_encoder, "set_inputs", counting)
     state = iris.init(jax.random.PRNGKey(0), SPEC, 3, config())
     calls.clear()
-    jax.make_jaxpr(iris._update)(state, batch(jax.random.PRNGKey(1)))
+    jax.make_jaxpr(iris.update_step)(state, batch(jax.random.PRNGKey(1)))
     assert calls == [(B * (T + 2), 8, 6)], calls
 
 

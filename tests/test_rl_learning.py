@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from gsrl_jax.rl import bcq, iql, iris
+from gsrl_jax.rl.registry import LEARNERS
 from gsrl_jax.rl.vae import VAEConfig
 from gsrl_jax.types import Batch
 
@@ -126,7 +127,7 @@ def train(module, state, sample, steps):
     @jax.jit
     def run(state, key):
         def body(s, k):
-            s, m = module._update(s, sample(k))
+            s, m = module.update_step(s, sample(k))
             return s, m
 
         return jax.lax.scan(body, state, jax.random.split(key, steps))
@@ -235,7 +236,7 @@ def test_baselines_are_weak(baselines):
 
 @pytest.mark.parametrize("name", ["bcq", "iql", "iris"])
 def test_learner_beats_baselines(name, request, baselines):
-    module = {"bcq": bcq, "iql": iql, "iris": iris}[name]
+    module = LEARNERS[name]
     state, metrics = request.getfixturevalue(f"trained_{name}")
     assert all(np.isfinite(float(v)) for v in metrics.values()), metrics
     rate = evaluate(lambda: module.initial_policy_state(state),

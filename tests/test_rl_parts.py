@@ -146,3 +146,16 @@ def test_iris_batched_replanning_matches_one_env_at_a_time():
     assert np.all(np.asarray(new.subgoal)[[1, 3]] == 1.0)  # not due: kept
     assert not np.allclose(np.asarray(new.subgoal)[[0, 2]], 1.0)  # due: replanned
     np.testing.assert_array_equal(new.step, carry.step + 1)
+
+
+def test_every_learner_offers_the_learner_interface():
+    from gsrl_jax.rl.registry import LEARNERS, Learner, learner
+
+    assert set(LEARNERS) == {"bcq", "iql", "iris"}
+    members = [m for m in vars(Learner) if not m.startswith("_")] + ["Config"]
+    for name, module in LEARNERS.items():
+        assert learner(name) is module
+        for member in members:
+            assert callable(getattr(module, member)), (name, member)
+    with pytest.raises(ValueError, match="unknown learner 'sac'"):
+        learner("sac")

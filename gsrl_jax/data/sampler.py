@@ -66,6 +66,15 @@ class OfflineSampler:
     def __len__(self) -> int:
         return int(self._demo_of.size)
 
+    def rng_state(self) -> dict:
+        """The draw generator's state (JSON-serializable), so a resumed run draws the batches
+        the uninterrupted one would have."""
+        return self._rng.bit_generator.state
+
+    def set_rng_state(self, state: dict) -> None:
+        """Continue drawing from a state `rng_state` returned."""
+        self._rng.bit_generator.state = state
+
     def _bytes_needed(self) -> int:
         total = 0
         for name, length in zip(self.names, self.lengths):

@@ -127,7 +127,9 @@ def _target_values(state: State, vae_params, batch: Batch, key):
     return batch.rewards.astype(jnp.float32) + not_done * c.discount * value
 
 
-def _update(state: State, batch: Batch):
+def update_step(state: State, batch: Batch):
+    """One gradient step -> (state, metrics), un-jitted: callers that compile it their own way
+    (parallel.data_parallel_update) take this; `update` is it under jax.jit."""
     c = state.config
     rng, k_vae_feat, k_vae, k_target, k_critic = jax.random.split(state.rng, 5)
     _, _, vae = _nets(c, state.obs_info, state.action_dim)
@@ -159,7 +161,7 @@ def _update(state: State, batch: Batch):
     return new_state, metrics
 
 
-update = jax.jit(_update)
+update = jax.jit(update_step)  # update_step, compiled: what a single-device training loop calls
 
 
 def q_value(state: State, obs, actions) -> jax.Array:

@@ -146,7 +146,9 @@ def _value(state: State, vf_params, obs, train, key):
     return _nets(state)[2].apply({"params": vf_params["head"]}, _features(state, vf_params, obs, train, key))
 
 
-def _update(state: State, batch: Batch):
+def update_step(state: State, batch: Batch):
+    """One gradient step -> (state, metrics), un-jitted: callers that compile it their own way
+    (parallel.data_parallel_update) take this; `update` is it under jax.jit."""
     c = state.config
     rng, k_next, k_q, k_target, k_v, k_pi = jax.random.split(state.rng, 6)
     actions = batch.actions.astype(jnp.float32)
@@ -194,7 +196,7 @@ def _update(state: State, batch: Batch):
     return new_state, metrics
 
 
-update = jax.jit(_update)
+update = jax.jit(update_step)  # update_step, compiled: what a single-device training loop calls
 
 
 def q_value(state: State, obs, actions) -> jax.Array:

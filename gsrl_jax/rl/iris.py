@@ -168,7 +168,9 @@ def _at(tree, t):
     return jax.tree.map(lambda x: x[:, t], tree)
 
 
-def _update(state: State, batch: Batch):
+def update_step(state: State, batch: Batch):
+    """One gradient step -> (state, metrics), un-jitted: callers that compile it their own way
+    (parallel.data_parallel_update) take this; `update` is it under jax.jit."""
     c = state.config
     h = c.subgoal_horizon
     if batch.actions.ndim != 3 or batch.actions.shape[1] < h:
@@ -209,7 +211,7 @@ def _update(state: State, batch: Batch):
     # Value: BCQ on the first transition of every sequence, in feature space.
     first = Batch(_value_obs(z_now), batch.actions[:, 0], batch.rewards[:, 0], _value_obs(z_next),
                   batch.dones[:, 0])
-    value_state, value_metrics = bcq._update(state.value, first)
+    value_state, value_metrics = bcq.update_step(state.value, first)
 
     metrics = {f"value/{k}": v for k, v in value_metrics.items()}
     metrics.update({"planner/loss": loss_plan, "planner/recon": recon, "planner/kl": kl,
@@ -218,7 +220,7 @@ def _update(state: State, batch: Batch):
     return new, metrics
 
 
-update = jax.jit(_update)
+update = jax.jit(update_step)  # update_step, compiled: what a single-device training loop calls
 
 
 def _standardize(state: State, raw: jax.Array) -> jax.Array:
