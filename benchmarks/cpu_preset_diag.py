@@ -12,12 +12,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 import gsrl_jax  # noqa: E402,F401
 
@@ -119,8 +116,8 @@ def main():
     jax.config.update("jax_compilation_cache_dir", str(cache_dir("xla")))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
-    import pipeline
-    from presets import CPU
+    from experiments import pipeline
+    from experiments.presets import CPU
     from gsrl_jax.sim.env import EnvConfig, make_env
 
     algo = learner(args.algo)

@@ -17,7 +17,6 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import gsrl_jax  # noqa: E402,F401  (XLA flags first)
 import jax  # noqa: E402

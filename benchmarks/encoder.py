@@ -30,7 +30,6 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import gsrl_jax  # noqa: E402,F401  (XLA flags first)
 import jax  # noqa: E402
@@ -44,19 +43,10 @@ from gsrl_jax.encoder.train import (  # noqa: E402
     DEPTH_MODULES, GAUSSIAN_MODULES, TrainConfig, _split, evaluate, make_optimizer, make_step,
     save_encoder, stage1_loss, stage2_loss, train_stage1, train_stage2, with_depth_from,
 )
-from gsrl_jax.io_utils import atomic_path, atomic_write_text  # noqa: E402
+from gsrl_jax.io_utils import atomic_path  # noqa: E402
 from gsrl_jax.splat import RasterConfig  # noqa: E402
 from gsrl_jax.types import Camera, Gaussians  # noqa: E402
-
-
-def _timed(fn, *args, repeats):
-    out = fn(*args)
-    jax.block_until_ready(out)  # compile + warm-up
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        out = fn(*args)
-    jax.block_until_ready(out)
-    return (time.perf_counter() - t0) / repeats
+from harness import mean_call_seconds, write_results  # noqa: E402
 
 
 def _compiled_timing(fn, args: tuple, max_repeats: int, measure_s: float) -> dict:
@@ -206,7 +196,7 @@ def bench_speed(args) -> dict:
         step = make_step(loss_fn, opt)
         state = opt.init(trainable)
         batch = sample(rng, train.batch_size)
-        dt = _timed(lambda: step(trainable, state, frozen, batch)[2]["loss"], repeats=repeats)
+        dt = mean_call_seconds(lambda: step(trainable, state, frozen, batch)[2]["loss"], repeats=repeats)
         record("train_step", {"stage": stage, "batch": train.batch_size, "ms_per_step": 1e3 * dt})
     return results
 
@@ -256,7 +246,7 @@ def bench_knn_recall(args) -> dict:
 def _write(args, results: dict) -> None:
     out = dict(results, device=str(jax.devices()[0]), device_kind=jax.devices()[0].device_kind,
                jax=jax.__version__, argv=sys.argv[1:])
-    atomic_write_text(args.out, json.dumps(out, indent=2))
+    write_results(args.out, out)
 
 
 ABLATIONS = {  # Table IV rows: (encoder overrides, train overrides)
@@ -336,7 +326,7 @@ def bench_train(args) -> dict:
         results["ablations"][name] = {**m, "stage2_seconds": seconds, "psnr_vs_steps": curve}
         print(name, json.dumps(results["ablations"][name]), flush=True)
         if args.out:  # partial results survive a time limit
-            atomic_write_text(args.out, json.dumps(results, indent=2))
+            write_results(args.out, results)
     return results
 
 
@@ -483,7 +473,7 @@ def main():
     args = p.parse_args()
     t0 = time.time()
     if args.mode == "lpips":
-        atomic_write_text(args.out, json.dumps(lpips_from_images(args), indent=2))
+        write_results(args.out, lpips_from_images(args))
         print(f"wrote {args.out}")
         return
     args.windows = args.windows or [[4, 1], [4, 2], [6, 2]]
@@ -492,7 +482,7 @@ def main():
                 "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__,
                 "python": platform.python_version(), "wall_s": time.time() - t0,
                 "argv": sys.argv[1:], "date": time.strftime("%Y-%m-%d %H:%M:%S")})
-    atomic_write_text(args.out, json.dumps(res, indent=2))
+    write_results(args.out, res)
     print(f"wrote {args.out}")
 
 

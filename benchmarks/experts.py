@@ -22,14 +22,14 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import gsrl_jax  # noqa: E402,F401  (XLA flags before jax starts)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gsrl_jax.data.experts import EXPERT_TASKS, make_expert  # noqa: E402
-from gsrl_jax.io_utils import atomic_path, atomic_write_text  # noqa: E402
+from gsrl_jax.io_utils import atomic_path  # noqa: E402
+from harness import write_results  # noqa: E402
 
 
 def log(msg: str) -> None:
@@ -158,7 +158,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
 
     def save():
-        atomic_write_text(out, json.dumps(results, indent=2, default=str))
+        write_results(out, results, default=str)
 
     log(f"{results['device']}, jax {results['jax']}, tasks {tasks}")
     save()

@@ -24,17 +24,13 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "experiments"))
 
 import gsrl_jax  # noqa: E402,F401  (XLA flags before jax starts)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from gsrl_jax.io_utils import atomic_write_text  # noqa: E402
 from gsrl_jax.rl import common  # noqa: E402
-
-sys.path.insert(0, str(ROOT / "benchmarks"))
+from harness import first_call_and_rate, write_results  # noqa: E402
 from learners import synthetic_batch  # noqa: E402
 
 
@@ -56,18 +52,6 @@ def config_for(module, config):
     return module.Config(**{k: getattr(config, k) for k in names if hasattr(config, k)})
 
 
-def timed(fn, *args, steps: int):
-    t0 = time.perf_counter()
-    out = fn(*args)
-    jax.block_until_ready(out)
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        out = fn(*args)
-    jax.block_until_ready(out)
-    return first, steps / (time.perf_counter() - t0)
-
-
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--revisions", nargs="+", default=["WORKTREE"])
@@ -75,8 +59,8 @@ def main():
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
-    import pipeline
-    from presets import PRESETS
+    from experiments import pipeline
+    from experiments.presets import PRESETS
 
     preset = PRESETS[args.preset]
     base = pipeline.learner_config("iris", preset)
@@ -92,20 +76,20 @@ def main():
     encoder = info.encoder(base.encoder)
     params = common.init_encoder(encoder, jax.random.PRNGKey(0), info, None)
     grad = jax.jit(jax.grad(lambda p, o: jnp.sum(encoder.apply({"params": p}, o) ** 2)))
-    first, rate = timed(grad, params, batch.obs, steps=args.steps)
+    first, rate = first_call_and_rate(grad, params, batch.obs, steps=args.steps)
     rows.append({"what": "actor encoder fwd+bwd over (B, T)", "calls_per_s": rate, "first_call_s": first})
     for rev in args.revisions:
         module = load_revision(rev)
         state = module.init(jax.random.PRNGKey(0), spec, 7, config_for(module, base))
         update = module.update
         state, _ = update(state, batch)  # compile
-        first, rate = timed(lambda s, b: update(s, b)[1], state, batch, steps=args.steps)
+        first, rate = first_call_and_rate(lambda s, b: update(s, b)[1], state, batch, steps=args.steps)
         rows.append({"what": f"iris.update at {rev}", "steps_per_s": rate, "first_call_s": first})
         print(json.dumps(rows[-1]), flush=True)
     out = {"preset": args.preset, "batch": preset.batch_size, "seq": seq, "num_gaussians": preset.num_gaussians,
            "jax": jax.__version__, "device": str(jax.devices()[0]), "machine": platform.processor() or platform.machine(),
            "date": time.strftime("%Y-%m-%d"), "rows": rows}
-    atomic_write_text(args.out, json.dumps(out, indent=2))
+    write_results(args.out, out)
     print(json.dumps(out, indent=2))
 
 

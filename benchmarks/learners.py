@@ -15,26 +15,24 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import platform
 import sys
 import time
 import types
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import gsrl_jax  # noqa: E402,F401  (XLA flags before jax starts)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gsrl_jax.io_utils import atomic_write_text  # noqa: E402
 from gsrl_jax.nets.obs_encoder import EncoderConfig  # noqa: E402
 from gsrl_jax.rl import bcq, iql, iris  # noqa: E402
 from gsrl_jax.rl.registry import LEARNERS  # noqa: E402
 from gsrl_jax.rl.vae import VAEConfig  # noqa: E402
 from gsrl_jax.types import Batch  # noqa: E402
+from harness import write_results  # noqa: E402
 
 ALGOS = LEARNERS
 MODALITIES = ("image", "points", "voxels", "gaussians", "low_dim")
@@ -237,11 +235,6 @@ def _time_robomimic(torch, obs_utils, algo_factory, config_factory, algo, modali
             "steps_per_s": steps / elapsed, "device": str(device), "torch": torch.__version__}
 
 
-def _write(out: Path | None, results: dict) -> None:
-    if out is not None:
-        atomic_write_text(out, json.dumps(results, indent=2))
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny sizes on CPU (proves the script runs)")
@@ -273,7 +266,7 @@ def main(argv=None) -> int:
             results["ours"].append(r)
             print(f"ours      {algo:4s} {modality:9s} batch {r['batch']:3d}: {r['steps_per_s']:8.2f} steps/s "
                   f"(first step {r['first_step_s']:.1f} s)", flush=True)
-            _write(args.out, results)
+            write_results(args.out, results)
             if args.no_torch or algo not in ("bcq", "iql") or modality not in ("image", "low_dim"):
                 continue
             t = time_robomimic(algo, modality, args.quick, steps, cfgs[algo])
@@ -285,7 +278,7 @@ def main(argv=None) -> int:
             results["ratio"].append({"algo": algo, "modality": modality, "ours_over_robomimic": ratio})
             print(f"robomimic {algo:4s} {modality:9s} batch {t['batch']:3d}: {t['steps_per_s']:8.2f} "
                   f"steps/s -> ours / robomimic = {ratio:.2f}x", flush=True)
-            _write(args.out, results)
+            write_results(args.out, results)
     if args.out is not None:
         print(f"wrote {args.out}")
     return 0

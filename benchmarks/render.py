@@ -21,11 +21,9 @@ import json
 import os
 import pickle
 import platform
-import sys
 import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import gsrl_jax  # noqa: E402,F401  (sets XLA flags before jax starts)
 import jax  # noqa: E402

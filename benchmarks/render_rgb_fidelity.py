@@ -31,7 +31,6 @@ import sys
 import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import gsrl_jax  # noqa: E402,F401  (sets XLA flags before jax starts)
 import jax  # noqa: E402
@@ -39,7 +38,7 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gsrl_jax.io_utils import atomic_write_text  # noqa: E402
+from harness import write_results  # noqa: E402
 from gsrl_jax.sim.build import make_robosuite_env  # noqa: E402
 from gsrl_jax.sim.specs import TASK_SPECS  # noqa: E402
 from gsrl_jax.sim.random_states import random_states  # noqa: E402
@@ -198,7 +197,7 @@ def main(argv=None):
         out["rows"] = old.get("rows", []) + rows
         if "speed" in old:
             out["speed"] = old["speed"] + out.get("speed", [])
-    atomic_write_text(args.out, json.dumps(out, indent=1))
+    write_results(args.out, out, indent=1)
     print(f"wrote {args.out}")
 
 

@@ -28,9 +28,7 @@ import json
 import platform
 import time
 from pathlib import Path
-import sys
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import gsrl_jax  # noqa: E402,F401  (XLA flags before jax starts)
 

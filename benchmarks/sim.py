@@ -34,13 +34,10 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import os
 import platform
-import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import gsrl_jax  # noqa: E402,F401  (sets XLA flags before jax starts a backend)
 import jax  # noqa: E402
@@ -49,26 +46,15 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
-from gsrl_jax.io_utils import atomic_write_text  # noqa: E402
 from gsrl_jax.sim import build  # noqa: E402
 from gsrl_jax.sim.env import EnvConfig, make_env, step1, step2  # noqa: E402
 from gsrl_jax.sim.specs import TASKS  # noqa: E402
+from harness import timed_call, write_results  # noqa: E402
 
 # The object whose divergence is reported, per task (robosuite observation key).
 OBJECT_KEY = {"lift": "cube_pos", "can": "Can_pos", "square": "SquareNut_pos", "transport": "payload_pos"}
 # Transport's script moves the lid and the trash, not the hammer: report those too (the max).
 EXTRA_OBJECT_KEYS = {"transport": ("lid_handle_pos", "trash_pos")}
-
-
-def _write(out, results):
-    if out:
-        atomic_write_text(out, json.dumps(results, indent=1))
-
-
-def _timed(fn, *args):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    return out, time.perf_counter() - t0
 
 
 # ----------------------------------------------------------------------------- speed
@@ -88,8 +74,8 @@ def bench_env(env, batch: int, steps: int, seed: int = 0) -> dict:
     t0 = time.perf_counter()
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
-    (final, _), _ = _timed(compiled, states, actions)  # warm-up run
-    (final, _), run_s = _timed(compiled, states, actions)
+    (final, _), _ = timed_call(compiled, states, actions)  # warm-up run
+    (final, _), run_s = timed_call(compiled, states, actions)
     return {
         "batch": batch,
         "steps": steps,
@@ -151,8 +137,8 @@ def bench_physics(env, batch: int, steps: int, variant: str | None = None) -> di
     t0 = time.perf_counter()
     compiled = rollout.lower(data).compile()
     compile_s = time.perf_counter() - t0
-    _timed(compiled, data)
-    _, run_s = _timed(compiled, data)
+    timed_call(compiled, data)
+    _, run_s = timed_call(compiled, data)
     return {"batch": batch, "steps": steps, "variant": variant or "full", "compile_s": compile_s, "run_s": run_s,
             "env_steps_per_s": batch * steps / run_s}
 
@@ -435,16 +421,16 @@ def main(argv=None):
         if args.replay:
             if cone is None:
                 entry["replay"] = replay_in_port(task, record_robosuite_demos(task, args.replay))
-                _write(args.out, results)
+                write_results(args.out, results, indent=1)
             continue
         if args.rest:
             entry["rest"] = rest_drift(task, args.rest, batches[0], cone)
-            _write(args.out, results)
+            write_results(args.out, results, indent=1)
             continue
         if args.crosscheck:
             entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes, iterations=args.iterations, cone=cone)
             entry["crosscheck"]["solver_iterations"] = args.iterations or build.SOLVER_ITERATIONS
-            _write(args.out, results)
+            write_results(args.out, results, indent=1)
             continue
         env = make_env(task, EnvConfig(cone=cone, solver_iterations=args.iterations, ls_iterations=args.iterations))
         entry["cone"] = _cone_name(env.mj_model)
@@ -455,20 +441,20 @@ def main(argv=None):
         if args.robosuite_steps > 0 and cone is None:  # 0 skips robosuite's side
             entry["robosuite_cpu"] = bench_robosuite(task, args.robosuite_steps)
             print(f"  robosuite: {entry['robosuite_cpu']}", flush=True)
-        _write(args.out, results)
+        write_results(args.out, results, indent=1)
         for b in batches:
             r = bench_env(env, b, args.steps)
             entry.setdefault("env", []).append(r)
             print(f"  env B={b}: {r['env_steps_per_s']:.1f} env-steps/s (compile {r['compile_s']:.1f} s)", flush=True)
-            _write(args.out, results)
+            write_results(args.out, results, indent=1)
             if str(b) in args.physics_batch_sizes.split(","):
                 for variant in [None] + variants:
                     r = bench_physics(env, b, args.steps, variant)
                     entry.setdefault("physics", []).append(r)
                     print(f"  physics[{r['variant']}] B={b}: {r['env_steps_per_s']:.1f} env-steps/s "
                           f"(compile {r['compile_s']:.1f} s)", flush=True)
-                    _write(args.out, results)
-    _write(args.out, results)
+                    write_results(args.out, results, indent=1)
+    write_results(args.out, results, indent=1)
     return results
 
 

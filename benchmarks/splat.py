@@ -20,7 +20,6 @@ import json
 import os
 import platform
 import statistics
-import sys
 import time
 
 REPO = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
@@ -29,7 +28,6 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # gsplat JIT-builds its CUDA extension into torch's extension dir: keep it in the repo's
 # ignored cache/ so a second call on the same (warm) machine reuses the build.
 os.environ.setdefault("TORCH_EXTENSIONS_DIR", os.path.join(REPO, "cache", "torch_extensions"))
-sys.path.insert(0, REPO)
 
 import gsrl_jax  # noqa: E402,F401  (sets XLA flags before jax starts a backend)
 import jax  # noqa: E402
@@ -37,11 +35,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gsrl_jax.camera import intrinsics_from_fovy, look_at  # noqa: E402
-from gsrl_jax.io_utils import atomic_path  # noqa: E402
 from gsrl_jax.splat import RasterConfig, render  # noqa: E402
 from gsrl_jax.splat.project import project_gaussians  # noqa: E402
 from gsrl_jax.splat.tiles import bin_gaussians, tile_grid  # noqa: E402
 from gsrl_jax.types import Camera, Gaussians  # noqa: E402
+from harness import write_results  # noqa: E402
 
 BACKGROUND = np.array([0.1, 0.2, 0.3], np.float32)
 
@@ -371,9 +369,7 @@ def main(argv=None):
     def save():
         if a.out:
             os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-            with atomic_path(a.out) as tmp:
-                with open(tmp, "w") as f:
-                    json.dump(report, f, indent=1)
+            write_results(a.out, report, indent=1)
 
     grid = [(b, n, size) for size in sizes for n in nums for b in batches]
     if all_at in grid:  # the headline configuration first, in case the time budget runs out

@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from gsrl_jax.io_utils import atomic_write_text
+from harness import write_results
 from gsrl_jax.sim import build
 from gsrl_jax.sim import env as envmod
 from gsrl_jax.sim.specs import TASK_SPECS
@@ -140,7 +140,7 @@ def main() -> None:
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
     result = cost(args.envs, args.repeats) if args.mode == "cost" else contacts(args.episodes, args.seed)
-    atomic_write_text(args.out, json.dumps(result, indent=1))
+    write_results(args.out, result, indent=1)
 
 
 if __name__ == "__main__":

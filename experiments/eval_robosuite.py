@@ -20,8 +20,6 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import gsrl_jax  # noqa: E402,F401  (sets XLA flags before jax starts)
 
@@ -104,8 +102,8 @@ def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None
     from gsrl_jax.data.robomimic_io import camera_keys
     from gsrl_jax.sim.env import EnvConfig, make_env
 
-    import pipeline
-    from presets import Preset
+    from experiments import pipeline
+    from experiments.presets import Preset
 
     try:
         # runs from before the field existed resampled the cropped Gaussians
@@ -163,7 +161,7 @@ def evaluate_run(run_dir: Path, rollouts: int | None = None, workers: int = 2, c
     from gsrl_jax import robosuite_eval as rse
     from gsrl_jax.io_utils import atomic_write_text
 
-    import pipeline
+    from experiments import pipeline
 
     run_dir = Path(run_dir)
     results = read_run(run_dir)

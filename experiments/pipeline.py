@@ -56,7 +56,7 @@ from gsrl_jax.rl.registry import learner
 from gsrl_jax.sim.specs import TASK_SPECS
 from gsrl_jax.types import Batch
 
-from presets import PRESETS, Preset
+from experiments.presets import PRESETS, Preset
 
 
 

@@ -10,13 +10,10 @@ Each stage caches its product under --out and resumes from it.
 from __future__ import annotations
 
 import argparse
-import importlib
 import importlib.util
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import gsrl_jax  # noqa: E402  (sets XLA flags before jax starts)
 
@@ -34,7 +31,7 @@ STAGE_MODULES = (
     ("encoder (generalizable Gaussian encoder)", "gsrl_jax.encoder.train"),
     ("learner (offline RL)", "gsrl_jax.rl.bcq"),
     ("evaluate (batched rollouts)", "gsrl_jax.evaluate"),
-    ("pipeline (stage runner)", "pipeline"),
+    ("pipeline (stage runner)", "experiments.pipeline"),
 )
 
 
@@ -157,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     if problem:
         print(f"run.py: error: {problem}", file=sys.stderr)
         return 2
-    from presets import PRESETS as PRESET_TABLE, apply_overrides
+    from experiments.presets import PRESETS as PRESET_TABLE, apply_overrides
 
     try:
         args.preset_obj = apply_overrides(PRESET_TABLE[args.preset], args.overrides)
@@ -187,10 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
         jax.config.update("jax_compilation_cache_dir", str(cache_dir("xla")))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-    pipeline = importlib.import_module("pipeline")
+    from experiments import eval_robosuite, pipeline
     from gsrl_jax.data.robomimic_io import DatasetError
 
-    eval_robosuite = importlib.import_module("eval_robosuite")
     try:
         rc = pipeline.run(args)
         if rc == 0 and args.backend == "robosuite":  # the robosuite backend scores the final checkpoint

@@ -18,9 +18,8 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
 
-from run import ALGOS, MODALITIES, PRESETS, TASKS  # noqa: E402
+from experiments.run import ALGOS, MODALITIES, PRESETS, TASKS
 
 
 def commands(args, extra: list[str]) -> list[list[str]]:

@@ -18,9 +18,8 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import paper_numbers as paper  # noqa: E402
+from experiments import paper_numbers as paper
 
 REQUIRED_KEYS = ("task", "algo", "modality", "seed", "best_success_rate")
 

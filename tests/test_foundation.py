@@ -107,8 +107,7 @@ def test_cli_help_names_every_choice():
 
 
 def test_cli_names_the_missing_stage(monkeypatch, capsys):
-    sys.path.insert(0, str(ROOT / "experiments"))
-    import run
+    from experiments import run
 
     monkeypatch.setattr(run, "STAGE_MODULES", (("sim (MJX task)", "gsrl_jax.no_such_stage"),))
     assert run.main(["--task", "lift", "--algo", "iris"]) == 3

@@ -7,7 +7,6 @@ No physics or encoder is compiled here: the datasets are tiny hand-written robom
 import argparse
 import dataclasses
 import shutil
-import sys
 from pathlib import Path
 
 import h5py
@@ -15,10 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-
-import pipeline  # noqa: E402
-from presets import CPU  # noqa: E402
+from experiments import pipeline
+from experiments.presets import CPU
 
 from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, camera_keys  # noqa: E402
 from gsrl_jax.types import Gaussians  # noqa: E402
@@ -176,7 +173,7 @@ def test_encoder_hand_flags_follow_the_task_cameras():
 def test_cpu_preset_learner_rates_and_planner_kl():
     """The cpu preset raises every learner rate to its floor (nested configs too) and sets
     IRIS's subgoal-cVAE KL; the gpu preset keeps the algorithms' own (paper) configs."""
-    from presets import GPU
+    from experiments.presets import GPU
 
     from gsrl_jax.rl import bcq, iql, iris
 
@@ -230,7 +227,7 @@ def test_image_crop_follows_the_preset_image_size(preset_name):
     images by that ratio. A fixed 76 made `--modality image` fail at the cpu preset's 32 px."""
     import jax
 
-    from presets import PRESETS
+    from experiments.presets import PRESETS
 
     preset = PRESETS[preset_name]
     expected = {"gpu": 76, "cpu": 29, "tiny": 14}[preset_name]
@@ -253,7 +250,7 @@ def test_voxel_grid_follows_the_preset(preset_name):
     preset: the paper's 64). At 64^3 the cpu preset's IRIS took 43 s per step on 2 cores."""
     import jax
 
-    from presets import GPU, PRESETS
+    from experiments.presets import GPU, PRESETS
 
     from gsrl_jax.data import modalities
     from gsrl_jax.nets.obs_encoder import PROPRIO_SHAPES

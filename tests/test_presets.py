@@ -1,14 +1,10 @@
 """Preset values are checked before any work starts, each bad one named."""
 
 import dataclasses
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-
-from presets import PRESETS, apply_overrides, check  # noqa: E402
+from experiments.presets import PRESETS, apply_overrides, check
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))

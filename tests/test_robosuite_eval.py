@@ -10,8 +10,6 @@
 """
 
 import json
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -25,7 +23,6 @@ from gsrl_jax.data.observe import make_observer
 from gsrl_jax.data.robomimic_io import camera_keys
 from gsrl_jax.sim.env import EnvConfig, make_env
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 SIZE = 32  # the cpu preset's camera size
 HORIZON = 120  # the cpu preset's evaluation horizon; the Lift expert succeeds in ~40-100 steps
@@ -228,7 +225,7 @@ def test_agreement_counts_and_rejects_mismatched_lengths():
 
 # ------------------------------------------------------------------------------------ run folders
 def _main(argv, capsys):
-    import eval_robosuite
+    from experiments import eval_robosuite
 
     rc = eval_robosuite.main(argv)
     return rc, capsys.readouterr().err
@@ -250,7 +247,7 @@ def test_bad_run_folders_get_clear_errors(tmp_path, capsys):
 
 
 def test_checkpoint_choice_names_the_kept_steps(tmp_path):
-    import eval_robosuite
+    from experiments import eval_robosuite
 
     ckpt = tmp_path / "ckpt"
     with pytest.raises(eval_robosuite.RunFolderError, match="no learner checkpoint"):

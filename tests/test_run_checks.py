@@ -16,11 +16,10 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
 
-import pipeline  # noqa: E402
-import run as run_py  # noqa: E402
-from presets import TINY  # noqa: E402
+from experiments import pipeline
+from experiments import run as run_py
+from experiments.presets import TINY
 
 from gsrl_jax.data import robomimic_io  # noqa: E402
 from gsrl_jax.data.robomimic_io import DatasetWriter  # noqa: E402

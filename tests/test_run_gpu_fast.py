@@ -16,9 +16,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
 
-from presets import GPU_FAST  # noqa: E402
+from experiments.presets import GPU_FAST
 
 TINY_SIZES = ["num_demos=2", "demo_batch_size=2", "demo_horizon=120", "image_size=16", "multiview_states=4",
               "multiview_arc_views=2", "encoder_image_size=16", "encoder_depth_steps=2", "encoder_render_steps=2",

@@ -18,17 +18,15 @@ import os
 import shutil
 import stat
 import struct
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
 
-import pipeline  # noqa: E402
-import run as run_py  # noqa: E402
+from experiments import pipeline
+from experiments import run as run_py
 
 ARGS = ["--task", "lift", "--algo", "bcq", "--modality", "points", "--preset", "tiny"]
 WORKDIR = "lift_bcq_points_seed0_tiny"
