@@ -36,8 +36,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gsrl_jax.encoder import EncoderConfig, EncoderParams, encode, init_params  # noqa: E402
-from gsrl_jax.encoder.multiview import MultiViewData, load_multiview  # noqa: E402
+from gsrl_jax.encoder import GaussianEncoderConfig, EncoderParams, encode, init_params  # noqa: E402
+from gsrl_jax.encoder.training_views import MultiViewData, load_multiview  # noqa: E402
 from gsrl_jax.encoder.synthetic import make_multiview  # noqa: E402
 from gsrl_jax.encoder.train import (  # noqa: E402
     DEPTH_MODULES, GAUSSIAN_MODULES, TrainConfig, _split, evaluate, make_optimizer, make_step,
@@ -85,7 +85,7 @@ def _scene_points(data: MultiViewData, batch: int, size: int, n: int):
     return pts[:, stratified_indices(pts.shape[1], n)], cams
 
 
-# (name, EncoderConfig overrides): the paper's encoder with each KNN method, and "w/o refine".
+# (name, GaussianEncoderConfig overrides): the paper's encoder with each KNN method, and "w/o refine".
 # Fast ones first, so a time limit cuts the known-slow reference rather than the new methods.
 # (argmin's chunking is compared in the KNN micro-benchmark only, to keep the run short.)
 SPEED_CONFIGS = (
@@ -135,7 +135,7 @@ def bench_speed(args) -> dict:
         print(json.dumps(row), flush=True)
         _write(args, results)  # partial results survive a time limit
 
-    base = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n)
+    base = GaussianEncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n)
     # 1. KNN alone (N Gaussians, K neighbours) on realistic centres, every method; recall vs exact.
     grid, stride = gaussian_grid(2, size, size, n)
     knn_fns = _knn_functions(base.knn_k, base.knn_window, grid, stride)
@@ -181,7 +181,7 @@ def bench_speed(args) -> dict:
         results["skipped"].append({"train_step": "skipped" if args.skip_train_step else "time budget"})
         return results
     # 3. Training step times (both stages) at the training batch size, the default KNN.
-    cfg = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n)
+    cfg = GaussianEncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n)
     params = init_params(jax.random.PRNGKey(0), cfg)
     train = TrainConfig(batch_size=2 if args.quick else args.batch_size)
     rng = np.random.default_rng(0)
@@ -261,7 +261,7 @@ def generate_multiview(args) -> Path:
     """Expert demos of `args.task` in the MJX port, then multi-view renders of their states
     (the same path as experiments/run.py), cached in the workdir."""
     from gsrl_jax.data.generate import GenerateConfig, generate
-    from gsrl_jax.data.multiview import MultiviewConfig, build_multiview
+    from gsrl_jax.data.multiview_dataset import MultiviewConfig, build_multiview
 
     root = Path(args.workdir) / "data"
     dataset = root / f"{args.task}_{args.demos}demos_{args.size}px.hdf5"
@@ -290,7 +290,7 @@ def bench_train(args) -> dict:
     train_data, heldout = data.split(args.holdout)
     h, w = data.image_size
     lo, hi = data.depth_range()
-    base_cfg = EncoderConfig(height=h, width=w, depth_min=lo, depth_max=hi, num_gaussians=n)
+    base_cfg = GaussianEncoderConfig(height=h, width=w, depth_min=lo, depth_max=hi, num_gaussians=n)
     train = TrainConfig(
         stage1_steps=s1, stage2_steps=s2, batch_size=2 if args.quick else args.batch_size,
         eval_every=every, eval_items=8 if args.quick else args.eval_items,
@@ -355,7 +355,7 @@ def bench_oracle(args) -> dict:
     the whole target, it reports the share of target pixels the sources see at all
     (`visible_from_sources`), the PSNR over those pixels only, and the PSNR of source 0
     re-rendered from these splats (what the rasterizer itself keeps of an image)."""
-    from gsrl_jax.data.multiview import visible_from_sources
+    from gsrl_jax.data.multiview_dataset import visible_from_sources
     from gsrl_jax.encoder import metrics
     from gsrl_jax.splat import render
 

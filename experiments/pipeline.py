@@ -278,9 +278,9 @@ def encoder_dir(args, preset: Preset, dataset: Path, size: int) -> Path:
 
 def ensure_encoder(args, preset: Preset, dataset: Path, size: int):
     """Train (or load) the task's Gaussian encoder on multi-view renders of the dataset's states."""
-    from gsrl_jax.data.multiview import MultiviewConfig, build_multiview
-    from gsrl_jax.encoder.model import EncoderConfig
-    from gsrl_jax.encoder.multiview import MultiViewData, load_multiview
+    from gsrl_jax.data.multiview_dataset import MultiviewConfig, build_multiview
+    from gsrl_jax.encoder.model import GaussianEncoderConfig
+    from gsrl_jax.encoder.training_views import MultiViewData, load_multiview
     from gsrl_jax.encoder.train import TrainConfig, train_encoder
     from gsrl_jax.splat.config import RasterConfig
 
@@ -293,7 +293,7 @@ def ensure_encoder(args, preset: Preset, dataset: Path, size: int):
     data = MultiViewData.from_dict(load_multiview(mv_path))
     train_data, heldout = data.split(0.1)
     lo, hi = data.depth_range()
-    config = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi,
+    config = GaussianEncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi,
                            num_gaussians=preset.num_gaussians)
     train = TrainConfig(stage1_steps=preset.encoder_depth_steps, stage2_steps=preset.encoder_render_steps,
                         seed=args.seed, real_depth=preset.real_depth, eval_every=max(preset.encoder_render_steps // 4, 1),

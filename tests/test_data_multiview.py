@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from gsrl_jax.camera import look_at
-from gsrl_jax.data.multiview import load_multiview, nearest_source_views, save_multiview
+from gsrl_jax.data.multiview_dataset import load_multiview, nearest_source_views, save_multiview
 
 
 def ring_extrinsics(angles_deg, radius=1.0):
@@ -59,7 +59,7 @@ def _fronto_camera(x_shift, size):
 
 
 def test_visible_from_sources_frustum_and_occlusion():
-    from gsrl_jax.data.multiview import visible_from_sources
+    from gsrl_jax.data.multiview_dataset import visible_from_sources
 
     size, z = 16, 2.0
     plane = np.full((size, size), z, np.float32)

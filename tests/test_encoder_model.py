@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsrl_jax.encoder import EncoderConfig, encode, encode_with_aux, init_params
-from gsrl_jax.encoder.multiview import MultiViewData
+from gsrl_jax.encoder import GaussianEncoderConfig, encode, encode_with_aux, init_params
+from gsrl_jax.encoder.training_views import MultiViewData
 from gsrl_jax.encoder.synthetic import make_multiview
 from gsrl_jax.types import Camera
 
@@ -22,7 +22,7 @@ def data():
 @pytest.fixture(scope="module")
 def params(data):
     lo, hi = data.depth_range()
-    cfg = EncoderConfig(height=H, width=W, depth_min=lo, depth_max=hi, num_gaussians=1024)
+    cfg = GaussianEncoderConfig(height=H, width=W, depth_min=lo, depth_max=hi, num_gaussians=1024)
     return init_params(jax.random.PRNGKey(0), cfg)
 
 
@@ -227,9 +227,9 @@ def test_knn_methods_inside_user_jit_vmap_grad(params, data):
     assert program(with_method("auto")) == program(with_method("pixel_window_exact")) != program(with_method("top_k"))
     assert program(with_n("auto", 1000)) == program(with_n("top_k", 1000))
     with pytest.raises(ValueError, match="knn_method"):
-        EncoderConfig(knn_method="faiss")
+        GaussianEncoderConfig(knn_method="faiss")
     with pytest.raises(ValueError, match="knn_window"):
-        EncoderConfig(knn_window=(1, 1))
+        GaussianEncoderConfig(knn_window=(1, 1))
 
 
 def test_training_warns_when_tiles_overflow():

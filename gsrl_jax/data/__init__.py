@@ -1,4 +1,4 @@
 """Demonstrations and observations: robomimic hdf5 I/O (`robomimic_io`), scripted experts
 (`experts`), batched generation in the MJX port (`generate`), multi-view encoder data
-(`multiview`), the four observation modalities (`modalities`) and the offline-RL sampler
+(`multiview_dataset`), the four observation modalities (`modalities`) and the offline-RL sampler
 (`sampler`)."""

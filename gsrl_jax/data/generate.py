@@ -387,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     stats = generate(config, args.out)
     print(json.dumps(stats, indent=2))
     if args.multiview:
-        from gsrl_jax.data.multiview import MultiviewConfig, build_multiview
+        from gsrl_jax.data.multiview_dataset import MultiviewConfig, build_multiview
 
         mv_out = Path(args.out).with_name(Path(args.out).stem + "_multiview.hdf5")
         mv = build_multiview(args.out, mv_out, MultiviewConfig(

@@ -1,7 +1,7 @@
 """The generalizable Gaussian encoder: images + cameras -> 3D Gaussians (paper Sec. IV)."""
 
 from gsrl_jax.encoder.model import (
-    EncoderConfig,
+    GaussianEncoderConfig,
     EncoderParams,
     GaussianEncoder,
     encode,
@@ -11,7 +11,7 @@ from gsrl_jax.encoder.model import (
 )
 
 __all__ = [
-    "EncoderConfig",
+    "GaussianEncoderConfig",
     "EncoderParams",
     "GaussianEncoder",
     "encode",

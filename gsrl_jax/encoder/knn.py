@@ -26,7 +26,7 @@ import numpy as np
 from gsrl_jax.camera import project, world_to_camera
 from gsrl_jax.types import Camera
 
-# EncoderConfig.knn_method / GaussianRefiner.method (their meanings: encoder/model.py)
+# GaussianEncoderConfig.knn_method / GaussianRefiner.method (their meanings: encoder/model.py)
 KNN_METHODS = ("auto", "top_k", "argmin", "pixel_window", "pixel_window_exact")
 _NO_INDEX = np.iinfo(np.int32).max  # sorts after every real index
 

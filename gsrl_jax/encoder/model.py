@@ -36,7 +36,7 @@ GAUSSIAN_MODULES = ("regressor", "refiner")  # stage 2 trains these, depth froze
 
 
 @dataclasses.dataclass(frozen=True)
-class EncoderConfig:
+class GaussianEncoderConfig:
     """Architecture switches and sizes. Depth range comes from the training data."""
 
     height: int = 128  # the issue's observation size
@@ -98,11 +98,11 @@ class EncoderParams:
     """Network variables plus their (static) configuration."""
 
     variables: dict
-    config: EncoderConfig = struct.field(pytree_node=False)
+    config: GaussianEncoderConfig = struct.field(pytree_node=False)
 
 
 class GaussianEncoderNet(nn.Module):
-    config: EncoderConfig
+    config: GaussianEncoderConfig
 
     def setup(self):
         c = self.config
@@ -262,7 +262,7 @@ def _as_float_images(images: jax.Array) -> jax.Array:
     return images
 
 
-def _check(images, cameras: Camera, config: EncoderConfig, is_hand):
+def _check(images, cameras: Camera, config: GaussianEncoderConfig, is_hand):
     if images.ndim != 4 or images.shape[-1] != 3:
         raise ValueError(f"images must be (V, H, W, 3), got shape {images.shape}")
     v, h, w, _ = images.shape
@@ -304,7 +304,7 @@ def encode(
     return encode_with_aux(params, images, cameras, is_hand, depths)[0]
 
 
-def _dummy_inputs(config: EncoderConfig):
+def _dummy_inputs(config: GaussianEncoderConfig):
     from gsrl_jax.camera import intrinsics_from_fovy, look_at
 
     h, w = config.height, config.width
@@ -318,7 +318,7 @@ def _dummy_inputs(config: EncoderConfig):
     return jnp.zeros((2, h, w, 3)), cams
 
 
-def variables_shape(config: EncoderConfig):
+def variables_shape(config: GaussianEncoderConfig):
     """The parameter tree's shapes and dtypes (no compute): a restore template."""
     images, cams = _dummy_inputs(config)
     net = GaussianEncoderNet(config)
@@ -327,7 +327,7 @@ def variables_shape(config: EncoderConfig):
     )
 
 
-def init_params(key: jax.Array, config: EncoderConfig = EncoderConfig()) -> EncoderParams:
+def init_params(key: jax.Array, config: GaussianEncoderConfig = GaussianEncoderConfig()) -> EncoderParams:
     """Fresh parameters for every submodule, shapes from `config.height` x `config.width`."""
     images, cams = _dummy_inputs(config)
     # Threefry-keyed init compiles ~10x slower on the CPU than XLA's RngBitGenerator ("rbg"),
@@ -357,7 +357,7 @@ def subsample(gaussians: Gaussians, n: int, key: jax.Array) -> Gaussians:
 class GaussianEncoder:
     """Convenience holder: `GaussianEncoder(config).init(key)`, `.encode(params, images, cameras)`."""
 
-    def __init__(self, config: EncoderConfig = EncoderConfig()):
+    def __init__(self, config: GaussianEncoderConfig = GaussianEncoderConfig()):
         self.config = config
 
     def init(self, key: jax.Array) -> EncoderParams:

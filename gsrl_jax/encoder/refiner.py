@@ -127,7 +127,7 @@ class GaussianRefiner(nn.Module):
     chunk: int = 1024
     block: int | None = None  # smallest_k_indices' block (None: one top-k per query)
     node_features: int = 128  # paper: 128-d node features
-    # EncoderConfig.knn_method. The window methods need `candidates` (the pixel layout); called
+    # GaussianEncoderConfig.knn_method. The window methods need `candidates` (the pixel layout); called
     # without them (init on every pixel, or "auto" where the Gaussians form no pixel grid) they
     # fall back to the exact "top_k".
     method: str = "auto"

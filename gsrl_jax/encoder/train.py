@@ -31,10 +31,10 @@ from tqdm.auto import tqdm
 from gsrl_jax.encoder import metrics
 from gsrl_jax.encoder.depth import depth_from_logit
 from gsrl_jax.encoder.model import (
-    DEPTH_MODULES, GAUSSIAN_MODULES, EncoderConfig, EncoderParams, GaussianEncoderNet, init_params,
+    DEPTH_MODULES, GAUSSIAN_MODULES, GaussianEncoderConfig, EncoderParams, GaussianEncoderNet, init_params,
     variables_shape,
 )
-from gsrl_jax.encoder.multiview import MultiViewData
+from gsrl_jax.encoder.training_views import MultiViewData
 from gsrl_jax.io_utils import atomic_path, atomic_write_text
 from gsrl_jax.splat import RasterConfig, render
 from gsrl_jax.types import Camera
@@ -91,7 +91,7 @@ def _images(x):
     return x.astype(jnp.float32) / 255.0
 
 
-def stage1_loss(trainable, frozen, batch, config: EncoderConfig):
+def stage1_loss(trainable, frozen, batch, config: GaussianEncoderConfig):
     """L1 depth loss for stereo (both views of the pair), global mono and hand mono."""
     net = GaussianEncoderNet(config)
     h, w = batch["pair_rgb"].shape[-3:-1]
@@ -124,7 +124,7 @@ def stage1_loss(trainable, frozen, batch, config: EncoderConfig):
     return sum(losses.values()), (losses, depth)
 
 
-def render_target(variables, item, config: EncoderConfig, train: TrainConfig, mono_only: bool = False):
+def render_target(variables, item, config: GaussianEncoderConfig, train: TrainConfig, mono_only: bool = False):
     """Encode the two source views and render the target view: (RenderOutput, aux)."""
     net = GaussianEncoderNet(config)
     h, w = item["src_rgb"].shape[-3:-1]
@@ -136,7 +136,7 @@ def render_target(variables, item, config: EncoderConfig, train: TrainConfig, mo
     return out, aux
 
 
-def stage2_loss(trainable, frozen, batch, config: EncoderConfig, train: TrainConfig, mono_only: bool = False):
+def stage2_loss(trainable, frozen, batch, config: GaussianEncoderConfig, train: TrainConfig, mono_only: bool = False):
     """L_total = L_r + lambda L_recon, with L_r the mean squared error of the rendered target."""
 
     def per_sample(item):
@@ -273,7 +273,7 @@ def _run_stage(name, steps, trainable, frozen, loss_fns, data, sample, train, wo
 
 
 def train_stage1(
-    data: MultiViewData, config: EncoderConfig, train: TrainConfig, workdir: str | Path,
+    data: MultiViewData, config: GaussianEncoderConfig, train: TrainConfig, workdir: str | Path,
     params: EncoderParams | None = None,
 ) -> EncoderParams:
     """Stage 1: depth nets with L1 to the GT depth. Returns the full parameter set."""
@@ -337,7 +337,7 @@ def train_stage2(
 
 
 @functools.lru_cache(maxsize=8)
-def _eval_fn(config: EncoderConfig, train: TrainConfig):
+def _eval_fn(config: GaussianEncoderConfig, train: TrainConfig):
     def one(variables, item):
         out, aux = render_target(variables, item, config, train)
         tgt = _images(item["tgt_rgb"])
@@ -408,14 +408,14 @@ def load_encoder(path: str | Path) -> EncoderParams:
     path = Path(path).absolute()
     if not (path / "config.json").exists():
         raise FileNotFoundError(f"{path} is not an encoder checkpoint (no config.json)")
-    config = EncoderConfig(**json.loads((path / "config.json").read_text()))
+    config = GaussianEncoderConfig(**json.loads((path / "config.json").read_text()))
     template = variables_shape(config)
     variables = ocp.StandardCheckpointer().restore(path / "variables", template)
     return EncoderParams(variables=variables, config=config)
 
 
 def train_encoder(
-    data: MultiViewData, config: EncoderConfig, train: TrainConfig, workdir: str | Path,
+    data: MultiViewData, config: GaussianEncoderConfig, train: TrainConfig, workdir: str | Path,
     heldout: MultiViewData | None = None,
 ) -> tuple[EncoderParams, list]:
     """Both stages, resumable; writes the final encoder to `<workdir>/encoder`."""
