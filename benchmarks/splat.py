@@ -6,6 +6,11 @@ device's peak), the time ratio ours/gsplat and the max abs image difference agai
 
     python benchmarks/splat.py --quick --out /tmp/splat_quick.json          # CPU smoke test
     python benchmarks/splat.py --out results/bench_splat.json               # GPU, full grid
+    python benchmarks/splat.py --quick --no-gsplat --variants "" \
+        "kernel=pallas,pallas_interpret=true"                 # CPU smoke test of the kernels
+
+Variants are RasterConfig fields: `kernel=pallas` / `kernel=xla` pick the compositing kernel
+(the default "auto" is pallas on the GPU), `pallas_num_warps=8` the Triton warps per tile.
 
 gsplat (PyPI `gsplat`, CUDA via torch; it JIT-compiles its kernels on first use) is imported
 lazily; without it (or without CUDA) the gsplat columns are skipped with a message.
@@ -39,6 +44,7 @@ import numpy as np  # noqa: E402
 from gsrl_jax.camera import intrinsics_from_fovy, look_at  # noqa: E402
 from gsrl_jax.io_utils import atomic_path  # noqa: E402
 from gsrl_jax.splat import RasterConfig, render  # noqa: E402
+from gsrl_jax.splat.composite import resolve_kernel  # noqa: E402
 from gsrl_jax.splat.project import project_gaussians  # noqa: E402
 from gsrl_jax.splat.tiles import bin_gaussians, tile_grid  # noqa: E402
 from gsrl_jax.types import Camera, Gaussians  # noqa: E402
@@ -167,6 +173,7 @@ def bench_ours(batch, size: int, cfg: RasterConfig, warmup: int, repeats: int):
     fwd_bwd = fwd_bwd.lower(g, cam.world_to_cam).compile()
     out = jax.block_until_ready(fwd(g, cam))
     res = {
+        "kernel": resolve_kernel(cfg),
         "fwd_ms": _median_ms(lambda: jax.block_until_ready(fwd(g, cam)), warmup, repeats),
         "fwd_bwd_ms": _median_ms(
             lambda: jax.block_until_ready(fwd_bwd(g, cam.world_to_cam)), warmup, repeats
@@ -280,16 +287,20 @@ def bench_gsplat(gsplat, batch, size: int, cfg: RasterConfig, warmup: int, repea
 
 # ------------------------------------------------------------------ driver
 
-# The default first (it alone runs off the headline configuration), then what it trades:
+# The default first (it alone runs off the headline configuration; kernel "auto" is the Pallas
+# kernels on the GPU, the XLA chunked compositor elsewhere), then the XLA default, the Pallas
+# kernels with one warp per 32 pixels (gsplat's thread per pixel), and what the XLA path trades:
 # chunk size, a smaller capacity (faster, but tiles overflow in these scenes), and the other
 # compositors (at capacity 256: their memory grows with capacity).
 HEADLINE_VARIANTS = (
     "",
-    "chunk=64",
-    "capacity=256",
-    "compositor=custom_vjp,capacity=256",
-    "compositor=cumsum,capacity=256",
-    "compositor=scan,capacity=256",
+    "kernel=xla",
+    "kernel=pallas,pallas_num_warps=8",
+    "kernel=xla,chunk=64",
+    "kernel=xla,capacity=256",
+    "kernel=xla,compositor=custom_vjp,capacity=256",
+    "kernel=xla,compositor=cumsum,capacity=256",
+    "kernel=xla,compositor=scan,capacity=256",
 )
 
 

@@ -10,6 +10,8 @@ Pipeline (gsplat's split; each stage is its own module):
   tiles.py      each 16x16 tile keeps its `capacity` nearest overlapping Gaussians (static
                 shapes); tiles with more report in `RenderOutput.num_overflow_tiles`.
   composite.py  front-to-back alpha compositing with the Inria/gsplat thresholds.
+  pallas_composite.py  the same compositing as fused per-tile Pallas kernels (forward and
+                back-to-front backward); `RasterConfig.kernel` "auto" uses them on the GPU.
 
 Outputs (`RenderOutput`): rgb (H, W, 3) over the background; depth (H, W) the expected depth
 along the optical axis normalised by alpha (gsplat "ED"; 0 where nothing is drawn);

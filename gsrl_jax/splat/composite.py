@@ -18,6 +18,10 @@ Interchangeable implementations (`RasterConfig.compositor`):
 - "chunked": the custom_vjp math over chunks of C slots in a while loop that exits once every
   pixel has stopped or the filled slots run out (the Inria/gsplat early exit, at chunk
   granularity); memory is O(tiles x pixels x C) and the work follows the scene, not K.
+
+With `RasterConfig.kernel` "pallas" (the GPU default), `pallas_composite.py` computes the same
+accumulated features and final transmittance in fused per-tile kernels instead; background and
+alpha are finished here either way.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from gsrl_jax.splat.config import RasterConfig
+from gsrl_jax.splat.pallas_composite import composite_tiles_pallas
 
 
 def tile_pixel_centers(num_tiles: int, tiles_x: int, tile_size: int, dtype) -> jax.Array:
@@ -252,6 +257,18 @@ def _composite_chunked_bwd(pix_spec, cfg, res, cotangents):
 _composite_chunked.defvjp(_composite_chunked_fwd, _composite_chunked_bwd)
 
 
+def resolve_kernel(cfg: RasterConfig) -> str:
+    """"xla" or "pallas" for this config on the default backend ("auto": pallas on the GPU)."""
+    on_gpu = jax.default_backend() == "gpu"
+    kernel = cfg.kernel if cfg.kernel != "auto" else ("pallas" if on_gpu else "xla")
+    if kernel == "pallas" and not (on_gpu or cfg.pallas_interpret):
+        raise ValueError(
+            f"kernel='pallas' on backend {jax.default_backend()!r}: the Pallas kernels lower "
+            "only on the GPU here; set pallas_interpret=True to run them interpreted"
+        )
+    return kernel
+
+
 def composite_tiles(mean2d, conic, opacity, color, depth, background, tiles_x: int,
                     cfg: RasterConfig):
     """Composite (T, K) gathered slots. Returns (T, P, 3) rgb, (T, P) depth sum, (T, P) alpha.
@@ -260,6 +277,9 @@ def composite_tiles(mean2d, conic, opacity, color, depth, background, tiles_x: i
     depth (T, K), background (3,).
     """
     feat = jnp.concatenate([color, depth[..., None]], axis=-1)
+    if resolve_kernel(cfg) == "pallas":
+        acc, t_final = composite_tiles_pallas(mean2d, conic, opacity, feat, tiles_x, cfg)
+        return _finish(acc, t_final, background)
     pix_spec = (mean2d.shape[0], tiles_x, cfg.tile_size)
     if cfg.compositor == "custom_vjp":
         return _composite_vjp(mean2d, conic, opacity, feat, background, pix_spec, cfg)

@@ -7,6 +7,7 @@ import dataclasses
 
 COMPOSITORS = ("cumsum", "scan", "custom_vjp", "chunked")
 SELECTIONS = ("sort", "top_k")
+KERNELS = ("auto", "xla", "pallas")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,12 +55,27 @@ class RasterConfig:
     # Per-tile selection of the K nearest: "sort" (one global depth argsort, then the first K
     # hits per tile) or "top_k" (`lax.top_k` per tile). Same result; speed differs by backend.
     selection: str = "sort"
+    # Compositing kernel: "xla" (the `compositor` above, written in jax.numpy), "pallas"
+    # (`pallas_composite.py`: one fused program per tile, forward and backward; `compositor`
+    # and `chunk` do not apply), or "auto": pallas on the GPU, xla elsewhere, so CPU users keep
+    # the XLA path, which stays the reference. Pallas has no native CPU lowering: "pallas" off
+    # the GPU needs `pallas_interpret`.
+    kernel: str = "auto"
+    # Run the Pallas kernels in interpret mode (any backend, float64 included; slow). Tests use
+    # it to check the kernels on the CPU.
+    pallas_interpret: bool = False
+    # Triton warps per tile program (gsplat runs one thread per pixel of a 16x16 tile, 8 warps).
+    pallas_num_warps: int = 4
 
     def __post_init__(self):
         if self.compositor not in COMPOSITORS:
             raise ValueError(f"compositor={self.compositor!r}; expected one of {COMPOSITORS}")
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection={self.selection!r}; expected one of {SELECTIONS}")
+        if self.kernel not in KERNELS:
+            raise ValueError(f"kernel={self.kernel!r}; expected one of {KERNELS}")
+        if self.pallas_num_warps < 1 or self.pallas_num_warps & (self.pallas_num_warps - 1):
+            raise ValueError(f"pallas_num_warps={self.pallas_num_warps}; expected a power of 2")
         if self.tile_size < 1 or self.capacity < 1 or self.chunk < 1:
             raise ValueError(
                 f"tile_size={self.tile_size}, capacity={self.capacity}, chunk={self.chunk}; "
