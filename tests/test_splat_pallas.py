@@ -13,7 +13,7 @@ from test_splat import random_scene, reference_render, rel_err
 from test_splat_properties import _cluster, make_camera
 
 from gsrl_jax.camera import intrinsics_from_fovy, look_at
-from gsrl_jax.splat import RasterConfig, render
+from gsrl_jax.splat import RasterConfig, pallas_composite, render
 from gsrl_jax.splat.composite import resolve_kernel
 from gsrl_jax.splat.pallas_composite import composite_tiles_pallas
 from gsrl_jax.types import Camera, Gaussians
@@ -92,6 +92,27 @@ def test_forward_matches_xla_and_reference_float64(scene48, render_fn, tile_size
         # The comparison can fail: one Gaussian's opacity halved changes the XLA image.
         dim = g.replace(opacities=g.opacities.at[-2].multiply(0.5))
         assert float(jnp.max(jnp.abs(render_fn(dim, c, bg, xla).rgb - out.rgb))) > 1e-2
+
+
+@pytest.mark.parametrize("check_every", [1, 4])
+def test_exit_check_interval_changes_nothing(scene48, monkeypatch, check_every):
+    """The forward leaves a tile's loop only between blocks of EXIT_CHECK_SLOTS slots (32, more
+    than these tiles hold): with blocks of 1 and 4 the early exit really cuts the loop, and
+    values and gradients stay the XLA path's."""
+    monkeypatch.setattr(pallas_composite, "EXIT_CHECK_SLOTS", check_every)
+    scene, cam = scene48
+    weights = tuple(jnp.asarray(np.random.default_rng(8).normal(size=s))
+                    for s in ((H, W, 3), (H, W), (H, W)))
+    with jax.enable_x64(True):
+        g, c = to_jax(scene, cam, jnp.float64)
+        args = (g, c.world_to_cam, c.K, jnp.asarray(BG))
+        # Fresh functions, so that jit traces again under the patched constant.
+        ours = jax.jit(jax.value_and_grad(lambda *a: _loss_fn(PALLAS, weights)(*a)))(*args)
+        base = jax.jit(jax.value_and_grad(lambda *a: _loss_fn(XLA, weights)(*a)))(*args)
+    ours, base = jax.tree.map(np.asarray, (ours, base))
+    np.testing.assert_allclose(ours[0], base[0], rtol=1e-12)
+    for got, want in zip(jax.tree.leaves(ours[1]), jax.tree.leaves(base[1])):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.max(np.abs(want)))
 
 
 def test_forward_float32_matches_xla(scene48, render_fn):

@@ -9,7 +9,7 @@ gsplat/cuda/csrc/RasterizeToPixels3DGSFwd.cu and ...Bwd.cu):
 
 - forward: a program walks its tile's slots front to back with the transmittance T and the
   accumulated colour / depth of all its pixels as loop state, and leaves the loop once every
-  pixel has stopped or the filled slots run out. It writes T_final and, per pixel, one past
+  pixel has stopped (checked every EXIT_CHECK_SLOTS slots) or the filled slots run out. It writes T_final and, per pixel, one past
   the last slot it drew (gsplat's `last_ids`).
 - backward: a program walks the same slots back to front from the largest of those ends. T
   before slot k comes back from T_final by dividing by (1 - alpha_k) at each drawn slot, and
@@ -39,6 +39,9 @@ from gsrl_jax.splat.config import RasterConfig
 MEAN_U, MEAN_V, CONIC_A, CONIC_B, CONIC_C, OPACITY, RED, GREEN, BLUE, DEPTH = range(10)
 FIELDS = 16
 FEATURES = (RED, GREEN, BLUE, DEPTH)  # composited per pixel, in the order of the outputs
+# The forward checks whether every pixel of the tile has stopped once per this many slots: the
+# check is a reduction over the tile (a barrier on the GPU), as gsplat's is once per batch.
+EXIT_CHECK_SLOTS = 32
 
 
 def _next_pow2(n: int) -> int:
@@ -91,8 +94,8 @@ def _forward_kernel(slots_ref, filled_ref, acc_ref, t_final_ref, end_ref, *, til
         k, _, done = state[:3]
         return (k < filled) & (jnp.min(done) == 0)
 
-    def body(state):
-        k, trans, done, end, *acc = state
+    def slot(k, state):
+        trans, done, end, *acc = state
         fields = _slot(slots_ref, k)
         _, _, sigma, _, _, alpha = _splat(fields, pu, pv, cfg)
         visible = (sigma >= 0.0) & (alpha >= cfg.alpha_threshold) & (done == 0)
@@ -104,12 +107,17 @@ def _forward_kernel(slots_ref, filled_ref, acc_ref, t_final_ref, end_ref, *, til
         trans = jnp.where(draw, next_trans, trans)
         done = jnp.where(stop, 1, done)
         end = jnp.where(draw, k + 1, end)
-        return (k + 1, trans, done, end, *acc)
+        return (trans, done, end, *acc)
+
+    def block(state):  # slots k .. k + EXIT_CHECK_SLOTS, within the filled ones
+        k = state[0]
+        block_end = jnp.minimum(k + EXIT_CHECK_SLOTS, filled)
+        return (block_end,) + tuple(jax.lax.fori_loop(k, block_end, slot, state[1:]))
 
     zeros_i = jnp.zeros((num_pix,), jnp.int32)
     zeros_f = jnp.zeros((num_pix,), dtype)
     init = (jnp.int32(0), jnp.ones((num_pix,), dtype), zeros_i, zeros_i) + (zeros_f,) * 4
-    _, trans, _, end, *acc = jax.lax.while_loop(cond, body, init)
+    _, trans, _, end, *acc = jax.lax.while_loop(cond, block, init)
     for row, s in enumerate(acc):
         acc_ref[row, :] = s
     t_final_ref[...] = trans
