@@ -9,8 +9,8 @@ gsplat/cuda/csrc/RasterizeToPixels3DGSFwd.cu and ...Bwd.cu):
 
 - forward: a program walks its tile's slots front to back with the transmittance T and the
   accumulated colour / depth of all its pixels as loop state, and leaves the loop once every
-  pixel has stopped (checked every EXIT_CHECK_SLOTS slots) or the filled slots run out. It writes T_final and, per pixel, one past
-  the last slot it drew (gsplat's `last_ids`).
+  pixel has stopped (checked every EXIT_CHECK_SLOTS slots) or the filled slots run out. It
+  writes T_final and, per pixel, one past the last slot it drew (gsplat's `last_ids`).
 - backward: a program walks the same slots back to front from the largest of those ends. T
   before slot k comes back from T_final by dividing by (1 - alpha_k) at each drawn slot, and
   the sum over later slots S_k = sum_{j>k} w_j h_j + T_final dL/dT_final is carried along, so
