@@ -10,7 +10,8 @@ device's peak), the time ratio ours/gsplat and the max abs image difference agai
         "kernel=pallas,pallas_interpret=true"                 # CPU smoke test of the kernels
 
 Variants are RasterConfig fields: `kernel=pallas` / `kernel=xla` pick the compositing kernel
-(the default "auto" is pallas on the GPU), `pallas_num_warps=8` the Triton warps per tile.
+(the default "auto" is xla until the kernels are timed on a GPU), `pallas_num_warps=8` the Triton
+warps per tile.
 
 gsplat (PyPI `gsplat`, CUDA via torch; it JIT-compiles its kernels on first use) is imported
 lazily; without it (or without CUDA) the gsplat columns are skipped with a message.
@@ -294,7 +295,7 @@ def bench_gsplat(gsplat, batch, size: int, cfg: RasterConfig, warmup: int, repea
 # compositors (at capacity 256: their memory grows with capacity).
 HEADLINE_VARIANTS = (
     "",
-    "kernel=xla",
+    "kernel=pallas",
     "kernel=pallas,pallas_num_warps=8",
     "kernel=xla,chunk=64",
     "kernel=xla,capacity=256",

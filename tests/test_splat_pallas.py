@@ -128,9 +128,9 @@ def test_forward_float32_matches_xla(scene48, render_fn):
         assert rel_err(got, want) <= 1e-5
 
 
-def test_auto_is_xla_off_the_gpu_and_pallas_needs_interpret():
+def test_auto_is_xla_and_pallas_needs_interpret_off_the_gpu():
+    assert resolve_kernel(RasterConfig()) == "xla"  # until the kernels are timed on a GPU
     if jax.default_backend() != "gpu":
-        assert resolve_kernel(RasterConfig()) == "xla"
         with pytest.raises(ValueError, match="pallas_interpret"):
             resolve_kernel(RasterConfig(kernel="pallas"))
     assert resolve_kernel(PALLAS) == "pallas"

@@ -258,9 +258,9 @@ _composite_chunked.defvjp(_composite_chunked_fwd, _composite_chunked_bwd)
 
 
 def resolve_kernel(cfg: RasterConfig) -> str:
-    """"xla" or "pallas" for this config on the default backend ("auto": pallas on the GPU)."""
+    """"xla" or "pallas" for this config on the default backend ("auto": see RasterConfig.kernel)."""
     on_gpu = jax.default_backend() == "gpu"
-    kernel = cfg.kernel if cfg.kernel != "auto" else ("pallas" if on_gpu else "xla")
+    kernel = cfg.kernel if cfg.kernel != "auto" else "xla"
     if kernel == "pallas" and not (on_gpu or cfg.pallas_interpret):
         raise ValueError(
             f"kernel='pallas' on backend {jax.default_backend()!r}: the Pallas kernels lower "

@@ -57,9 +57,10 @@ class RasterConfig:
     selection: str = "sort"
     # Compositing kernel: "xla" (the `compositor` above, written in jax.numpy), "pallas"
     # (`pallas_composite.py`: one fused program per tile, forward and backward; `compositor`
-    # and `chunk` do not apply), or "auto": pallas on the GPU, xla elsewhere, so CPU users keep
-    # the XLA path, which stays the reference. Pallas has no native CPU lowering: "pallas" off
-    # the GPU needs `pallas_interpret`.
+    # and `chunk` do not apply), or "auto": the fastest correct kernel measured for the backend.
+    # That is "xla" everywhere until the Pallas kernels have been compiled and timed beside it
+    # on a GPU (benchmarks/splat_kernel_check.py, benchmarks/splat.py); the XLA path stays the
+    # reference. Pallas has no native CPU lowering: "pallas" off the GPU needs `pallas_interpret`.
     kernel: str = "auto"
     # Run the Pallas kernels in interpret mode (any backend, float64 included; slow). Tests use
     # it to check the kernels on the CPU.
