@@ -11,19 +11,17 @@ check that Triton's compiled code computes the same thing.
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from splat import BACKGROUND, make_batch  # noqa: E402  (also puts the repository on sys.path)
+from splat import BACKGROUND, make_batch  # the sibling benchmark (its folder leads sys.path)
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
+import jax
+import jax.numpy as jnp
 
-from gsrl_jax.splat import RasterConfig, render  # noqa: E402
-from gsrl_jax.splat.composite import resolve_kernel  # noqa: E402
-from gsrl_jax.types import Camera, Gaussians  # noqa: E402
+from gsrl_jax.splat import RasterConfig, render
+from gsrl_jax.splat.composite import resolve_kernel
+from gsrl_jax.types import Camera, Gaussians
 
 FIELDS = ("means", "quats", "scales", "colors", "opacities")
 
