@@ -12,12 +12,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 import gsrl_jax  # noqa: E402,F401
 
@@ -27,6 +24,7 @@ import numpy as np  # noqa: E402
 from gsrl_jax import evaluate  # noqa: E402
 from gsrl_jax.data import modalities  # noqa: E402
 from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig  # noqa: E402
+from gsrl_jax.rl.registry import learner  # noqa: E402
 
 
 def override(config, item: str):
@@ -118,11 +116,11 @@ def main():
     jax.config.update("jax_compilation_cache_dir", str(cache_dir("xla")))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
-    import pipeline
-    from presets import CPU
+    from experiments import pipeline
+    from experiments.presets import CPU
     from gsrl_jax.sim.env import EnvConfig, make_env
 
-    algo = pipeline.learner_module(args.algo)
+    algo = learner(args.algo)
     config = pipeline.learner_config(args.algo, CPU)
     for item in args.sets:
         config = override(config, item)

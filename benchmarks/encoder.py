@@ -30,33 +30,23 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import gsrl_jax  # noqa: E402,F401  (XLA flags first)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gsrl_jax.encoder import EncoderConfig, EncoderParams, encode, init_params  # noqa: E402
-from gsrl_jax.encoder.multiview import MultiViewData, load_multiview  # noqa: E402
+from gsrl_jax.encoder import GaussianEncoderConfig, EncoderParams, encode, init_params  # noqa: E402
+from gsrl_jax.encoder.training_views import MultiViewData, load_multiview  # noqa: E402
 from gsrl_jax.encoder.synthetic import make_multiview  # noqa: E402
 from gsrl_jax.encoder.train import (  # noqa: E402
     DEPTH_MODULES, GAUSSIAN_MODULES, TrainConfig, _split, evaluate, make_optimizer, make_step,
     save_encoder, stage1_loss, stage2_loss, train_stage1, train_stage2, with_depth_from,
 )
-from gsrl_jax.io_utils import atomic_path, atomic_write_text  # noqa: E402
+from gsrl_jax.io_utils import atomic_path  # noqa: E402
 from gsrl_jax.splat import RasterConfig  # noqa: E402
 from gsrl_jax.types import Camera, Gaussians  # noqa: E402
-
-
-def _timed(fn, *args, repeats):
-    out = fn(*args)
-    jax.block_until_ready(out)  # compile + warm-up
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        out = fn(*args)
-    jax.block_until_ready(out)
-    return (time.perf_counter() - t0) / repeats
+from harness import mean_call_seconds, write_results  # noqa: E402
 
 
 def _compiled_timing(fn, args: tuple, max_repeats: int, measure_s: float) -> dict:
@@ -95,7 +85,7 @@ def _scene_points(data: MultiViewData, batch: int, size: int, n: int):
     return pts[:, stratified_indices(pts.shape[1], n)], cams
 
 
-# (name, EncoderConfig overrides): the paper's encoder with each KNN method, and "w/o refine".
+# (name, GaussianEncoderConfig overrides): the paper's encoder with each KNN method, and "w/o refine".
 # Fast ones first, so a time limit cuts the known-slow reference rather than the new methods.
 # (argmin's chunking is compared in the KNN micro-benchmark only, to keep the run short.)
 SPEED_CONFIGS = (
@@ -145,7 +135,7 @@ def bench_speed(args) -> dict:
         print(json.dumps(row), flush=True)
         _write(args, results)  # partial results survive a time limit
 
-    base = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n)
+    base = GaussianEncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n)
     # 1. KNN alone (N Gaussians, K neighbours) on realistic centres, every method; recall vs exact.
     grid, stride = gaussian_grid(2, size, size, n)
     knn_fns = _knn_functions(base.knn_k, base.knn_window, grid, stride)
@@ -191,7 +181,7 @@ def bench_speed(args) -> dict:
         results["skipped"].append({"train_step": "skipped" if args.skip_train_step else "time budget"})
         return results
     # 3. Training step times (both stages) at the training batch size, the default KNN.
-    cfg = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n)
+    cfg = GaussianEncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi, num_gaussians=n)
     params = init_params(jax.random.PRNGKey(0), cfg)
     train = TrainConfig(batch_size=2 if args.quick else args.batch_size)
     rng = np.random.default_rng(0)
@@ -206,7 +196,7 @@ def bench_speed(args) -> dict:
         step = make_step(loss_fn, opt)
         state = opt.init(trainable)
         batch = sample(rng, train.batch_size)
-        dt = _timed(lambda: step(trainable, state, frozen, batch)[2]["loss"], repeats=repeats)
+        dt = mean_call_seconds(lambda: step(trainable, state, frozen, batch)[2]["loss"], repeats=repeats)
         record("train_step", {"stage": stage, "batch": train.batch_size, "ms_per_step": 1e3 * dt})
     return results
 
@@ -256,7 +246,7 @@ def bench_knn_recall(args) -> dict:
 def _write(args, results: dict) -> None:
     out = dict(results, device=str(jax.devices()[0]), device_kind=jax.devices()[0].device_kind,
                jax=jax.__version__, argv=sys.argv[1:])
-    atomic_write_text(args.out, json.dumps(out, indent=2))
+    write_results(args.out, out)
 
 
 ABLATIONS = {  # Table IV rows: (encoder overrides, train overrides)
@@ -271,7 +261,7 @@ def generate_multiview(args) -> Path:
     """Expert demos of `args.task` in the MJX port, then multi-view renders of their states
     (the same path as experiments/run.py), cached in the workdir."""
     from gsrl_jax.data.generate import GenerateConfig, generate
-    from gsrl_jax.data.multiview import MultiviewConfig, build_multiview
+    from gsrl_jax.data.multiview_dataset import MultiviewConfig, build_multiview
 
     root = Path(args.workdir) / "data"
     dataset = root / f"{args.task}_{args.demos}demos_{args.size}px.hdf5"
@@ -300,7 +290,7 @@ def bench_train(args) -> dict:
     train_data, heldout = data.split(args.holdout)
     h, w = data.image_size
     lo, hi = data.depth_range()
-    base_cfg = EncoderConfig(height=h, width=w, depth_min=lo, depth_max=hi, num_gaussians=n)
+    base_cfg = GaussianEncoderConfig(height=h, width=w, depth_min=lo, depth_max=hi, num_gaussians=n)
     train = TrainConfig(
         stage1_steps=s1, stage2_steps=s2, batch_size=2 if args.quick else args.batch_size,
         eval_every=every, eval_items=8 if args.quick else args.eval_items,
@@ -336,7 +326,7 @@ def bench_train(args) -> dict:
         results["ablations"][name] = {**m, "stage2_seconds": seconds, "psnr_vs_steps": curve}
         print(name, json.dumps(results["ablations"][name]), flush=True)
         if args.out:  # partial results survive a time limit
-            atomic_write_text(args.out, json.dumps(results, indent=2))
+            write_results(args.out, results)
     return results
 
 
@@ -365,7 +355,7 @@ def bench_oracle(args) -> dict:
     the whole target, it reports the share of target pixels the sources see at all
     (`visible_from_sources`), the PSNR over those pixels only, and the PSNR of source 0
     re-rendered from these splats (what the rasterizer itself keeps of an image)."""
-    from gsrl_jax.data.multiview import visible_from_sources
+    from gsrl_jax.data.multiview_dataset import visible_from_sources
     from gsrl_jax.encoder import metrics
     from gsrl_jax.splat import render
 
@@ -483,7 +473,7 @@ def main():
     args = p.parse_args()
     t0 = time.time()
     if args.mode == "lpips":
-        atomic_write_text(args.out, json.dumps(lpips_from_images(args), indent=2))
+        write_results(args.out, lpips_from_images(args))
         print(f"wrote {args.out}")
         return
     args.windows = args.windows or [[4, 1], [4, 2], [6, 2]]
@@ -492,7 +482,7 @@ def main():
                 "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__,
                 "python": platform.python_version(), "wall_s": time.time() - t0,
                 "argv": sys.argv[1:], "date": time.strftime("%Y-%m-%d %H:%M:%S")})
-    atomic_write_text(args.out, json.dumps(res, indent=2))
+    write_results(args.out, res)
     print(f"wrote {args.out}")
 
 

@@ -24,9 +24,10 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from gsrl_jax.io_utils import atomic_write_text
+from harness import write_results
 from gsrl_jax.sim import build
 from gsrl_jax.sim import env as envmod
+from gsrl_jax.sim.specs import TASK_SPECS
 
 def _variant(xml: str, live: mujoco.MjModel, palms: bool, fingers: bool) -> mujoco.MjModel:
     """The port's Transport model with the palm / finger-and-pad pairs across hands toggled."""
@@ -105,7 +106,7 @@ def contacts(episodes: int, seed: int) -> dict:
         key, k = jax.random.split(key)
         state = init(k, _to_jax(obs))
         touching, pairs, success, steps = 0, {}, False, 0
-        for _ in range(build.TASK_SPECS["transport"].horizon):
+        for _ in range(TASK_SPECS["transport"].horizon):
             key, k = jax.random.split(key)
             action, state = act(state, _to_jax(obs), k)
             obs, _, _, _ = env.step(np.asarray(action, np.float64))
@@ -139,7 +140,7 @@ def main() -> None:
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
     result = cost(args.envs, args.repeats) if args.mode == "cost" else contacts(args.episodes, args.seed)
-    atomic_write_text(args.out, json.dumps(result, indent=1))
+    write_results(args.out, result, indent=1)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,6 @@ import errno
 import fcntl
 import functools
 import hashlib
-import importlib
 import json
 import os
 import platform
@@ -53,16 +52,16 @@ from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
 from gsrl_jax.io_utils import atomic_path, atomic_write_text, current_umask
 from gsrl_jax.nets.obs_encoder import EncoderConfig as ObsEncoderConfig
 from gsrl_jax.rl import checkpoint
+from gsrl_jax.rl.registry import learner
+from gsrl_jax.sim.specs import TASK_SPECS
 from gsrl_jax.types import Batch
 
-from presets import PRESETS, Preset
+from experiments.presets import PRESETS, Preset
 
 
 
 def task_cameras(task: str) -> tuple[str, ...]:
-    from gsrl_jax.sim.build import TASK_SPECS
-
-    return tuple(TASK_SPECS[task].camera_names)
+    return TASK_SPECS[task].camera_names
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -234,7 +233,7 @@ def check_resumable(old: dict, new: dict, workdir: Path) -> None:
 
 def encoder_is_hand(task: str) -> tuple[bool, ...]:
     """Per task camera: is it an eye-in-hand view (the encoder's hand depth net)?"""
-    return tuple("eye_in_hand" in c for c in task_cameras(task))
+    return TASK_SPECS[task].eye_in_hand
 
 
 def run_dir(args, preset: Preset) -> Path:
@@ -279,9 +278,9 @@ def encoder_dir(args, preset: Preset, dataset: Path, size: int) -> Path:
 
 def ensure_encoder(args, preset: Preset, dataset: Path, size: int):
     """Train (or load) the task's Gaussian encoder on multi-view renders of the dataset's states."""
-    from gsrl_jax.data.multiview import MultiviewConfig, build_multiview
-    from gsrl_jax.encoder.model import EncoderConfig
-    from gsrl_jax.encoder.multiview import MultiViewData, load_multiview
+    from gsrl_jax.data.multiview_dataset import MultiviewConfig, build_multiview
+    from gsrl_jax.encoder.model import GaussianEncoderConfig
+    from gsrl_jax.encoder.training_views import MultiViewData, load_multiview
     from gsrl_jax.encoder.train import TrainConfig, train_encoder
     from gsrl_jax.splat.config import RasterConfig
 
@@ -294,7 +293,7 @@ def ensure_encoder(args, preset: Preset, dataset: Path, size: int):
     data = MultiViewData.from_dict(load_multiview(mv_path))
     train_data, heldout = data.split(0.1)
     lo, hi = data.depth_range()
-    config = EncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi,
+    config = GaussianEncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi,
                            num_gaussians=preset.num_gaussians)
     train = TrainConfig(stage1_steps=preset.encoder_depth_steps, stage2_steps=preset.encoder_render_steps,
                         seed=args.seed, real_depth=preset.real_depth, eval_every=max(preset.encoder_render_steps // 4, 1),
@@ -372,10 +371,6 @@ def select_keys(keys: tuple[str, ...]):
 
 
 # ------------------------------------------------------------------------------------ stage 3
-def learner_module(algo: str):
-    return importlib.import_module(f"gsrl_jax.rl.{algo}")
-
-
 def _rewrite_fields(config, rewrite):
     """`config` with `rewrite(name, value)` applied to each of its fields, descending into nested
     config dataclasses wherever `rewrite` leaves a field as it was."""
@@ -419,8 +414,7 @@ def learner_config(algo: str, preset: Preset):
 
 
 def _network_config(algo: str, preset: Preset):
-    module = learner_module(algo)
-    config = module.Config()
+    config = learner(algo).Config()
     if not preset.small_networks:
         return config
     small = config.encoder.small()
@@ -461,7 +455,7 @@ def modality_config(modality: str, task: str, cameras: tuple, preset: Preset) ->
     return modalities.ModalityConfig(
         modality=modality, camera_names=cameras, proprio_keys=modalities.proprio_keys_for(task),
         num_points=preset.num_points if modality == "points" else preset.num_gaussians,
-        voxel_resolution=preset.voxel_resolution, workspace=modalities.WORKSPACES[task],
+        voxel_resolution=preset.voxel_resolution, workspace=TASK_SPECS[task].workspace,
         real_depth=preset.real_depth and modality == "gaussians", crop_fill=preset.gaussian_crop_fill)
 
 
@@ -470,7 +464,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     from gsrl_jax.data.observe import make_observer
     from gsrl_jax.sim.env import EnvConfig, make_env
 
-    algo = learner_module(args.algo)
+    algo = learner(args.algo)
     config = learner_config(args.algo, preset)
     seq_len = sequence_length(args.algo, config)
     env = make_env(args.task, EnvConfig(horizon=preset.horizon))
@@ -491,8 +485,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
                              SamplerConfig(batch_size=batch_size, seq_length=seq_len, seed=args.seed))
     prepare = jax.jit(make_batch_transform(train_transform, seq_len > 1))
     mesh = parallel.make_mesh(args.devices) if args.devices > 1 else None
-    update = parallel.data_parallel_update(algo.update.__wrapped__ if hasattr(algo.update, "__wrapped__")
-                                           else algo.update, mesh)
+    update = parallel.data_parallel_update(algo.update_step, mesh)
 
     # Observation spec from one transformed sample.
     key = jax.random.PRNGKey(args.seed)
@@ -517,7 +510,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     if resume is not None:
         record = records[resume]
         state = checkpoint.restore(ckpt_dir, state, resume)
-        sampler._rng.bit_generator.state = record["sampler_rng"]
+        sampler.set_rng_state(record["sampler_rng"])
         start, evaluations = resume, record["evaluations"]
         timer.previous = record.get("timings_s", {})
         print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
@@ -601,7 +594,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
             tb.flush()  # the curves up to a checkpoint survive a kill after it
             # the record first, then the checkpoint: every checkpoint on disk has its record
             records = {s: r for s, r in records.items() if s in set(checkpoint.all_steps(ckpt_dir))}
-            records[step] = {"step": step, "sampler_rng": sampler._rng.bit_generator.state,
+            records[step] = {"step": step, "sampler_rng": sampler.rng_state(),
                              "evaluations": list(evaluations),
                              "timings_s": timer.totals({"learner_train": learner_seconds()})}
             atomic_write_text(progress_path, json.dumps(
