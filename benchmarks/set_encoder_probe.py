@@ -29,8 +29,7 @@ import platform
 import time
 from pathlib import Path
 
-
-import gsrl_jax  # noqa: E402,F401  (XLA flags before jax starts)
+import gsrl_jax  # noqa: F401  (XLA flags before jax starts)
 
 import jax
 import jax.numpy as jnp
