@@ -110,6 +110,8 @@ def main():
     p.add_argument("--filter", default="train")
     p.add_argument("--set", dest="sets", action="append", default=[])
     p.add_argument("--probe", action="store_true", help="IRIS: offline checks of planner and actor")
+    p.add_argument("--save-checkpoints", type=Path, default=None,
+                   help="save the learner state here every --eval-every steps (policy_feature_probe.py --ckpt-dir)")
     args = p.parse_args()
     from gsrl_jax.io_utils import cache_dir
 
@@ -153,6 +155,10 @@ def main():
         state, metrics = algo.update(state, batch)
         if step % 250 == 0:
             print(step, {k: round(float(v), 4) for k, v in metrics.items()}, f"{time.time() - t0:.0f}s", flush=True)
+        if step % every == 0 and args.save_checkpoints:
+            from gsrl_jax.rl import checkpoint
+
+            checkpoint.save(args.save_checkpoints, step, state, max_to_keep=None)
         if step % every == 0 and args.probe:
             probe(state, sampler, algo, key)
         if step % every == 0 and args.rollouts:

@@ -8,7 +8,7 @@ demos and scored on the held-out last ones. Two baselines frame it: the same pro
 untrained encoder (step 0) and on the proprioception alone. `benchmarks/set_encoder_probe.py`
 gives the other end: a set encoder trained for this target.
 
-    python benchmarks/policy_feature_probe.py RUN_DIR [--test-demos 2] [--out FILE]
+    python benchmarks/policy_feature_probe.py RUN_DIR [--test-demos 2] [--ckpt-dir DIR] [--out FILE]
 """
 
 from __future__ import annotations
@@ -52,6 +52,9 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", type=Path)
     p.add_argument("--test-demos", type=int, default=2)
+    p.add_argument("--ckpt-dir", type=Path, default=None,
+                   help="learner checkpoints to probe (default RUN_DIR/learner/ckpt), e.g. cpu_preset_diag.py "
+                        "--save-checkpoints on the run's encoded dataset with another IRIS setting")
     p.add_argument("--out", type=Path)
     args = p.parse_args()
 
@@ -80,7 +83,7 @@ def main():
                                 for i in range(0, len(target[s]), 64)]) for s in ("train", "test")}
         return ridge_error_cm(z["train"], target["train"], z["test"], target["test"])
 
-    ckpt_dir = args.run_dir / "learner" / "ckpt"
+    ckpt_dir = args.ckpt_dir or args.run_dir / "learner" / "ckpt"
     rows = [{"step": 0, "heldout_error_cm": probe(template), "what": "untrained encoder"}]
     print(f"[probe] untrained encoder: {rows[0]['heldout_error_cm']:.2f} cm", flush=True)
     for step in checkpoint.all_steps(ckpt_dir):
@@ -91,7 +94,7 @@ def main():
                                   np.concatenate([obs["test"][k] for k in proprio], 1), target["test"])
     mean_guess = float(100 * np.linalg.norm(target["test"] - target["train"].mean(0), axis=-1).mean())
     print(f"[probe] proprioception alone: {only_proprio:.2f} cm; the training mean: {mean_guess:.2f} cm")
-    report = {"benchmark": "policy_feature_probe", "run_dir": str(args.run_dir), "train_demos": train_names,
+    report = {"benchmark": "policy_feature_probe", "run_dir": str(args.run_dir), "ckpt_dir": str(ckpt_dir), "train_demos": train_names,
               "test_demos": test_names, "target": TARGET, "rows": rows, "proprio_only_cm": only_proprio,
               "mean_guess_cm": mean_guess, "evaluations": results["evaluations"],
               "device": jax.devices()[0].device_kind, "jax": jax.__version__,
