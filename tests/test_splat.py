@@ -153,6 +153,11 @@ def test_matches_dense_reference_float64(scene64, cfg):
     scene, cam = scene64
     ref = reference_render(scene, cam, BG)
     assert ref[2].max() > 0.5 and (ref[2] < 0.01).mean() > 0.05  # scene is neither empty nor full
+    assert_render_matches_float64(scene, cam, cfg, ref)
+
+
+def assert_render_matches_float64(scene, cam, cfg: RasterConfig, ref) -> None:
+    """`render` in float64 under `cfg` equals the dense reference's (rgb, depth, alpha)."""
     with jax.enable_x64(True):
         g, c = to_jax(scene, cam, jnp.float64)
         out = jax.jit(render, static_argnums=3)(g, c, jnp.asarray(BG), cfg)
@@ -198,7 +203,16 @@ def _loss_fn(cfg, weights):
 def fd_problem():
     """A float64 scene, a random scalar loss of all outputs, and its central differences along
     one random direction per input (the forward is shared by every compositor)."""
-    rng = np.random.default_rng(1)
+    return central_difference_problem(1, RasterConfig(compositor="cumsum", capacity=64),
+                                      GRAD_FIELDS + ("translation", "rotation", "background"))
+
+
+def central_difference_problem(seed: int, cfg: RasterConfig, fields):
+    """(weights, (gaussians, world_to_cam, background), directions, central differences): a
+    float64 scene of 24 Gaussians and a random scalar loss of rgb, depth and alpha rendered under
+    `cfg`, differenced along one random direction per field (a Gaussian field, "translation",
+    "rotation" or "background")."""
+    rng = np.random.default_rng(seed)
     scene = random_scene(rng, 24)
     scene["opacities"] = rng.uniform(0.3, 0.95, size=(24, 1))
     cam = camera_params()
@@ -206,10 +220,10 @@ def fd_problem():
         weights = tuple(jnp.asarray(rng.normal(size=s)) for s in ((H, W, 3), (H, W), (H, W)))
         g, c = to_jax(scene, cam, jnp.float64)
         args = (g, c.world_to_cam, jnp.asarray(BG))
-        loss = jax.jit(_loss_fn(RasterConfig(compositor="cumsum", capacity=64), weights))
+        loss = jax.jit(_loss_fn(cfg, weights))
         eps = 1e-6
         directions, fds = {}, {}
-        for field in GRAD_FIELDS + ("translation", "rotation", "background"):
+        for field in fields:
             if field in GRAD_FIELDS:
                 d = rng.normal(size=getattr(g, field).shape)
                 step = lambda e, d=d, field=field: (  # noqa: E731
@@ -230,10 +244,9 @@ def fd_problem():
     return weights, args, directions, fds
 
 
-@pytest.mark.parametrize("compositor", ["cumsum", "scan", "custom_vjp", "chunked"])
-def test_gradients_match_central_differences(fd_problem, compositor):
-    weights, args, directions, fds = fd_problem
-    cfg = RasterConfig(compositor=compositor, capacity=64, chunk=8)
+def assert_gradients_match(problem, cfg: RasterConfig) -> None:
+    """`cfg`'s float64 gradients agree with `problem`'s central differences, field by field."""
+    weights, args, directions, fds = problem
     with jax.enable_x64(True):
         grads = jax.jit(jax.grad(_loss_fn(cfg, weights), argnums=(0, 1, 2)))(*args)
     g_gauss, g_w2c, g_bg = (jax.tree.map(np.asarray, x) for x in grads)
@@ -248,3 +261,8 @@ def test_gradients_match_central_differences(fd_problem, compositor):
         assert abs(fds[field] - analytic) <= 1e-5 * max(1.0, abs(analytic)), (
             field, fds[field], analytic
         )
+
+
+@pytest.mark.parametrize("compositor", ["cumsum", "scan", "custom_vjp", "chunked"])
+def test_gradients_match_central_differences(fd_problem, compositor):
+    assert_gradients_match(fd_problem, RasterConfig(compositor=compositor, capacity=64, chunk=8))

@@ -9,14 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_splat import (
-    BG, GRAD_FIELDS, _loss_fn, camera_params, random_scene, reference_render, rel_err, to_jax,
+    BG, GRAD_FIELDS, assert_gradients_match, assert_render_matches_float64, camera_params,
+    central_difference_problem, random_scene, reference_render, rel_err,
 )
 
 from gsrl_jax.splat import RasterConfig, render
 from gsrl_jax.splat.project import project_gaussians
 from gsrl_jax.types import Camera, Gaussians
-
-H, W = 40, 48  # test_splat's image; its helpers assume it
 
 
 @pytest.fixture(scope="module")
@@ -39,67 +38,22 @@ def test_matches_dense_reference_float64(scene64, cfg):
     plain = reference_render(scene, cam, BG, eps2d=cfg.eps2d)
     assert ref[2].max() > 0.5  # the scene still covers part of the image
     assert rel_err(ref[2], plain[2]) > 1e-2  # the filter changes the image measurably
-    with jax.enable_x64(True):
-        g, c = to_jax(scene, cam, jnp.float64)
-        out = jax.jit(render, static_argnums=3)(g, c, jnp.asarray(BG), cfg)
-        assert out.rgb.dtype == jnp.float64
-        assert int(out.num_overflow_tiles) == 0
-        for got, want in zip((out.rgb, out.depth, out.alpha), ref):
-            assert rel_err(got, want) <= 1e-4
-        np.testing.assert_allclose(out.depth_raw, ref[1] * ref[2], atol=1e-9)
+    assert_render_matches_float64(scene, cam, cfg, ref)
 
 
 # ---------------------------------------------------------------- gradients (float64)
 
-FD_FIELDS = GRAD_FIELDS + ("translation",)
-
-
 @pytest.fixture(scope="module")
 def fd_problem_aa():
-    """test_splat's finite-difference problem with the filter on: a float64 scene, a random
-    scalar loss of rgb, depth and alpha, and central differences along one random direction
-    per input."""
-    rng = np.random.default_rng(2)
-    scene = random_scene(rng, 24)
-    scene["opacities"] = rng.uniform(0.3, 0.95, size=(24, 1))
-    cam = camera_params()
-    with jax.enable_x64(True):
-        weights = tuple(jnp.asarray(rng.normal(size=s)) for s in ((H, W, 3), (H, W), (H, W)))
-        g, c = to_jax(scene, cam, jnp.float64)
-        cfg = RasterConfig(compositor="cumsum", capacity=64, antialiased=True)
-        loss = jax.jit(_loss_fn(cfg, weights))
-        eps = 1e-6
-        directions, fds = {}, {}
-        for field in FD_FIELDS:
-            if field == "translation":
-                d = np.zeros((4, 4))
-                d[:3, 3] = rng.normal(size=3)
-                step = lambda e, d=d: (g, c.world_to_cam + e * d)  # noqa: E731
-            else:
-                d = rng.normal(size=getattr(g, field).shape)
-                step = lambda e, d=d, field=field: (  # noqa: E731
-                    g.replace(**{field: getattr(g, field) + e * d}), c.world_to_cam
-                )
-            bg = jnp.asarray(BG)
-            directions[field] = d
-            fds[field] = float(loss(*step(eps), bg) - loss(*step(-eps), bg)) / (2 * eps)
-    return weights, (g, c.world_to_cam, jnp.asarray(BG)), directions, fds
+    """test_splat's finite-difference problem with the filter on (its own seed)."""
+    return central_difference_problem(
+        2, RasterConfig(compositor="cumsum", capacity=64, antialiased=True), GRAD_FIELDS + ("translation",))
 
 
 @pytest.mark.parametrize("compositor", ["cumsum", "chunked"])
 def test_gradients_match_central_differences(fd_problem_aa, compositor):
-    weights, args, directions, fds = fd_problem_aa
-    cfg = RasterConfig(compositor=compositor, capacity=64, chunk=8, antialiased=True)
-    with jax.enable_x64(True):
-        g_gauss, g_w2c = jax.jit(jax.grad(_loss_fn(cfg, weights), argnums=(0, 1)))(*args)
-    for field, d in directions.items():
-        grad = np.asarray(g_w2c if field == "translation" else getattr(g_gauss, field))
-        analytic = float(np.sum(grad * d))
-        assert np.all(np.isfinite(grad)), field
-        assert abs(analytic) > 1e-3, field  # the loss really depends on this input
-        assert abs(fds[field] - analytic) <= 1e-5 * max(1.0, abs(analytic)), (
-            field, fds[field], analytic
-        )
+    assert_gradients_match(fd_problem_aa, RasterConfig(compositor=compositor, capacity=64, chunk=8,
+                                                       antialiased=True))
 
 
 # ---------------------------------------------------------------- energy
