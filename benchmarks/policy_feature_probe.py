@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.pipeline import learner_config
-from experiments.presets import Preset
+from experiments.presets import preset_from_record
 from gsrl_jax.data.robomimic_io import RobomimicDataset
 from gsrl_jax.io_utils import atomic_write_text
 from gsrl_jax.rl import checkpoint, iris
@@ -62,7 +62,7 @@ def main():
     if results.get("algo") != "iris" or results.get("modality") != "gaussians":
         raise SystemExit(f"{args.run_dir}: the probe reads IRIS runs on Gaussians, got "
                          f"{results.get('algo')} on {results.get('modality')}")
-    preset = Preset(**{"gaussian_crop_fill": "resample", **results["config"]["preset"]})
+    preset = preset_from_record(results["config"]["preset"])
     encoded = args.run_dir / "encoded_dataset.hdf5"
     with RobomimicDataset(encoded) as data:
         names = data.demo_names()

@@ -103,11 +103,10 @@ def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None
     from gsrl_jax.sim.env import EnvConfig, make_env
 
     from experiments import pipeline
-    from experiments.presets import Preset
+    from experiments.presets import preset_from_record
 
     try:
-        # runs from before the field existed resampled the cropped Gaussians
-        preset = Preset(**{"gaussian_crop_fill": "resample", **results["config"]["preset"]})
+        preset = preset_from_record(results["config"]["preset"])
     except TypeError as err:
         raise RunFolderError(f"{run_dir}/results.json: config.preset is not a preset of this version ({err})") from None
     task, algo_name, modality, seed = results["task"], results["algo"], results["modality"], int(results["seed"])

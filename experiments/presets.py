@@ -176,6 +176,13 @@ TINY = dataclasses.replace(
 PRESETS = {"cpu": CPU, "gpu": GPU, "gpu_fast": GPU_FAST, "tiny": TINY}
 
 
+def preset_from_record(fields: dict) -> Preset:
+    """The Preset a run's results.json recorded (`config.preset`). Runs recorded before
+    `gaussian_crop_fill` existed resampled the cropped Gaussians. Unknown or missing fields
+    raise TypeError."""
+    return Preset(**{"gaussian_crop_fill": "resample", **fields})
+
+
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:
     """`FIELD=VALUE` strings -> a new preset; values are parsed as the field's type."""
     fields = {f.name: f for f in dataclasses.fields(Preset)}
