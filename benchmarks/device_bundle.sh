@@ -2,7 +2,7 @@
 # Rebuild the git-excluded folders that benchmarks/gpu_suite.sh carries to the GPU machine
 # (nothing can be downloaded there), from PyPI, Debian and this checkout's .venv:
 #   .whl      jax-side wheels for CPython 3.12 x86-64 (mujoco, mujoco-mjx, flax, optax, chex,
-#             dm-pix, tensorboardX); the image has jax 0.11.2, orbax, h5py, torch, torchvision
+#             dm-pix, tensorboardX, trimesh: mjx 3.9.0's mesh module imports it); the image has jax 0.11.2, orbax, h5py, torch, torchvision
 #   .devpkgs  robosuite 1.5.1 code + only the assets the four tasks load (robosuite_min.tgz),
 #             a numba stand-in (the image's numba refuses its numpy), glfw, termcolor, PyOpenGL,
 #             gsplat 1.5.3 and robomimic 0.3.0 (built from its sdist)
@@ -18,7 +18,7 @@ for d in .whl .devpkgs .gl; do grep -qx "/$d/" .git/info/exclude 2>/dev/null || 
 
 PLAT="--no-deps --only-binary=:all: --python-version 3.12 --implementation cp --platform manylinux_2_28_x86_64
       --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 --platform any"
-for p in mujoco==3.9.0 mujoco-mjx==3.9.0 flax==0.12.8 optax==0.2.9 chex==0.1.92 dm-pix==0.5.0 tensorboardX; do
+for p in mujoco==3.9.0 mujoco-mjx==3.9.0 flax==0.12.8 optax==0.2.9 chex==0.1.92 dm-pix==0.5.0 tensorboardX trimesh==5.2.5; do
   python3 -m pip download -q $PLAT -d .whl "$p"
 done
 for p in glfw termcolor PyOpenGL==3.1.10 gsplat==1.5.3; do python3 -m pip download -q $PLAT -d .devpkgs "$p"; done

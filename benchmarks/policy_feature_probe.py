@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.pipeline import learner_config
-from experiments.presets import preset_from_record
+from experiments.presets import apply_overrides, preset_from_record
 from gsrl_jax.data.robomimic_io import RobomimicDataset
 from gsrl_jax.io_utils import atomic_write_text
 from gsrl_jax.rl import checkpoint, iris
@@ -55,6 +55,9 @@ def main():
     p.add_argument("--ckpt-dir", type=Path, default=None,
                    help="learner checkpoints to probe (default RUN_DIR/learner/ckpt), e.g. cpu_preset_diag.py "
                         "--save-checkpoints on the run's encoded dataset with another IRIS setting")
+    p.add_argument("--preset-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="the preset the checkpoints were trained with differs from the run's in this field "
+                        "(e.g. set_keypoints=8 for cpu_preset_diag.py checkpoints of the present cpu preset)")
     p.add_argument("--out", type=Path)
     args = p.parse_args()
 
@@ -62,7 +65,7 @@ def main():
     if results.get("algo") != "iris" or results.get("modality") != "gaussians":
         raise SystemExit(f"{args.run_dir}: the probe reads IRIS runs on Gaussians, got "
                          f"{results.get('algo')} on {results.get('modality')}")
-    preset = preset_from_record(results["config"]["preset"])
+    preset = apply_overrides(preset_from_record(results["config"]["preset"]), args.preset_set)
     encoded = args.run_dir / "encoded_dataset.hdf5"
     with RobomimicDataset(encoded) as data:
         names = data.demo_names()

@@ -17,7 +17,7 @@ keys: floor (workspace low z, m), encoder_gaussians (0 = every pixel), num_gauss
 size), resample (1: every training batch draws its sets afresh from all the kept Gaussians, as an
 augmentation; the held-out sets stay fixed), masked (1: the encoder's own Gaussians, those outside
 the workspace emptied and masked out of the set encoder's attention, no sampling), set_dim, set_heads, set_inducing, set_blocks,
-feature_dim.
+set_keypoints, feature_dim.
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ PROPRIO = TASK_SPECS["lift"].proprio_keys
 CAMERAS = TASK_SPECS["lift"].camera_names
 ENCODER_KEYS = ("encoder_gaussians",)
 MODALITY_KEYS = ("floor", "num_gaussians", "resample", "masked")
-NET_KEYS = ("set_dim", "set_heads", "set_inducing", "set_blocks", "feature_dim")
+NET_KEYS = ("set_dim", "set_heads", "set_inducing", "set_blocks", "set_keypoints", "feature_dim")
 
 
 def parse_variant(text: str) -> tuple[str, dict]:

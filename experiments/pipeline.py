@@ -46,7 +46,7 @@ import numpy as np
 
 from gsrl_jax import evaluate, parallel
 from gsrl_jax.compile_clock import CompileClock
-from gsrl_jax.data import modalities
+from gsrl_jax.data import device_sampler, modalities
 from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, camera_keys, require_obs
 from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
 from gsrl_jax.io_utils import atomic_path, atomic_write_text, current_umask
@@ -403,8 +403,16 @@ def _crop_for(config, image_size: int):
                            if isinstance(value, ObsEncoderConfig) else value)
 
 
+def _set_encoder_for(config, preset: Preset):
+    """`config` with every observation encoder's set keypoints (and width, unless 0) the preset's."""
+    sizes = {"set_keypoints": preset.set_keypoints, **({"set_dim": preset.set_width} if preset.set_width else {})}
+    return _rewrite_fields(config, lambda name, value: dataclasses.replace(value, **sizes)
+                           if isinstance(value, ObsEncoderConfig) else value)
+
+
 def learner_config(algo: str, preset: Preset):
     config = _crop_for(_network_config(algo, preset), preset.image_size)
+    config = _set_encoder_for(config, preset)
     if preset.learner_lr_floor > 0:
         config = _raise_learning_rates(config, preset.learner_lr_floor)
     if algo == "iris":
@@ -450,6 +458,24 @@ def make_batch_transform(transform, seq: bool):
     return apply
 
 
+# A dataset sampled on the device stays in its memory beside the learner; at most this much.
+DEVICE_DATASET_BUDGET = 16 << 30
+
+
+def device_batches(sampler: OfflineSampler, batch_transform):
+    """key -> a transformed batch drawn and gathered on the device from the sampler's demos,
+    which move there once (gsrl_jax.data.device_sampler)."""
+    data = device_sampler.to_device(sampler)
+    size, seq = sampler.config.batch_size, sampler.config.seq_length
+
+    @jax.jit
+    def draw(data, key):
+        sample_key, transform_key = jax.random.split(key)
+        return batch_transform(device_sampler.sample(data, sample_key, size, seq), transform_key)
+
+    return lambda key: draw(data, key)
+
+
 def modality_config(modality: str, task: str, cameras: tuple, preset: Preset) -> modalities.ModalityConfig:
     """The policy's observation transform at this preset's sizes (points, Gaussians, voxels)."""
     return modalities.ModalityConfig(
@@ -481,9 +507,14 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         train_transform = select_keys(train_keys)
     else:
         train_keys, train_transform = modalities.required_obs_keys(mod_config), transform
-    sampler = OfflineSampler(dataset, train_keys,
-                             SamplerConfig(batch_size=batch_size, seq_length=seq_len, seed=args.seed))
-    prepare = jax.jit(make_batch_transform(train_transform, seq_len > 1))
+    sampler_config = SamplerConfig(batch_size=batch_size, seq_length=seq_len, seed=args.seed)
+    if preset.sample_on_device:
+        sampler_config = dataclasses.replace(sampler_config, memory_budget_bytes=DEVICE_DATASET_BUDGET)
+    sampler = OfflineSampler(dataset, train_keys, sampler_config)
+    batch_transform = make_batch_transform(train_transform, seq_len > 1)
+    prepare = jax.jit(batch_transform)
+    next_batch = (device_batches(sampler, batch_transform) if preset.sample_on_device else
+                  lambda key: prepare(sampler.sample(), key))
     mesh = parallel.make_mesh(args.devices) if args.devices > 1 else None
     update = parallel.data_parallel_update(algo.update_step, mesh)
 
@@ -510,7 +541,8 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     if resume is not None:
         record = records[resume]
         state = checkpoint.restore(ckpt_dir, state, resume)
-        sampler.set_rng_state(record["sampler_rng"])
+        if record["sampler_rng"] is not None:  # None: draws on the device, keyed by the step
+            sampler.set_rng_state(record["sampler_rng"])
         start, evaluations = resume, record["evaluations"]
         timer.previous = record.get("timings_s", {})
         print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
@@ -571,8 +603,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         return timer.seconds.get("learner_train", 0.0) + time.time() - t_train
 
     for step in range(start + 1, preset.learner_steps + 1):
-        raw = sampler.sample()
-        batch = prepare(raw, jax.random.fold_in(data_key, step))
+        batch = next_batch(jax.random.fold_in(data_key, step))
         state, metrics = update(state, batch)
         if step % log_every == 0 or step == preset.learner_steps:
             row = {"step": step, **{k: float(v) for k, v in metrics.items()}}
@@ -594,7 +625,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
             tb.flush()  # the curves up to a checkpoint survive a kill after it
             # the record first, then the checkpoint: every checkpoint on disk has its record
             records = {s: r for s, r in records.items() if s in set(checkpoint.all_steps(ckpt_dir))}
-            records[step] = {"step": step, "sampler_rng": sampler.rng_state(),
+            records[step] = {"step": step, "sampler_rng": None if preset.sample_on_device else sampler.rng_state(),
                              "evaluations": list(evaluations),
                              "timings_s": timer.totals({"learner_train": learner_seconds()})}
             atomic_write_text(progress_path, json.dumps(

@@ -36,6 +36,12 @@ class Preset:
     # What replaces the Gaussians the workspace crop removes (modalities.ModalityConfig.crop_fill):
     # "empty" slots keep the policy's set a fixed function of the images; "resample" redraws kept ones.
     gaussian_crop_fill: str
+    # Keypoints of the points / Gaussians set encoder (ObsEncoderConfig.set_keypoints; 0: the
+    # paper's SetTransformer alone)
+    set_keypoints: int
+    # Width of the set encoder's attention blocks (ObsEncoderConfig.set_dim); 0: the learner's
+    # own (128, or 16 with small_networks)
+    set_width: int
     num_points: int  # point-cloud modality size (same as the Gaussians)
     voxel_resolution: int  # voxel modality grid side (paper Sec. V-A: 64)
     # learner (robomimic image protocol: 600 epochs x 500 steps, batch 100; voxels 32)
@@ -43,6 +49,9 @@ class Preset:
     eval_every: int
     batch_size: int
     voxel_batch_size: int
+    # Batches drawn and gathered on the device from the dataset held there (data.device_sampler)
+    # instead of formed in numpy and copied in each step.
+    sample_on_device: bool
     small_networks: bool  # EncoderConfig.small() and narrow heads (CPU only)
     # Every learner learning rate is raised to at least this (0: the algorithms' own rates).
     # robomimic's 1e-4 rates assume 10^5 steps; a few thousand steps need larger ones.
@@ -75,12 +84,16 @@ GPU = Preset(
     num_gaussians=8192,  # paper Table II largest (Table I setting)
     real_depth=False,
     gaussian_crop_fill="empty",  # ours; see the CPU preset
+    set_keypoints=32,  # robomimic's image keypoints (SpatialSoftmax num_kp)
+    set_width=0,  # ObsEncoderConfig's 128 (the paper gives no SetTransformer width)
     num_points=8192,
     voxel_resolution=64,  # paper Sec. V-A: 64^3
     learner_steps=300_000,  # robomimic: 600 epochs x 500 gradient steps
     eval_every=30_000,  # robomimic evaluates every 50 epochs (25k steps); ~10 evaluations
     batch_size=100,  # paper Sec. V-A
     voxel_batch_size=32,  # paper Sec. V-A
+    # an H100 formed < 4 IRIS batches/s of 100 x 10 x 4096 Gaussians in numpy (BENCHMARKS, gpu_fast)
+    sample_on_device=True,
     small_networks=False,
     learner_lr_floor=0.0,  # robomimic's rates
     planner_kl_weight=5e-4,  # the paper (= gsrl_jax.rl.iris.Config)
@@ -112,6 +125,10 @@ CPU = Preset(
     # no measured difference at 24 rollouts; "empty" costs nothing and gives one set per state
     # (BENCHMARKS, "without resampling").
     gaussian_crop_fill="empty",
+    # Keypoints placed the cube no closer in set_encoder_probe (8 keypoints: 2.50 / 1.84 cm after
+    # 125 / 250 steps; none: 2.28 / 1.84 cm), so the measured preset keeps the paper's encoder.
+    set_keypoints=0,
+    set_width=0,  # ObsEncoderConfig.small()'s 16
     num_points=512,
     # 64^3 made IRIS take 43 s per step on 2 cores (its actor, planner and value nets each
     # encode batch x sequence grids), 11 h for the preset's 1000 steps; 16^3 has 64x fewer
@@ -124,6 +141,7 @@ CPU = Preset(
     eval_every=750,
     batch_size=32,
     voxel_batch_size=8,
+    sample_on_device=False,  # where host and device are one CPU, numpy batches cost no copy
     small_networks=True,
     learner_lr_floor=1e-3,  # IRIS on Lift state, 9 demos, 1500 steps: actor MSE 0.044 at 1e-4, 0.014 at 1e-3
     planner_kl_weight=1.0,  # robomimic GLConfig default; 5e-4 here: planned subgoals 15-18 cm off
@@ -140,28 +158,39 @@ GPU_FAST = dataclasses.replace(
     GPU,
     name="gpu_fast",
     num_demos=200,  # paper Sec. V: 200 demos per task
-    demo_batch_size=128,  # two batches cover 200 demos at the experts' >= 95% Lift success
+    # one batch covers 200 demos at the experts' 99.6% Lift success (255/256 on an H100); two
+    # batches of 128 took 93 s there, most of it per-step latency that a wider batch shares
+    demo_batch_size=256,
     demo_horizon=150,  # scripted Lift experts succeed in 38-100 control steps (BENCHMARKS, experts)
     image_size=84,  # robomimic image observations
     multiview_states=200,
     multiview_arc_views=6,
-    # 64 px: the encoder's convolutions need multiples of 16, and 2 x 64^2 pixels hold the 4096
+    # 64 px: the encoder's convolutions need multiples of 16, and 2 x 64^2 pixels hold the
     # policy Gaussians below; the paper trains at 128
     encoder_image_size=64,
-    encoder_depth_steps=1500,  # our choice for the budget; the paper: 10k + 15k
-    encoder_render_steps=1500,
+    # our choice for the budget (the paper: 10k + 15k); an H100 ran 46 depth and 50 render
+    # steps/s at these sizes
+    encoder_depth_steps=1500,
+    encoder_render_steps=1000,
     encoder_raster_capacity=1024,  # two 64^2 sources: 8192 Gaussians over 16 tiles
-    num_gaussians=4096,  # paper Table II middle row
-    num_points=4096,
+    # Paper Table II's smallest row, where Lift "is unaffected". With 4096 Gaussians and width
+    # 128, IRIS's update (100 x 12 sets through one encoder) asked an H100 for 54.9 GiB at once
+    # and failed; XLA's CPU cost model gives it 8.6 TFLOP and 1083 GB moved per step, against
+    # 1.26 TFLOP and 318 GB at 2048 Gaussians and width 64 (BENCHMARKS, gpu_fast).
+    num_gaussians=2048,
+    num_points=2048,
+    set_width=64,
     voxel_resolution=32,  # our choice for the budget; the paper: 64^3
-    learner_steps=6000,
-    eval_every=2000,
+    # What the 9 minutes leave after the data and the encoder; every evaluation is checkpointed,
+    # so a cut-off run still has its evaluations in progress.json
+    learner_steps=3000,
+    eval_every=1000,
     learner_lr_floor=1e-3,  # a few thousand steps need the cpu preset's rates (measured there)
     planner_kl_weight=1.0,  # the cpu preset's setting for short runs (measured there)
     num_rollouts=50,  # robomimic
     horizon=400,  # robomimic's Lift horizon
     video_envs=4,
-    checkpoint_every=2000,
+    checkpoint_every=1000,
 )
 
 # The test suite's smoke test: every stage runs, nothing is expected to learn.
@@ -178,9 +207,11 @@ PRESETS = {"cpu": CPU, "gpu": GPU, "gpu_fast": GPU_FAST, "tiny": TINY}
 
 def preset_from_record(fields: dict) -> Preset:
     """The Preset a run's results.json recorded (`config.preset`). Runs recorded before
-    `gaussian_crop_fill` existed resampled the cropped Gaussians. Unknown or missing fields
+    `gaussian_crop_fill` existed resampled the cropped Gaussians, and those recorded before
+    `set_keypoints` existed had no keypoints, the learner's set width, and sampled in numpy. Unknown or missing fields
     raise TypeError."""
-    return Preset(**{"gaussian_crop_fill": "resample", **fields})
+    return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
+                     "sample_on_device": False, **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:

@@ -3,6 +3,8 @@
 import json
 
 import h5py
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -15,6 +17,7 @@ from gsrl_jax.data.robomimic_io import (
     robosuite_version,
     write_dataset,
 )
+from gsrl_jax.data import device_sampler
 from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
 
 H = W = 8
@@ -209,6 +212,49 @@ def test_sampler_sequences_pad_with_last_step(dataset_path, demos, budget):
         np.testing.assert_array_equal(batch.obs["robot0_eef_pos"][b], demo["obs"]["robot0_eef_pos"][steps])
         np.testing.assert_array_equal(batch.next_obs["agentview_image"][b], demo["next_obs"]["agentview_image"][steps])
     assert padded > 0  # the test exercised the end-of-demo padding
+
+
+@pytest.mark.parametrize("seq_length", [1, 10])
+def test_device_sampler_gathers_the_host_samplers_windows(dataset_path, seq_length):
+    """The same window starts give the same batch on the device as OfflineSampler forms in numpy,
+    including windows padded past a demo's end and the final next_obs."""
+    host = OfflineSampler(dataset_path, KEYS, SamplerConfig(seq_length=seq_length, filter_key=None))
+    data = device_sampler.to_device(host)
+    picks = np.arange(len(host))  # every start step of every demo
+    got = jax.jit(device_sampler.gather_windows, static_argnums=2)(data, jnp.asarray(picks), seq_length)
+    for i, p in enumerate(picks):
+        obs, nxt, rest = host._gather(host._demo_of[p], host._window(host._demo_of[p], host._start_of[p]))
+        squeeze = (lambda x: x[0]) if seq_length == 1 else (lambda x: x)
+        for key in KEYS:
+            np.testing.assert_array_equal(np.asarray(got.obs[key][i]), squeeze(obs[key]), err_msg=key)
+            np.testing.assert_array_equal(np.asarray(got.next_obs[key][i]), squeeze(nxt[key]), err_msg=key)
+        for key in ("actions", "rewards", "dones"):
+            np.testing.assert_array_equal(np.asarray(getattr(got, key)[i]), squeeze(rest[key]), err_msg=key)
+    assert data.num_windows == len(host) and got.obs["agentview_image"].dtype == jnp.uint8
+
+
+def test_device_sampler_draws_every_start_step_alike(dataset_path):
+    """Uniform over start steps, as OfflineSampler draws: a demo's share of the draws is its share
+    of the steps (chi-square over 4000 draws), and one key draws one batch."""
+    host = OfflineSampler(dataset_path, KEYS, SamplerConfig(filter_key=None))
+    data = device_sampler.to_device(host)
+    draw = jax.jit(device_sampler.sample, static_argnums=(2, 3))
+    batch = draw(data, jax.random.PRNGKey(0), 4000, 1)
+    np.testing.assert_array_equal(np.asarray(draw(data, jax.random.PRNGKey(0), 4000, 1).actions),
+                                  np.asarray(batch.actions))
+    demo_of_row = np.concatenate([np.full(n, i) for i, n in enumerate(host.lengths)])
+    actions = np.concatenate([d["actions"] for d in host.resident_demos()])
+    rows = [int(np.where((actions == a).all(1))[0][0]) for a in np.asarray(batch.actions)]
+    counts = np.bincount(demo_of_row[rows], minlength=len(host.lengths))
+    expected = 4000 * host.lengths / host.lengths.sum()
+    chi2 = float(((counts - expected) ** 2 / expected).sum())
+    assert chi2 < 18.5, (counts, expected)  # p = 0.001 for 4 degrees of freedom
+
+
+def test_device_sampler_refuses_a_streaming_sampler(dataset_path):
+    host = OfflineSampler(dataset_path, KEYS, SamplerConfig(memory_budget_bytes=0))
+    with pytest.raises(ValueError, match="over the sampler's memory budget"):
+        device_sampler.to_device(host)
 
 
 def test_sampler_names_missing_key(dataset_path):

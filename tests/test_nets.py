@@ -123,19 +123,48 @@ def test_crops():
     assert len({float(c[0, 0, 0]) for c in many}) > 1  # crops differ between samples
 
 
-def test_set_transformer_is_permutation_invariant():
+@pytest.mark.parametrize("keypoints", [0, 3])
+def test_set_transformer_is_permutation_invariant(keypoints):
     x = jax.random.normal(jax.random.PRNGKey(0), (2, 20, 14))
-    module = SetTransformer(feature_dim=8, dim=8, num_heads=2, num_inducing=4, num_blocks=2)
+    module = SetTransformer(feature_dim=8, dim=8, num_heads=2, num_inducing=4, num_blocks=2,
+                            num_keypoints=keypoints, position_features=6)
     params = module.init(jax.random.PRNGKey(1), x)
     perm = jax.random.permutation(jax.random.PRNGKey(2), 20)
     np.testing.assert_allclose(module.apply(params, x), module.apply(params, x[:, perm]), rtol=1e-4, atol=1e-5)
 
+def test_set_transformer_keypoints_match_float64_reference():
+    """The output layer sees the pooled feature and, per keypoint, the softmax(score)-weighted mean
+    of the elements' positions; recomputed in float64 from the module's own intermediates."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 10, 14))
+    mask = jnp.arange(10)[None, :] < jnp.array([[10], [7], [4]])
+    module = SetTransformer(feature_dim=5, dim=8, num_heads=2, num_inducing=4, num_blocks=1,
+                            num_keypoints=3, position_features=6, keypoint_temperature=2.5)
+    params = module.init(jax.random.PRNGKey(1), x, mask)
+    out, state = module.apply(params, x, mask, capture_intermediates=True)
+    inner = state["intermediates"]
+    h = np.asarray(inner["isab_0"]["__call__"][0], np.float64)
+    pooled = np.asarray(inner["pool"]["__call__"][0], np.float64)[:, 0]
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+    logits = (h @ p["keypoint_scores"]["kernel"] + p["keypoint_scores"]["bias"]) * 2.5
+    np.testing.assert_allclose(np.exp(p["keypoint_log_temperature"]), 2.5, rtol=1e-6)
+    logits = np.where(np.asarray(mask)[..., None], logits, -np.inf)
+    weights = np.exp(logits - logits.max(1, keepdims=True))
+    weights /= weights.sum(1, keepdims=True)
+    keypoints = np.einsum("bnk,bnp->bkp", weights, np.asarray(x, np.float64)[..., :6]).reshape(3, -1)
+    features = np.concatenate([pooled, keypoints], -1)
+    expected = features @ p["out"]["kernel"] + p["out"]["bias"]
+    np.testing.assert_allclose(np.asarray(out), expected, rtol=1e-4, atol=1e-5)
+    # the keypoints' share of the output is not negligible, so the check above sees them
+    without = np.concatenate([pooled, 0 * keypoints], -1) @ p["out"]["kernel"] + p["out"]["bias"]
+    assert np.max(np.abs(expected - without)) > 1e-2
 
 
-def test_set_transformer_mask_ignores_empty_slots():
+@pytest.mark.parametrize("keypoints", [0, 3])
+def test_set_transformer_mask_ignores_empty_slots(keypoints):
     """A set padded with masked-out slots of any content encodes as the set alone."""
     x = jax.random.normal(jax.random.PRNGKey(0), (2, 12, 14))
-    module = SetTransformer(feature_dim=8, dim=8, num_heads=2, num_inducing=4, num_blocks=2)
+    module = SetTransformer(feature_dim=8, dim=8, num_heads=2, num_inducing=4, num_blocks=2,
+                            num_keypoints=keypoints, position_features=6)
     params = module.init(jax.random.PRNGKey(1), x)
     junk = 50.0 * jax.random.normal(jax.random.PRNGKey(3), (2, 8, 14))
     padded = jnp.concatenate([junk[:, :3], x, junk[:, 3:]], axis=1)

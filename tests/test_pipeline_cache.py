@@ -191,6 +191,33 @@ def test_cpu_preset_learner_rates_and_planner_kl():
     assert pipeline.learner_config("bcq", GPU) == bcq.Config()
 
 
+def _set_encoders(config) -> list:
+    """Every observation encoder config in a (nested) learner config."""
+    from gsrl_jax.nets.obs_encoder import EncoderConfig
+
+    found = []
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        if isinstance(value, EncoderConfig):
+            found.append(value)
+        elif dataclasses.is_dataclass(value):
+            found += _set_encoders(value)
+    return found
+
+
+@pytest.mark.parametrize("algo", ["bcq", "iql", "iris"])
+def test_presets_set_every_set_encoder_width_and_keypoints(algo):
+    """A preset's set_width (0: the learner's own) and set_keypoints reach every encoder,
+    nested ones (IRIS's value BCQ) included."""
+    from experiments.presets import GPU_FAST
+
+    fast = _set_encoders(pipeline.learner_config(algo, GPU_FAST))
+    assert fast and all(e.set_dim == GPU_FAST.set_width and e.set_keypoints == GPU_FAST.set_keypoints for e in fast)
+    cpu = _set_encoders(pipeline.learner_config(algo, CPU))
+    small = cpu[0].small()
+    assert all(e.set_dim == small.set_dim and e.set_keypoints == CPU.set_keypoints for e in cpu)
+
+
 def _crop_sizes(config) -> list[int]:
     """Every observation encoder's crop_size in a (nested) learner config."""
     from gsrl_jax.nets.obs_encoder import EncoderConfig

@@ -43,6 +43,8 @@ def test_gpu_fast_runs_every_stage(run):
     preset = results["config"]["preset"]
     assert preset["name"] == "gpu_fast" and preset["small_networks"] is False
     assert preset["learner_lr_floor"] == GPU_FAST.learner_lr_floor
+    # batches are drawn on the device from the dataset held there (data.device_sampler)
+    assert preset["sample_on_device"] is True
     assert [e["step"] for e in results["evaluations"]] == [2]
     assert results["encoder"]["steps"] == 4 and results["num_gaussians"] == 64
     for stage in ("dataset", "encoder", "encode_dataset", "evaluate", "learner_train"):

@@ -75,6 +75,15 @@ class OfflineSampler:
         """Continue drawing from a state `rng_state` returned."""
         self._rng.bit_generator.state = state
 
+    def resident_demos(self) -> list[dict]:
+        """The selected demos as loaded, in `names` order: per demo {"frames": {key: (L + 1, ...)},
+        "actions", "rewards", "dones"}. Only an in-memory sampler holds them."""
+        if not self.in_memory:
+            raise ValueError(f"{self.dataset.path}: the selected demos need {self.resident_bytes / 2**30:.2f} GiB, "
+                             f"over the sampler's memory budget of {self.config.memory_budget_bytes / 2**30:.2f} "
+                             "GiB, so they are read per batch and not held in memory")
+        return self._cache
+
     def _bytes_needed(self) -> int:
         total = 0
         for name, length in zip(self.names, self.lengths):

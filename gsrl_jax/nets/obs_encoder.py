@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from gsrl_jax.nets.resnet import VisualCore
-from gsrl_jax.nets.set_inputs import set_inputs
+from gsrl_jax.nets.set_inputs import num_position_columns, set_inputs
 from gsrl_jax.nets.set_transformer import SetTransformer
 from gsrl_jax.nets.voxel_resnet import VoxelResNet
 
@@ -45,6 +45,10 @@ class EncoderConfig:
     set_heads: int = 4
     set_inducing: int = 32
     set_blocks: int = 2
+    # Keypoints over the set's positions (SetTransformer.num_keypoints): robomimic's image encoder
+    # pools its feature maps into num_kp=32 keypoints; sets get the same number. 0 turns them off
+    # (the paper's SetTransformer).
+    set_keypoints: int = 32
     # voxels
     voxel_widths: Sequence[int] = (32, 64, 128, 256)
     voxel_blocks: Sequence[int] = (1, 1, 1, 1)
@@ -53,7 +57,7 @@ class EncoderConfig:
         """A tiny variant for CPU tests and quick runs (same structure, fewer channels)."""
         return dataclasses.replace(
             self, feature_dim=16, num_kp=8, resnet_widths=(8, 8, 16, 16), resnet_blocks=(1, 1, 1, 1),
-            set_dim=16, set_heads=2, set_inducing=4, set_blocks=1, voxel_widths=(4, 8, 8, 16),
+            set_dim=16, set_heads=2, set_inducing=4, set_blocks=1, set_keypoints=8, voxel_widths=(4, 8, 8, 16),
         )
 
 
@@ -122,6 +126,8 @@ class ObsEncoder(nn.Module):
             # Gaussians with zero opacity are empty slots (a set padded to its static size)
             mask = x[..., -1] > 0.0 if self.modality == "gaussians" else None
             x = SetTransformer(c.feature_dim, c.set_dim, c.set_heads, c.set_inducing, c.set_blocks,
+                               num_keypoints=c.set_keypoints,
+                               position_features=num_position_columns(self.proprio_keys),
                                name=self.modality)(set_inputs(x, obs, self.proprio_keys), mask)
         elif self.modality == "voxels":
             x = VoxelResNet(c.feature_dim, c.voxel_widths, c.voxel_blocks, name="voxels")(x)

@@ -20,6 +20,12 @@ POSITION_SCALE = 0.1  # metres: the reach of one subgoal (a hand moves ~6 cm in 
 GAUSSIAN_SCALE_SLICE = slice(7, 10)  # Gaussians.features(): means 3, quats 4, scales 3, colours 3, opacity 1
 
 
+def num_position_columns(proprio_keys: Sequence[str]) -> int:
+    """How many leading columns of `set_inputs`' output are coordinates: xyz in the world and in
+    each hand's frame."""
+    return 3 * (1 + sum(key.endswith("eef_pos") for key in proprio_keys))
+
+
 def set_inputs(x: jax.Array, obs: Mapping[str, jax.Array], proprio_keys: Sequence[str]) -> jax.Array:
     """(B, N, F) elements, B the observations' flattened batch dims -> (B, N, F + 3 * arms)."""
     xyz = x[..., :3]

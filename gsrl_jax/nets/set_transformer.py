@@ -8,6 +8,14 @@ An optional (B, N) bool `mask` marks the elements that exist: masked-out element
 attended to (as keys of the inducing points or of the pooling seed), so a set padded to a static
 N with empty slots encodes exactly as the set of its real elements; a set with none encodes as
 if it were all padding (attention over nothing is uniform).
+
+Optional keypoint pooling (`num_keypoints` > 0) is the set analogue of robomimic's SpatialSoftmax
+(its image encoder's keypoints, num_kp=32): each keypoint is a softmax over the elements of a
+learned score, and its output is the score-weighted mean of the elements' positions (the first
+`position_features` input columns). A policy that must reach an object then gets that object's
+coordinates as a feature as soon as one score picks its elements out, instead of having to learn
+to decode them from pooled attention features. The keypoints enter the output layer beside the
+pooled feature.
 """
 
 from __future__ import annotations
@@ -61,6 +69,11 @@ class SetTransformer(nn.Module):
     num_heads: int = 4
     num_inducing: int = 32
     num_blocks: int = 2
+    num_keypoints: int = 0
+    position_features: int = 3  # leading input columns that are coordinates (xyz per frame)
+    # Keypoint scores are scaled by this at init so that a few elements, not all of them, share
+    # a keypoint from the first step (LayerNorm'd features give unit-variance logits).
+    keypoint_temperature: float = 4.0
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
@@ -74,4 +87,19 @@ class SetTransformer(nn.Module):
         seed = self.param("seed", nn.initializers.xavier_uniform(), (1, self.dim))
         seed = jnp.broadcast_to(seed, h.shape[:-2] + seed.shape)
         pooled = MAB(self.dim, self.num_heads, name="pool")(seed, nn.relu(nn.Dense(self.dim)(h)), mask)
-        return nn.Dense(self.feature_dim, name="out")(pooled[..., 0, :])
+        features = [pooled[..., 0, :]]
+        if self.num_keypoints:
+            features.append(self._keypoints(h, x[..., : self.position_features].astype(jnp.float32), mask))
+        return nn.Dense(self.feature_dim, name="out")(jnp.concatenate(features, axis=-1))
+
+    def _keypoints(self, h: jax.Array, positions: jax.Array, mask: jax.Array | None) -> jax.Array:
+        """(B, N, D) features, (B, N, P) positions -> (B, K * P) score-weighted mean positions."""
+        log_temperature = self.param("keypoint_log_temperature", nn.initializers.constant(
+            jnp.log(self.keypoint_temperature)), ())
+        logits = nn.Dense(self.num_keypoints, name="keypoint_scores")(h) * jnp.exp(log_temperature)
+        if mask is not None:
+            # a large finite value, not -inf: a set with no elements gets uniform weights, not NaN
+            logits = jnp.where(mask[..., None], logits, -1e9)
+        weights = jax.nn.softmax(logits, axis=-2)  # over the N elements
+        keypoints = jnp.einsum("bnk,bnp->bkp", weights, positions)
+        return keypoints.reshape(keypoints.shape[0], -1)
