@@ -159,6 +159,28 @@ def test_set_transformer_keypoints_match_float64_reference():
     assert np.max(np.abs(expected - without)) > 1e-2
 
 
+def test_set_transformer_bfloat16_tracks_float32():
+    """bfloat16 activations over the same float32 parameters: the encoding stays within bf16's
+    rounding of the float32 one, and its gradient points the same way."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (4, 64, 14))
+    mask = jnp.arange(64)[None, :] < jnp.array([[64], [40], [20], [5]])
+    kw = dict(feature_dim=8, dim=32, num_heads=2, num_inducing=8, num_blocks=2, num_keypoints=4, position_features=6)
+    full, half = SetTransformer(**kw), SetTransformer(**kw, compute_dtype="bfloat16")
+    params = full.init(jax.random.PRNGKey(1), x, mask)
+    assert jax.tree.structure(params) == jax.tree.structure(half.init(jax.random.PRNGKey(1), x, mask))
+    out32, out16 = full.apply(params, x, mask), half.apply(params, x, mask)
+    assert out16.dtype == jnp.float32
+    scale = float(jnp.max(jnp.abs(out32)))
+    assert 0.0 < float(jnp.max(jnp.abs(out16 - out32))) < 0.05 * scale  # rounded, not wrong
+
+    def loss(module):
+        return lambda p: jnp.sum(module.apply(p, x, mask) ** 2)
+
+    g32 = jnp.concatenate([g.ravel() for g in jax.tree.leaves(jax.grad(loss(full))(params))])
+    g16 = jnp.concatenate([g.ravel() for g in jax.tree.leaves(jax.grad(loss(half))(params))])
+    assert float(g32 @ g16 / (jnp.linalg.norm(g32) * jnp.linalg.norm(g16))) > 0.99
+
+
 @pytest.mark.parametrize("keypoints", [0, 3])
 def test_set_transformer_mask_ignores_empty_slots(keypoints):
     """A set padded with masked-out slots of any content encodes as the set alone."""

@@ -49,6 +49,8 @@ class EncoderConfig:
     # pools its feature maps into num_kp=32 keypoints; sets get the same number. 0 turns them off
     # (the paper's SetTransformer).
     set_keypoints: int = 32
+    # "bfloat16": the set encoder's activations in bfloat16 (SetTransformer.compute_dtype)
+    set_compute_dtype: str = "float32"
     # voxels
     voxel_widths: Sequence[int] = (32, 64, 128, 256)
     voxel_blocks: Sequence[int] = (1, 1, 1, 1)
@@ -126,7 +128,7 @@ class ObsEncoder(nn.Module):
             # Gaussians with zero opacity are empty slots (a set padded to its static size)
             mask = x[..., -1] > 0.0 if self.modality == "gaussians" else None
             x = SetTransformer(c.feature_dim, c.set_dim, c.set_heads, c.set_inducing, c.set_blocks,
-                               num_keypoints=c.set_keypoints,
+                               num_keypoints=c.set_keypoints, compute_dtype=c.set_compute_dtype,
                                position_features=num_position_columns(self.proprio_keys),
                                name=self.modality)(set_inputs(x, obs, self.proprio_keys), mask)
         elif self.modality == "voxels":

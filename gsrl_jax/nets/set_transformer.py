@@ -16,6 +16,11 @@ learned score, and its output is the score-weighted mean of the elements' positi
 coordinates as a feature as soon as one score picks its elements out, instead of having to learn
 to decode them from pooled attention features. The keypoints enter the output layer beside the
 pooled feature.
+
+`compute_dtype` "bfloat16" runs the embedding, the attention blocks and the pooling in bfloat16
+with float32 parameters (an update over 100 x 12 sets of 2048 elements moves hundreds of GB,
+so its speed is the bytes per activation); keypoint weights, positions and the output layer
+stay in float32, so the coordinates a keypoint reports keep their precision.
 """
 
 from __future__ import annotations
@@ -30,17 +35,17 @@ class MAB(nn.Module):
 
     dim: int
     num_heads: int
+    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, queries: jax.Array, keys: jax.Array, key_mask: jax.Array | None = None) -> jax.Array:
         # (B, K) -> (B, 1 head, 1 query, K): flax's mask broadcast over heads and queries
         mask = None if key_mask is None else key_mask[..., None, None, :]
-        attended = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, qkv_features=self.dim)(
-            queries, keys, mask=mask
-        )
-        h = nn.LayerNorm()(queries + attended)
-        ff = nn.Dense(self.dim)(nn.relu(nn.Dense(self.dim)(h)))
-        return nn.LayerNorm()(h + ff)
+        attended = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, qkv_features=self.dim,
+                                                   dtype=self.dtype)(queries, keys, mask=mask)
+        h = nn.LayerNorm(dtype=self.dtype)(queries + attended)
+        ff = nn.Dense(self.dim, dtype=self.dtype)(nn.relu(nn.Dense(self.dim, dtype=self.dtype)(h)))
+        return nn.LayerNorm(dtype=self.dtype)(h + ff)
 
 
 class ISAB(nn.Module):
@@ -49,15 +54,16 @@ class ISAB(nn.Module):
     dim: int
     num_heads: int
     num_inducing: int
+    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
         inducing = self.param(
             "inducing", nn.initializers.xavier_uniform(), (self.num_inducing, self.dim)
         )
-        inducing = jnp.broadcast_to(inducing, x.shape[:-2] + inducing.shape)
-        summary = MAB(self.dim, self.num_heads, name="to_inducing")(inducing, x, mask)
-        return MAB(self.dim, self.num_heads, name="from_inducing")(x, summary)
+        inducing = jnp.broadcast_to(inducing, x.shape[:-2] + inducing.shape).astype(self.dtype)
+        summary = MAB(self.dim, self.num_heads, self.dtype, name="to_inducing")(inducing, x, mask)
+        return MAB(self.dim, self.num_heads, self.dtype, name="from_inducing")(x, summary)
 
 
 class SetTransformer(nn.Module):
@@ -74,6 +80,7 @@ class SetTransformer(nn.Module):
     # Keypoint scores are scaled by this at init so that a few elements, not all of them, share
     # a keypoint from the first step (LayerNorm'd features give unit-variance logits).
     keypoint_temperature: float = 4.0
+    compute_dtype: str = "float32"  # or "bfloat16" (see the module docstring)
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
@@ -81,15 +88,18 @@ class SetTransformer(nn.Module):
             raise ValueError(f"SetTransformer expects (B, N, F), got shape {x.shape}")
         if mask is not None and mask.shape != x.shape[:2]:
             raise ValueError(f"SetTransformer mask must have shape {x.shape[:2]}, got {mask.shape}")
-        h = nn.Dense(self.dim, name="embed")(x.astype(jnp.float32))
+        dtype = jnp.dtype(self.compute_dtype)
+        h = nn.Dense(self.dim, dtype=dtype, name="embed")(x.astype(jnp.float32))
         for i in range(self.num_blocks):
-            h = ISAB(self.dim, self.num_heads, self.num_inducing, name=f"isab_{i}")(h, mask)
+            h = ISAB(self.dim, self.num_heads, self.num_inducing, dtype, name=f"isab_{i}")(h, mask)
         seed = self.param("seed", nn.initializers.xavier_uniform(), (1, self.dim))
-        seed = jnp.broadcast_to(seed, h.shape[:-2] + seed.shape)
-        pooled = MAB(self.dim, self.num_heads, name="pool")(seed, nn.relu(nn.Dense(self.dim)(h)), mask)
-        features = [pooled[..., 0, :]]
+        seed = jnp.broadcast_to(seed, h.shape[:-2] + seed.shape).astype(dtype)
+        pooled = MAB(self.dim, self.num_heads, dtype, name="pool")(
+            seed, nn.relu(nn.Dense(self.dim, dtype=dtype)(h)), mask)
+        features = [pooled[..., 0, :].astype(jnp.float32)]
         if self.num_keypoints:
-            features.append(self._keypoints(h, x[..., : self.position_features].astype(jnp.float32), mask))
+            features.append(self._keypoints(h.astype(jnp.float32), x[..., : self.position_features].astype(jnp.float32),
+                                            mask))
         return nn.Dense(self.feature_dim, name="out")(jnp.concatenate(features, axis=-1))
 
     def _keypoints(self, h: jax.Array, positions: jax.Array, mask: jax.Array | None) -> jax.Array:
