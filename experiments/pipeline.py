@@ -164,10 +164,13 @@ class Timer:
                 self.t0 = time.time()
                 if timer.clock is not None:
                     self.outer, timer.clock.label = timer.clock.label, name
-                print(f"[run] stage {name} ...", flush=True)
+                # the log alone says where a run's time went, also for a run killed mid-stage
+                print(f"[run] stage {name} ... (at {self.t0 - timer.t0:.0f} s)", flush=True)
 
             def __exit__(self, *exc):
-                timer.seconds[name] = timer.seconds.get(name, 0.0) + time.time() - self.t0
+                seconds = time.time() - self.t0
+                timer.seconds[name] = timer.seconds.get(name, 0.0) + seconds
+                print(f"[run] stage {name} took {seconds:.1f} s", flush=True)
                 if timer.clock is not None:
                     timer.clock.label = self.outer
 
@@ -404,8 +407,10 @@ def _crop_for(config, image_size: int):
 
 
 def _set_encoder_for(config, preset: Preset):
-    """`config` with every observation encoder's set keypoints (and width, unless 0) the preset's."""
-    sizes = {"set_keypoints": preset.set_keypoints, **({"set_dim": preset.set_width} if preset.set_width else {})}
+    """`config` with every observation encoder's set keypoints, precision and (unless 0) width the
+    preset's."""
+    sizes = {"set_keypoints": preset.set_keypoints, "set_compute_dtype": preset.set_compute_dtype,
+             **({"set_dim": preset.set_width} if preset.set_width else {})}
     return _rewrite_fields(config, lambda name, value: dataclasses.replace(value, **sizes)
                            if isinstance(value, ObsEncoderConfig) else value)
 

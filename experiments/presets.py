@@ -42,6 +42,9 @@ class Preset:
     # Width of the set encoder's attention blocks (ObsEncoderConfig.set_dim); 0: the learner's
     # own (128, or 16 with small_networks)
     set_width: int
+    # "bfloat16": the set encoder's activations in bfloat16 over float32 parameters
+    # (ObsEncoderConfig.set_compute_dtype); "float32" everywhere else
+    set_compute_dtype: str
     num_points: int  # point-cloud modality size (same as the Gaussians)
     voxel_resolution: int  # voxel modality grid side (paper Sec. V-A: 64)
     # learner (robomimic image protocol: 600 epochs x 500 steps, batch 100; voxels 32)
@@ -86,6 +89,7 @@ GPU = Preset(
     gaussian_crop_fill="empty",  # ours; see the CPU preset
     set_keypoints=32,  # robomimic's image keypoints (SpatialSoftmax num_kp)
     set_width=0,  # ObsEncoderConfig's 128 (the paper gives no SetTransformer width)
+    set_compute_dtype="float32",  # the paper's (PyTorch's default) precision
     num_points=8192,
     voxel_resolution=64,  # paper Sec. V-A: 64^3
     learner_steps=300_000,  # robomimic: 600 epochs x 500 gradient steps
@@ -129,6 +133,7 @@ CPU = Preset(
     # 125 / 250 steps; none: 2.28 / 1.84 cm), so the measured preset keeps the paper's encoder.
     set_keypoints=0,
     set_width=0,  # ObsEncoderConfig.small()'s 16
+    set_compute_dtype="float32",  # this CPU has no bfloat16 arithmetic
     num_points=512,
     # 64^3 made IRIS take 43 s per step on 2 cores (its actor, planner and value nets each
     # encode batch x sequence grids), 11 h for the preset's 1000 steps; 16^3 has 64x fewer
@@ -180,6 +185,10 @@ GPU_FAST = dataclasses.replace(
     num_gaussians=2048,
     num_points=2048,
     set_width=64,
+    # An H100 ran this IRIS update at 12.7 steps/s in float32 and 21.9 in bfloat16; a bfloat16
+    # encoding stays within 5% of the float32 one and its gradient within 0.99 cosine
+    # (tests/test_nets.py); its effect on success is not measured yet (BENCHMARKS, gpu_fast)
+    set_compute_dtype="bfloat16",
     voxel_resolution=32,  # our choice for the budget; the paper: 64^3
     # What the 9 minutes leave after the data and the encoder; every evaluation is checkpointed,
     # so a cut-off run still has its evaluations in progress.json
@@ -208,10 +217,11 @@ PRESETS = {"cpu": CPU, "gpu": GPU, "gpu_fast": GPU_FAST, "tiny": TINY}
 def preset_from_record(fields: dict) -> Preset:
     """The Preset a run's results.json recorded (`config.preset`). Runs recorded before
     `gaussian_crop_fill` existed resampled the cropped Gaussians, and those recorded before
-    `set_keypoints` existed had no keypoints, the learner's set width, and sampled in numpy. Unknown or missing fields
+    `set_keypoints` existed had no keypoints, the learner's set width in float32, and sampled in
+    numpy. Unknown or missing fields
     raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
-                     "sample_on_device": False, **fields})
+                     "set_compute_dtype": "float32", "sample_on_device": False, **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:
@@ -268,6 +278,8 @@ def check(preset: Preset) -> None:
         value = getattr(preset, name)
         if not math.isfinite(value) or value < 0:
             raise ValueError(f"{name}={value}: must be a finite number >= 0")
+    if preset.set_compute_dtype not in ("float32", "bfloat16"):
+        raise ValueError(f"set_compute_dtype={preset.set_compute_dtype!r}: must be 'float32' or 'bfloat16'")
     if preset.gaussian_crop_fill not in ("resample", "empty"):
         raise ValueError(f"gaussian_crop_fill={preset.gaussian_crop_fill!r}: must be 'resample' or 'empty'")
     if preset.video_envs > preset.num_rollouts:

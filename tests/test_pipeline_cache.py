@@ -207,15 +207,17 @@ def _set_encoders(config) -> list:
 
 @pytest.mark.parametrize("algo", ["bcq", "iql", "iris"])
 def test_presets_set_every_set_encoder_width_and_keypoints(algo):
-    """A preset's set_width (0: the learner's own) and set_keypoints reach every encoder,
+    """A preset's set_width (0: the learner's own), set_keypoints and set_compute_dtype reach every encoder,
     nested ones (IRIS's value BCQ) included."""
     from experiments.presets import GPU_FAST
 
     fast = _set_encoders(pipeline.learner_config(algo, GPU_FAST))
-    assert fast and all(e.set_dim == GPU_FAST.set_width and e.set_keypoints == GPU_FAST.set_keypoints for e in fast)
+    assert fast and all(e.set_dim == GPU_FAST.set_width and e.set_keypoints == GPU_FAST.set_keypoints
+                        and e.set_compute_dtype == "bfloat16" for e in fast)
     cpu = _set_encoders(pipeline.learner_config(algo, CPU))
     small = cpu[0].small()
-    assert all(e.set_dim == small.set_dim and e.set_keypoints == CPU.set_keypoints for e in cpu)
+    assert all(e.set_dim == small.set_dim and e.set_keypoints == CPU.set_keypoints
+               and e.set_compute_dtype == "float32" for e in cpu)
 
 
 def _crop_sizes(config) -> list[int]:

@@ -22,6 +22,7 @@ def test_every_preset_passes_its_own_check(name):
     ("encoder_image_size=40", "multiple of 16"),
     ("horizon=0", "horizon=0: must be >= 1 or None"),
     ("video_envs=99", "video_envs=99: must be <= num_rollouts"),
+    ("set_compute_dtype=float16", "set_compute_dtype='float16': must be 'float32' or 'bfloat16'"),
 ])
 def test_bad_values_are_named_before_work_starts(item, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
