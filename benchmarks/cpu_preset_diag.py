@@ -118,15 +118,15 @@ def main():
     jax.config.update("jax_compilation_cache_dir", str(cache_dir("xla")))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
-    from experiments import pipeline
+    from experiments import learner_configs
     from experiments.presets import CPU
     from gsrl_jax.sim.env import EnvConfig, make_env
 
     algo = learner(args.algo)
-    config = pipeline.learner_config(args.algo, CPU)
+    config = learner_configs.learner_config(args.algo, CPU)
     for item in args.sets:
         config = override(config, item)
-    seq = pipeline.sequence_length(args.algo, config)
+    seq = learner_configs.sequence_length(args.algo, config)
     keys = modalities.proprio_keys_for("lift") + (args.modality,)
     if args.modality == "gaussians" and args.rollouts:
         raise SystemExit("--modality gaussians runs offline probes only: pass --rollouts 0")

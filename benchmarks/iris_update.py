@@ -8,7 +8,7 @@ file at other git revisions, in one process on one machine (a before/after of an
 Each revision's iris.py is read with `git show` and imported as a module of its own; the rest
 of gsrl_jax (BCQ, the networks) is this tree's. The batch is synthetic, with the preset's batch
 size, IRIS's sequence length and the preset's Gaussian count; the config is the preset's
-(pipeline.learner_config), restricted to the fields each revision's Config has. Also reports
+(learner_configs.learner_config), restricted to the fields each revision's Config has. Also reports
 where an update's time goes: the actor's encoder alone, forward and backward, over the batch,
 and XLA's own count of an update's floating-point operations and bytes moved on this backend.
 """
@@ -75,11 +75,11 @@ def main():
     p.add_argument("--skip-encoder-row", action="store_true", help="time the whole update only")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
-    from experiments import pipeline
+    from experiments import learner_configs
     from experiments.presets import PRESETS, apply_overrides
 
     preset = apply_overrides(PRESETS[args.preset], args.set)
-    base = pipeline.learner_config("iris", preset)
+    base = learner_configs.learner_config("iris", preset)
     if args.encoder:
         fields = {f.name: f for f in dataclasses.fields(base.encoder)}
         changes = {}
@@ -89,7 +89,7 @@ def main():
                 raise SystemExit(f"--encoder {item!r}: no ObsEncoderConfig field {name!r}")
             changes[name] = type(getattr(base.encoder, name))(text)
         base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, **changes))
-    seq = pipeline.sequence_length("iris", base)
+    seq = learner_configs.sequence_length("iris", base)
     spec = {"robot0_eef_pos": (3,), "robot0_eef_quat": (4,), "robot0_gripper_qpos": (2,),
             "gaussians": (preset.num_gaussians, 14)}
     spec = {k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in spec.items()}

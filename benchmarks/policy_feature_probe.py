@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.pipeline import learner_config
+from experiments.learner_configs import learner_config
 from experiments.presets import apply_overrides, preset_from_record
 from gsrl_jax.data.robomimic_io import RobomimicDataset
 from gsrl_jax.io_utils import atomic_write_text

@@ -78,7 +78,7 @@ def choose_step(results: dict, steps: list[int], which: str, ckpt_dir: Path) -> 
 
 
 def evaluation_key(seed: int, step: int):
-    """The key of the run's evaluation at `step` (pipeline.train_and_evaluate's eval_key, folded
+    """The key of the run's evaluation at `step` (learner_loop.train_and_evaluate's eval_key, folded
     with the step as run_eval folds it)."""
     import jax
 
@@ -102,7 +102,7 @@ def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None
     from gsrl_jax.data.robomimic_io import camera_keys
     from gsrl_jax.sim.env import EnvConfig, make_env
 
-    from experiments import pipeline
+    from experiments import learner_configs, learner_loop, pipeline
     from experiments.presets import preset_from_record
 
     try:
@@ -117,10 +117,10 @@ def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None
     horizon = horizon or preset.horizon or env.horizon
     cams = tuple(env.camera_names)
     size = int(results["image_size"])
-    mod = pipeline.modality_config(modality, task, cams, preset)
+    mod = learner_loop.modality_config(modality, task, cams, preset)
     encoder_dir = str(Path(results["encoder"]["workdir"]) / "encoder") if modality == "gaussians" else None
     is_hand = pipeline.encoder_is_hand(task) if modality == "gaussians" else None
-    learner_config = pipeline.learner_config(algo_name, preset)
+    learner_config = learner_configs.learner_config(algo_name, preset)
     ckpt_dir = Path(run_dir) / "learner" / "ckpt"
 
     transform = rse.policy_transform(mod, encoder_dir, is_hand)
@@ -160,7 +160,7 @@ def evaluate_run(run_dir: Path, rollouts: int | None = None, workers: int = 2, c
     from gsrl_jax import robosuite_eval as rse
     from gsrl_jax.io_utils import atomic_write_text
 
-    from experiments import pipeline
+    from experiments import learner_configs, learner_loop, pipeline
 
     run_dir = Path(run_dir)
     results = read_run(run_dir)

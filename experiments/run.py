@@ -184,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
         jax.config.update("jax_compilation_cache_dir", str(cache_dir("xla")))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-    from experiments import eval_robosuite, pipeline
+    from experiments import eval_robosuite, pipeline, run_keys
     from gsrl_jax.data.robomimic_io import DatasetError
 
     try:
@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         if rc == 0 and args.backend == "robosuite":  # the robosuite backend scores the final checkpoint
             eval_robosuite.evaluate_run(pipeline.run_dir(args, args.preset_obj), workers=args.robosuite_workers)
         return rc
-    except (DatasetError, pipeline.StaleRunError, pipeline.RunLockedError, eval_robosuite.RunFolderError) as err:
+    except (DatasetError, run_keys.StaleRunError, pipeline.RunLockedError, eval_robosuite.RunFolderError) as err:
         print(f"run.py: error: {err}", file=sys.stderr)
         return 2
     except OSError as err:

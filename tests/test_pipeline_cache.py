@@ -14,7 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import pipeline
+from experiments import learner_configs, learner_loop, pipeline, run_keys
+from gsrl_jax.data import encoded_dataset
 from experiments.presets import CPU
 
 from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, camera_keys  # noqa: E402
@@ -59,7 +60,7 @@ def _colors(path: Path) -> np.ndarray:
         return ds.read("demo_0", "obs/gaussians")[..., 10:13]
 
 
-MOD = pipeline.modality_config("gaussians", "lift", pipeline.task_cameras("lift"),
+MOD = learner_loop.modality_config("gaussians", "lift", pipeline.task_cameras("lift"),
                                dataclasses.replace(CPU, num_gaussians=N))
 
 
@@ -67,29 +68,29 @@ def test_encoded_dataset_follows_its_source_and_encoder(tmp_path):
     a, b = _tiny_dataset(tmp_path / "a.hdf5", 40), _tiny_dataset(tmp_path / "b.hdf5", 200)
     out = tmp_path / "run" / "encoded.hdf5"
     out.parent.mkdir()
-    pipeline.encode_dataset(a, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
+    encoded_dataset.encode_dataset(a, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
     first = _colors(out)
     np.testing.assert_allclose(first, 40 / 255, rtol=1e-5)
     stamp = out.stat().st_mtime_ns
-    pipeline.encode_dataset(a, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
+    encoded_dataset.encode_dataset(a, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
     assert out.stat().st_mtime_ns == stamp  # same inputs: reused, nothing recomputed
     # another source dataset into the same run folder: its own Gaussians, not the cached ones
-    pipeline.encode_dataset(b, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
+    encoded_dataset.encode_dataset(b, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
     np.testing.assert_allclose(_colors(out), 200 / 255, rtol=1e-5)
     # a retrained encoder (another fingerprint) re-encodes too
-    pipeline.encode_dataset(b, out, MOD, _toy_encoder(0.5), 0, chunk=4, encoder_id="enc1")
+    encoded_dataset.encode_dataset(b, out, MOD, _toy_encoder(0.5), 0, chunk=4, encoder_id="enc1")
     np.testing.assert_allclose(_colors(out), 200 / 255 + 0.5, rtol=1e-5)
     # the real-depth variant (paper Table IV) re-encodes, and its encoder gets the depth maps
     real = dataclasses.replace(MOD, real_depth=True)
-    pipeline.encode_dataset(b, out, real, _toy_encoder(0.5), 0, chunk=4, encoder_id="enc1")
+    encoded_dataset.encode_dataset(b, out, real, _toy_encoder(0.5), 0, chunk=4, encoder_id="enc1")
     np.testing.assert_allclose(_colors(out), 200 / 255 + 0.5 + 0.7, rtol=1e-5)
 
 
 def test_params_fingerprint_tells_encoders_apart():
     p = {"w": np.arange(6.0).reshape(2, 3), "b": np.zeros(3)}
     q = {"w": np.arange(6.0).reshape(2, 3), "b": np.array([0.0, 0.0, 1e-6])}
-    assert pipeline.params_fingerprint(p) == pipeline.params_fingerprint({k: v.copy() for k, v in p.items()})
-    assert pipeline.params_fingerprint(p) != pipeline.params_fingerprint(q)
+    assert run_keys.params_fingerprint(p) == run_keys.params_fingerprint({k: v.copy() for k, v in p.items()})
+    assert run_keys.params_fingerprint(p) != run_keys.params_fingerprint(q)
 
 
 def _args(tmp_path, dataset=None):
@@ -98,18 +99,18 @@ def _args(tmp_path, dataset=None):
 
 def test_resume_refuses_a_learner_trained_with_other_settings(tmp_path):
     args = _args(tmp_path)
-    key = {**pipeline.run_key(args, CPU), "encoder_id": "e"}
+    key = {**run_keys.run_key(args, CPU), "encoder_id": "e"}
     longer = dataclasses.replace(CPU, learner_steps=2 * CPU.learner_steps, eval_every=7)
-    pipeline.check_resumable(key, {**pipeline.run_key(args, longer), "encoder_id": "e"}, tmp_path)  # resumes
+    run_keys.check_resumable(key, {**run_keys.run_key(args, longer), "encoder_id": "e"}, tmp_path)  # resumes
     bigger = dataclasses.replace(CPU, batch_size=CPU.batch_size + 1)
-    with pytest.raises(pipeline.StaleRunError, match="batch_size"):
-        pipeline.check_resumable(key, {**pipeline.run_key(args, bigger), "encoder_id": "e"}, tmp_path)
-    with pytest.raises(pipeline.StaleRunError, match="encoder_id"):
-        pipeline.check_resumable(key, {**pipeline.run_key(args, CPU), "encoder_id": "f"}, tmp_path)
+    with pytest.raises(run_keys.StaleRunError, match="batch_size"):
+        run_keys.check_resumable(key, {**run_keys.run_key(args, bigger), "encoder_id": "e"}, tmp_path)
+    with pytest.raises(run_keys.StaleRunError, match="encoder_id"):
+        run_keys.check_resumable(key, {**run_keys.run_key(args, CPU), "encoder_id": "f"}, tmp_path)
     mine = _tiny_dataset(tmp_path / "mine.hdf5", 40)
-    other_data = {**pipeline.run_key(_args(tmp_path, mine), CPU), "encoder_id": "e"}
-    with pytest.raises(pipeline.StaleRunError, match="dataset"):
-        pipeline.check_resumable(key, other_data, tmp_path)
+    other_data = {**run_keys.run_key(_args(tmp_path, mine), CPU), "encoder_id": "e"}
+    with pytest.raises(run_keys.StaleRunError, match="dataset"):
+        run_keys.check_resumable(key, other_data, tmp_path)
 
 
 def test_encoder_cache_is_keyed_by_its_training_settings(tmp_path):
@@ -128,11 +129,11 @@ def test_caches_follow_dataset_content_not_its_path(tmp_path):
     moved.parent.mkdir()
     shutil.copy(data, moved)
     assert pipeline.encoder_dir(args, CPU, moved, 32) == pipeline.encoder_dir(args, CPU, data, 32)
-    assert pipeline.run_key(_args(tmp_path, moved), CPU) == pipeline.run_key(_args(tmp_path, data), CPU)
+    assert run_keys.run_key(_args(tmp_path, moved), CPU) == run_keys.run_key(_args(tmp_path, data), CPU)
     out = tmp_path / "encoded.hdf5"
-    pipeline.encode_dataset(data, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
+    encoded_dataset.encode_dataset(data, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
     stamp = out.stat().st_mtime_ns
-    pipeline.encode_dataset(moved, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
+    encoded_dataset.encode_dataset(moved, out, MOD, _toy_encoder(0.0), 0, chunk=4, encoder_id="enc0")
     assert out.stat().st_mtime_ns == stamp
     with h5py.File(moved, "r+") as f:
         f["data/demo_1/states"][2, 0] += 1e-3
@@ -140,14 +141,14 @@ def test_caches_follow_dataset_content_not_its_path(tmp_path):
     with h5py.File(moved, "r+") as f:  # same states, another last image (as from another renderer)
         f["data/demo_1/states"][2, 0] -= 1e-3
         f["data/demo_1/obs/agentview_image"][2] = 7
-    assert pipeline.dataset_fingerprint(moved) != pipeline.dataset_fingerprint(data)
+    assert run_keys.dataset_fingerprint(moved) != run_keys.dataset_fingerprint(data)
 
 
 def test_dataset_fingerprint_sees_rewards_masks_and_every_low_dim_step(tmp_path):
     """What a learner reads must move the fingerprint: a relabelled reward, another done, a
     changed next_obs step or another train/valid split are other datasets."""
     data = _tiny_dataset(tmp_path / "d.hdf5", 40)
-    base = pipeline.dataset_fingerprint(data)
+    base = run_keys.dataset_fingerprint(data)
     edits = [("data/demo_0/rewards", 1, 1.0), ("data/demo_0/dones", 0, 1),
              ("data/demo_1/next_obs/robot0_eef_pos", 1, 0.5), ("data/demo_1/obs/agentview_image", 1, 9)]
     for i, (key, step, value) in enumerate(edits):
@@ -155,13 +156,13 @@ def test_dataset_fingerprint_sees_rewards_masks_and_every_low_dim_step(tmp_path)
         shutil.copy(data, copy)
         with h5py.File(copy, "r+") as f:
             f[key][step] = value
-        assert pipeline.dataset_fingerprint(copy) != base, key
+        assert run_keys.dataset_fingerprint(copy) != base, key
     copy = tmp_path / "split.hdf5"
     shutil.copy(data, copy)
     with h5py.File(copy, "r+") as f:
         del f["mask/train"]
         f.create_dataset("mask/train", data=np.array(["demo_1"], dtype="S"))
-    assert pipeline.dataset_fingerprint(copy) != base
+    assert run_keys.dataset_fingerprint(copy) != base
 
 
 def test_encoder_hand_flags_follow_the_task_cameras():
@@ -177,18 +178,18 @@ def test_cpu_preset_learner_rates_and_planner_kl():
 
     from gsrl_jax.rl import bcq, iql, iris
 
-    cpu_iris = pipeline.learner_config("iris", CPU)
+    cpu_iris = learner_configs.learner_config("iris", CPU)
     assert cpu_iris.actor_lr == cpu_iris.planner_lr == CPU.learner_lr_floor
     assert cpu_iris.value.vae_lr == cpu_iris.value.critic_lr == CPU.learner_lr_floor
     assert cpu_iris.planner_vae.kl_weight == CPU.planner_kl_weight
-    cpu_iql = pipeline.learner_config("iql", CPU)
+    cpu_iql = learner_configs.learner_config("iql", CPU)
     assert cpu_iql.actor_lr == cpu_iql.critic_lr == cpu_iql.vf_lr == CPU.learner_lr_floor
     # a rate above the floor is kept
     high = dataclasses.replace(CPU, learner_lr_floor=1e-5)
-    assert pipeline.learner_config("bcq", high).critic_lr == bcq.Config().critic_lr
-    assert pipeline.learner_config("iris", GPU) == iris.Config()
-    assert pipeline.learner_config("iql", GPU) == iql.Config()
-    assert pipeline.learner_config("bcq", GPU) == bcq.Config()
+    assert learner_configs.learner_config("bcq", high).critic_lr == bcq.Config().critic_lr
+    assert learner_configs.learner_config("iris", GPU) == iris.Config()
+    assert learner_configs.learner_config("iql", GPU) == iql.Config()
+    assert learner_configs.learner_config("bcq", GPU) == bcq.Config()
 
 
 def _set_encoders(config) -> list:
@@ -211,10 +212,10 @@ def test_presets_set_every_set_encoder_width_and_keypoints(algo):
     nested ones (IRIS's value BCQ) included."""
     from experiments.presets import GPU_FAST
 
-    fast = _set_encoders(pipeline.learner_config(algo, GPU_FAST))
+    fast = _set_encoders(learner_configs.learner_config(algo, GPU_FAST))
     assert fast and all(e.set_dim == GPU_FAST.set_width and e.set_keypoints == GPU_FAST.set_keypoints
                         and e.set_compute_dtype == "bfloat16" for e in fast)
-    cpu = _set_encoders(pipeline.learner_config(algo, CPU))
+    cpu = _set_encoders(learner_configs.learner_config(algo, CPU))
     small = cpu[0].small()
     assert all(e.set_dim == small.set_dim and e.set_keypoints == CPU.set_keypoints
                and e.set_compute_dtype == "float32" for e in cpu)
@@ -261,7 +262,7 @@ def test_image_crop_follows_the_preset_image_size(preset_name):
     preset = PRESETS[preset_name]
     expected = {"gpu": 76, "cpu": 29, "tiny": 14}[preset_name]
     for algo in ("bcq", "iql", "iris"):
-        crops = _crop_sizes(pipeline.learner_config(algo, preset))
+        crops = _crop_sizes(learner_configs.learner_config(algo, preset))
         assert crops and set(crops) == {expected}, (algo, crops)
     if preset_name == "gpu":
         return  # the full ResNet18 is not compiled here; 76 of 84 is robomimic's own setting
@@ -270,7 +271,7 @@ def test_image_crop_follows_the_preset_image_size(preset_name):
             "robot0_eef_quat": jax.ShapeDtypeStruct((4,), jnp.float32),
             "robot0_gripper_qpos": jax.ShapeDtypeStruct((2,), jnp.float32),
             "image": jax.ShapeDtypeStruct((size, size, 6), jnp.uint8)}
-    _apply_obs_encoder(spec, pipeline.learner_config("bcq", preset).encoder, train_modes=(True, False))
+    _apply_obs_encoder(spec, learner_configs.learner_config("bcq", preset).encoder, train_modes=(True, False))
 
 
 @pytest.mark.parametrize("preset_name", ["cpu", "tiny"])
@@ -284,10 +285,10 @@ def test_voxel_grid_follows_the_preset(preset_name):
     from gsrl_jax.data import modalities
     from gsrl_jax.nets.obs_encoder import PROPRIO_SHAPES
 
-    assert pipeline.modality_config("voxels", "lift", ("agentview",), GPU).voxel_resolution == 64
+    assert learner_loop.modality_config("voxels", "lift", ("agentview",), GPU).voxel_resolution == 64
     preset = PRESETS[preset_name]
     cams = ("agentview", "robot0_eye_in_hand")
-    config = pipeline.modality_config("voxels", "lift", cams, preset)
+    config = learner_loop.modality_config("voxels", "lift", cams, preset)
     size = preset.image_size
     shapes = {"image": (size, size, 3), "depth": (size, size), "intrinsics": (3, 3), "extrinsics": (4, 4)}
     obs = {k: jnp.zeros(PROPRIO_SHAPES[k.split("_", 1)[1]], jnp.float32) for k in config.proprio_keys}
@@ -302,4 +303,4 @@ def test_voxel_grid_follows_the_preset(preset_name):
     assert grid.shape == (side, side, side, 4)
     spec = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in obs.items() if k in config.proprio_keys}
     spec["voxels"] = jax.ShapeDtypeStruct(grid.shape, grid.dtype)
-    _apply_obs_encoder(spec, pipeline.learner_config("iris", preset).encoder)
+    _apply_obs_encoder(spec, learner_configs.learner_config("iris", preset).encoder)

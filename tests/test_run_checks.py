@@ -17,7 +17,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from experiments import pipeline
+from experiments import crash_points, learner_loop, pipeline
 from experiments import run as run_py
 from experiments.presets import TINY
 
@@ -167,11 +167,11 @@ def test_lock_is_released_when_a_run_fails(tmp_path):
 def test_metrics_rows_past_the_resumed_step_are_dropped(tmp_path):
     path = tmp_path / "metrics.csv"
     path.write_text("step,loss\n2,0.5\n4,0.4\n6,0.3\n")
-    pipeline.truncate_metrics(path, 4)
+    learner_loop.truncate_metrics(path, 4)
     assert path.read_text().splitlines() == ["step,loss", "2,0.5", "4,0.4"]
-    pipeline.truncate_metrics(path, 4)  # nothing past 4: untouched
+    learner_loop.truncate_metrics(path, 4)  # nothing past 4: untouched
     assert path.read_text().splitlines() == ["step,loss", "2,0.5", "4,0.4"]
-    pipeline.truncate_metrics(path, 0)  # a learner that starts over starts a new file
+    learner_loop.truncate_metrics(path, 0)  # a learner that starts over starts a new file
     assert not path.exists()
 
 
@@ -182,13 +182,13 @@ def test_checkpoint_without_a_record_is_redone(tmp_path):
     state = {"w": np.arange(3.0)}
     for step in (2, 4):
         checkpoint.save(ckpt, step, {"w": state["w"] * step})
-    assert pipeline.resume_step(ckpt, {2: {}, 4: {}}) == 4
-    assert pipeline.resume_step(ckpt, {2: {}}) == 2
+    assert learner_loop.resume_step(ckpt, {2: {}, 4: {}}) == 4
+    assert learner_loop.resume_step(ckpt, {2: {}}) == 2
     assert checkpoint.all_steps(ckpt) == [2]
     checkpoint.save(ckpt, 4, {"w": state["w"] * 40})
     checkpoint.save(ckpt, 4, {"w": state["w"] * 41})  # the same step again replaces it
     np.testing.assert_array_equal(checkpoint.restore(ckpt, state, 4)["w"], state["w"] * 41)
-    assert pipeline.resume_step(ckpt, {}) is None and checkpoint.all_steps(ckpt) == []
+    assert learner_loop.resume_step(ckpt, {}) is None and checkpoint.all_steps(ckpt) == []
     # a save killed mid-write leaves orbax's temporary folder; the next save removes it
     killed = ckpt / "6.orbax-checkpoint-tmp-1734000000000000" / "default"
     killed.mkdir(parents=True)
@@ -199,19 +199,19 @@ def test_checkpoint_without_a_record_is_redone(tmp_path):
 
 def test_progress_file_with_one_record_still_resumes():
     old = {"step": 4, "sampler_rng": {"state": 1}, "evaluations": [], "run_key": {}}
-    assert list(pipeline.progress_records(old)) == [4]
+    assert list(learner_loop.progress_records(old)) == [4]
     new = {"step": 4, "run_key": {}, "records": {"2": {"step": 2}, "4": {"step": 4}}}
-    assert pipeline.progress_records(new) == {2: {"step": 2}, 4: {"step": 4}}
+    assert learner_loop.progress_records(new) == {2: {"step": 2}, 4: {"step": 4}}
 
 
 def test_crash_point_names_are_checked(monkeypatch):
     monkeypatch.setenv("GSRL_JAX_CRASH_AT", "progress@4")
-    pipeline.crash_point("progress", 2)
-    with pytest.raises(pipeline.InjectedCrash):
-        pipeline.crash_point("progress", 4)
+    crash_points.crash_point("progress", 2)
+    with pytest.raises(crash_points.InjectedCrash):
+        crash_points.crash_point("progress", 4)
     monkeypatch.setenv("GSRL_JAX_CRASH_AT", "progres")
     with pytest.raises(ValueError, match="unknown point 'progres'"):
-        pipeline.crash_point("dataset")
+        crash_points.crash_point("dataset")
 
 
 def test_restore_keeps_weak_types(tmp_path):

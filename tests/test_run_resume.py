@@ -1,7 +1,7 @@
 """Resume in every kill window: a run crashed at any point, then rerun, ends where an
 uninterrupted run of the same seed ends, and no finished stage's product is made again.
 
-Crashes are injected with $GSRL_JAX_CRASH_AT (pipeline.crash_point) at each boundary: after the
+Crashes are injected with $GSRL_JAX_CRASH_AT (crash_points.crash_point) at each boundary: after the
 dataset, between a checkpoint's progress record and the checkpoint (before the first and the
 last checkpoint), inside an evaluation (after its video) and before results.json; one case also
 leaves a checkpoint without its record (what a kill between the two leaves when the checkpoint
@@ -25,7 +25,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from experiments import pipeline
+from experiments import crash_points
+from gsrl_jax import io_utils
 from experiments import run as run_py
 
 ARGS = ["--task", "lift", "--algo", "bcq", "--modality", "points", "--preset", "tiny"]
@@ -42,7 +43,7 @@ def _main(out: Path, crash: str | None = None, args=ARGS) -> str:
     try:
         with contextlib.redirect_stdout(buf):
             if crash:
-                with pytest.raises(pipeline.InjectedCrash):
+                with pytest.raises(crash_points.InjectedCrash):
                     run_py.main([*args, "--out", str(out)])
             else:
                 assert run_py.main([*args, "--out", str(out)]) == 0
@@ -227,7 +228,7 @@ def test_timings_count_every_process(crashed):
 
 def test_artifacts_get_the_umask_mode(crashed):
     _, workdir, _, _, _, _, _ = crashed
-    mode = 0o666 & ~pipeline.current_umask()
+    mode = 0o666 & ~io_utils.current_umask()
     for name in ("results.json", "progress.json", "rollouts.gif", "learning_curve.png"):
         assert stat.S_IMODE((workdir / name).stat().st_mode) == mode, name
     assert stat.S_IMODE(_dataset(workdir.parent).stat().st_mode) == mode

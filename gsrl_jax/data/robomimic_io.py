@@ -37,6 +37,7 @@ float dataset rejects NaN, naming the demo, key and step.
 
 from __future__ import annotations
 
+import functools
 import gc
 import hashlib
 import json
@@ -744,3 +745,16 @@ def require_obs(dataset: RobomimicDataset, keys: Sequence[str], group: str = "ob
                     f"{dataset.path}: data/{info.name}: missing '{group}/{key}' "
                     f"(has {list(available)}){why}"
                 )
+
+
+@functools.lru_cache(maxsize=8)
+def _content_fingerprint(path: str, size: int, mtime_ns: int) -> str:
+    with RobomimicDataset(path) as ds:
+        return ds.content_fingerprint()
+
+
+def dataset_fingerprint(path) -> str:
+    """What a dataset holds (RobomimicDataset.content_fingerprint), so caches keyed by it survive
+    copying or moving a --out folder or the dataset; memoized per file version."""
+    stat = Path(path).stat()
+    return _content_fingerprint(str(Path(path).resolve()), stat.st_size, stat.st_mtime_ns)

@@ -43,6 +43,12 @@ class Config:
     encoder: EncoderConfig = EncoderConfig()
     share_encoder: bool = False  # robomimic: every network has its own observation encoder
 
+    def small(self) -> "Config":
+        """Narrow networks for CPU runs and tests: the small observation encoder, 64-wide critics
+        and a 128-wide VAE; every other setting as here."""
+        return dataclasses.replace(self, encoder=self.encoder.small(), critic_dims=(64, 64), vae=dataclasses.replace(
+            self.vae, encoder_dims=(128, 128), decoder_dims=(128, 128)))
+
 
 @struct.dataclass
 class State:

@@ -51,6 +51,11 @@ class Config:
     encoder: EncoderConfig = EncoderConfig()
     share_encoder: bool = False  # robomimic: every network has its own observation encoder
 
+    def small(self) -> "Config":
+        """Narrow networks for CPU runs and tests: the small observation encoder and 64-wide
+        critics and actor; every other setting as here."""
+        return dataclasses.replace(self, encoder=self.encoder.small(), critic_dims=(64, 64), actor_dims=(64, 64))
+
 
 class GaussianActor(nn.Module):
     """features -> (mean, std) of a diagonal Gaussian over actions."""

@@ -81,6 +81,14 @@ class Config:
     actor_dims: tuple[int, ...] = (1024, 1024)  # bc_config actor_layer_dims (after the RNN)
     encoder: EncoderConfig = EncoderConfig()  # IRIS's one observation encoder (the subgoal space)
 
+    def small(self) -> "Config":
+        """Narrow networks for CPU runs and tests: the small observation encoder (here and in the
+        value BCQ), a 64-wide LSTM and actor, 128-wide cVAEs; every other setting as here."""
+        value = dataclasses.replace(self.value.small(), encoder=self.encoder.small())
+        return dataclasses.replace(self, encoder=self.encoder.small(), value=value, rnn_hidden=64, actor_dims=(64, 64),
+                                   planner_vae=dataclasses.replace(self.planner_vae, encoder_dims=(128, 128),
+                                                                   decoder_dims=(128, 128)))
+
 
 class RNNActor(nn.Module):
     """[obs features, goal] sequence (B, T, F) -> actions (B, T, A) through stacked LSTMs."""

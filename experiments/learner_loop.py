@@ -1,0 +1,296 @@
+"""Stage 3 of a run: the learner's training loop with its evaluations, logging, checkpoints and
+resume (see experiments/pipeline.py for the folder layout and the resume contract)."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gsrl_jax import evaluate, parallel
+from gsrl_jax.data import device_sampler, modalities
+from gsrl_jax.data.encoded_dataset import encode_dataset
+from gsrl_jax.data.robomimic_io import camera_keys
+from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
+from gsrl_jax.io_utils import atomic_path, atomic_write_text
+from gsrl_jax.rl import checkpoint
+from gsrl_jax.rl.registry import learner
+from gsrl_jax.sim.specs import TASK_SPECS
+from gsrl_jax.types import Batch
+
+from experiments.crash_points import crash_point
+from experiments.learner_configs import learner_config, sequence_length
+from experiments.presets import Preset
+from experiments.run_keys import check_resumable, run_key
+from experiments.stage_timer import Timer
+
+
+def select_keys(keys: tuple[str, ...]):
+    """The training-side transform of a pre-encoded dataset: pass the policy's keys through."""
+    def transform(obs, key):
+        del key
+        return {k: jnp.asarray(obs[k], jnp.float32) for k in keys}
+
+    return transform
+
+
+def make_batch_transform(transform, seq: bool):
+    """Raw dataset batch -> policy observations (the modality transform, vmapped, in a jit)."""
+    per_obs = jax.vmap(jax.vmap(transform)) if seq else jax.vmap(transform)
+
+    def apply(batch: Batch, key) -> Batch:
+        lead = batch.actions.shape[:2] if seq else batch.actions.shape[:1]
+        k1, k2 = jax.random.split(key)
+        keys1 = jax.random.split(k1, int(np.prod(lead))).reshape(lead + (-1,))
+        keys2 = jax.random.split(k2, int(np.prod(lead))).reshape(lead + (-1,))
+        return batch.replace(obs=per_obs(batch.obs, keys1), next_obs=per_obs(batch.next_obs, keys2))
+
+    return apply
+
+
+# A dataset sampled on the device stays in its memory beside the learner; at most this much.
+DEVICE_DATASET_BUDGET = 16 << 30
+
+
+def device_batches(sampler: OfflineSampler, batch_transform):
+    """key -> a transformed batch drawn and gathered on the device from the sampler's demos,
+    which move there once (gsrl_jax.data.device_sampler)."""
+    data = device_sampler.to_device(sampler)
+    size, seq = sampler.config.batch_size, sampler.config.seq_length
+
+    @jax.jit
+    def draw(data, key):
+        sample_key, transform_key = jax.random.split(key)
+        return batch_transform(device_sampler.sample(data, sample_key, size, seq), transform_key)
+
+    return lambda key: draw(data, key)
+
+
+def modality_config(modality: str, task: str, cameras: tuple, preset: Preset) -> modalities.ModalityConfig:
+    """The policy's observation transform at this preset's sizes (points, Gaussians, voxels)."""
+    return modalities.ModalityConfig(
+        modality=modality, camera_names=cameras, proprio_keys=modalities.proprio_keys_for(task),
+        num_points=preset.num_points if modality == "points" else preset.num_gaussians,
+        voxel_resolution=preset.voxel_resolution, workspace=TASK_SPECS[task].workspace,
+        real_depth=preset.real_depth and modality == "gaussians", crop_fill=preset.gaussian_crop_fill)
+
+
+def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn, workdir: Path, timer: Timer,
+                       encoder_id: str = ""):
+    from gsrl_jax.data.observe import make_observer
+    from gsrl_jax.sim.env import EnvConfig, make_env
+
+    algo = learner(args.algo)
+    config = learner_config(args.algo, preset)
+    seq_len = sequence_length(args.algo, config)
+    env = make_env(args.task, EnvConfig(horizon=preset.horizon))
+    cams = tuple(env.camera_names)
+    mod_config = modality_config(args.modality, args.task, cams, preset)
+    transform = modalities.make_transform(mod_config, encode_fn)
+    batch_size = preset.voxel_batch_size if args.modality == "voxels" else preset.batch_size
+    if args.modality == "gaussians":
+        train_keys = tuple(mod_config.proprio_keys) + ("gaussians",)
+        with timer.stage("encode_dataset"):
+            dataset = encode_dataset(dataset, workdir / "encoded_dataset.hdf5", mod_config, encode_fn,
+                                     args.seed, encoder_id=encoder_id)
+        crash_point("encode_dataset")
+        train_transform = select_keys(train_keys)
+    else:
+        train_keys, train_transform = modalities.required_obs_keys(mod_config), transform
+    sampler_config = SamplerConfig(batch_size=batch_size, seq_length=seq_len, seed=args.seed)
+    if preset.sample_on_device:
+        sampler_config = dataclasses.replace(sampler_config, memory_budget_bytes=DEVICE_DATASET_BUDGET)
+    sampler = OfflineSampler(dataset, train_keys, sampler_config)
+    batch_transform = make_batch_transform(train_transform, seq_len > 1)
+    prepare = jax.jit(batch_transform)
+    next_batch = (device_batches(sampler, batch_transform) if preset.sample_on_device else
+                  lambda key: prepare(sampler.sample(), key))
+    mesh = parallel.make_mesh(args.devices) if args.devices > 1 else None
+    update = parallel.data_parallel_update(algo.update_step, mesh)
+
+    # Observation spec from one transformed sample.
+    key = jax.random.PRNGKey(args.seed)
+    example = jax.tree.map(lambda x: x[0], prepare(sampler.sample(2), key).obs)
+    if seq_len > 1:
+        example = jax.tree.map(lambda x: x[0], example)
+    obs_spec = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in example.items()}
+    init_key, eval_key, data_key = jax.random.split(jax.random.fold_in(key, 1), 3)
+    state = algo.init(init_key, obs_spec, env.action_dim, config)
+
+    # Resume.
+    ckpt_dir = workdir / "learner" / "ckpt"
+    progress_path = workdir / "progress.json"
+    start, evaluations = 0, []
+    key = {**run_key(args, preset), "encoder_id": encoder_id}
+    records = {}
+    if progress_path.exists():
+        progress = json.loads(progress_path.read_text())
+        check_resumable(progress.get("run_key", key), key, workdir)
+        records = progress_records(progress)
+    resume = resume_step(ckpt_dir, records)
+    if resume is not None:
+        record = records[resume]
+        state = checkpoint.restore(ckpt_dir, state, resume)
+        if record["sampler_rng"] is not None:  # None: draws on the device, keyed by the step
+            sampler.set_rng_state(record["sampler_rng"])
+        start, evaluations = resume, record["evaluations"]
+        timer.previous = record.get("timings_s", {})
+        print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
+    records = {s: r for s, r in records.items() if s <= start}
+
+    observer = make_observer(env, cams, size, size, depth=bool(set(modalities.required_obs_keys(mod_config))
+                                                                & {camera_keys(c)["depth"] for c in cams}))
+
+    def observe(env_state, k):
+        return transform(observer(env.flat_state(env_state)), k)
+
+    def frame(env_state):
+        return observer(env.flat_state(env_state))[camera_keys(cams[0])["image"]]
+
+    video_envs = min(preset.video_envs, preset.num_rollouts) if mesh is None else 0
+    eval_config = evaluate.EvalConfig(num_rollouts=preset.num_rollouts, horizon=preset.horizon,
+                                      video_envs=video_envs)
+    rollout = evaluate.make_rollout(env, observe, algo.policy_step, algo.initial_policy_state, eval_config,
+                                    frame_fn=frame if video_envs else None, mesh=mesh)
+    video_path = workdir / "rollouts.gif"
+
+    def run_eval(step: int):
+        t0 = time.time()
+        result = rollout(state, jax.random.fold_in(eval_key, step))
+        record = {"step": step, **evaluate.summarize(result), "seconds": time.time() - t0,
+                  # the first evaluation of a process also compiles the rollout
+                  "includes_compile": not any(e.get("process") == os.getpid() for e in evaluations),
+                  "process": os.getpid()}
+        record["env_steps_per_s"] = preset.num_rollouts * (preset.horizon or env.horizon) / record["seconds"]
+        evaluations.append(record)
+        if result.frames is not None:
+            # written with its evaluation, before the checkpoint of this step, so a process that
+            # resumes after the last evaluation still has the video
+            write_video(video_path, np.asarray(result.frames))
+        crash_point("evaluate", step)
+        print(f"[run] eval @ {step}: success {record['success_rate']:.2f} "
+              f"({record['num_rollouts']} rollouts, {record['seconds']:.1f}s)", flush=True)
+
+    from tensorboardX import SummaryWriter
+    from tqdm import tqdm
+
+    csv_path = workdir / "metrics.csv"
+    truncate_metrics(csv_path, start)
+    tb_dir = workdir / "tb"
+    # events past the resumed step, logged by a process that died before its next checkpoint,
+    # are purged (hidden by TensorBoard) from the older events files
+    resumed_tb = tb_dir.is_dir() and any(tb_dir.iterdir())
+    tb = SummaryWriter(str(tb_dir), purge_step=start + 1 if resumed_tb else None)
+    csv_file = open(csv_path, "a", newline="")
+    log_every = min(50, preset.checkpoint_every)  # every checkpoint interval has its rows
+    writer = None
+    bar = tqdm(total=preset.learner_steps, initial=start, desc=f"{args.algo}/{args.modality}", unit="step")
+    t_train = time.time()
+    if timer.clock is not None:
+        timer.clock.label = "learner"
+
+    def learner_seconds():  # this process's training loop so far, on top of earlier calls
+        return timer.seconds.get("learner_train", 0.0) + time.time() - t_train
+
+    for step in range(start + 1, preset.learner_steps + 1):
+        batch = next_batch(jax.random.fold_in(data_key, step))
+        state, metrics = update(state, batch)
+        if step % log_every == 0 or step == preset.learner_steps:
+            row = {"step": step, **{k: float(v) for k, v in metrics.items()}}
+            if writer is None:
+                writer = csv.DictWriter(csv_file, fieldnames=list(row))
+                if csv_file.tell() == 0:
+                    writer.writeheader()
+            writer.writerow({k: row.get(k) for k in writer.fieldnames})
+            csv_file.flush()
+            for k, v in row.items():
+                if k != "step":
+                    tb.add_scalar(k, v, step)
+        bar.update(1)
+        if step % preset.eval_every == 0 or step == preset.learner_steps:
+            with timer.stage("evaluate"):
+                run_eval(step)
+            tb.add_scalar("eval/success_rate", evaluations[-1]["success_rate"], step)
+        if step % preset.checkpoint_every == 0 or step == preset.learner_steps:
+            tb.flush()  # the curves up to a checkpoint survive a kill after it
+            # the record first, then the checkpoint: every checkpoint on disk has its record
+            records = {s: r for s, r in records.items() if s in set(checkpoint.all_steps(ckpt_dir))}
+            records[step] = {"step": step, "sampler_rng": None if preset.sample_on_device else sampler.rng_state(),
+                             "evaluations": list(evaluations),
+                             "timings_s": timer.totals({"learner_train": learner_seconds()})}
+            atomic_write_text(progress_path, json.dumps(
+                {"step": step, "run_key": key, "records": {str(s): r for s, r in sorted(records.items())}}))
+            crash_point("progress", step)
+            checkpoint.save(ckpt_dir, step, state)
+            crash_point("checkpoint", step)
+    bar.close()
+    csv_file.close()
+    tb.close()
+    timer.seconds["learner_train"] = learner_seconds()
+
+    video = str(video_path) if video_envs and video_path.exists() else None
+    return evaluations, {"obs_spec": {k: list(v.shape) for k, v in obs_spec.items()}, "batch_size": batch_size,
+                         "seq_length": seq_len, "learner_config": repr(config), "video": video}
+
+
+def progress_records(progress: dict) -> dict[int, dict]:
+    """progress.json's record per checkpoint step (a single-record file counts as one record)."""
+    if "records" in progress:
+        return {int(s): r for s, r in progress["records"].items()}
+    if "step" in progress and "sampler_rng" in progress:
+        return {int(progress["step"]): progress}
+    return {}
+
+
+def resume_step(ckpt_dir: Path, records: dict[int, dict]) -> int | None:
+    """The latest checkpoint with a progress record. Checkpoints after it (left by a process
+    killed between a checkpoint and its record) are deleted: the rerun makes them again."""
+    steps = checkpoint.all_steps(ckpt_dir)
+    usable = [s for s in steps if s in records]
+    resume = max(usable) if usable else None
+    stale = [s for s in steps if resume is None or s > resume]
+    if stale:
+        print(f"[run] checkpoints {stale} have no progress record; redoing the steps after "
+              f"{resume or 0}", flush=True)
+        for s in stale:
+            checkpoint.delete(ckpt_dir, s)
+    return resume
+
+
+def truncate_metrics(path: Path, step: int) -> None:
+    """Drop metrics.csv's rows past `step` (logged after the checkpoint a run resumes from)."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    header, body = rows[0], rows[1:]
+    kept = [r for r in body if r and int(float(r[0])) <= step]
+    if len(kept) == len(body):
+        return
+    if step == 0 or not kept:
+        path.unlink()
+        return
+    import io
+
+    buf = io.StringIO()
+    csv.writer(buf).writerows([header, *kept])
+    atomic_write_text(path, buf.getvalue())
+
+
+def write_video(path: Path, frames: np.ndarray) -> str:
+    """Tile the envs' episodes side by side into one gif (frames (E, T, H, W, 3))."""
+    import imageio.v2 as imageio
+
+    tiled = np.concatenate(list(frames), axis=2)  # (T, H, E*W, 3)
+    with atomic_path(path) as tmp:
+        imageio.mimsave(tmp, list(tiled), format="GIF", duration=0.05)
+    return str(path)
