@@ -27,7 +27,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gsrl_jax.nets.obs_encoder import EncoderConfig  # noqa: E402
+from gsrl_jax.nets.obs_encoder import ObsEncoderConfig  # noqa: E402
 from gsrl_jax.rl import bcq, iql, iris  # noqa: E402
 from gsrl_jax.rl.registry import LEARNERS  # noqa: E402
 from gsrl_jax.rl.vae import VAEConfig  # noqa: E402
@@ -61,7 +61,7 @@ def configs(quick: bool):
     """Full robomimic sizes, or a tiny variant of the same structure for --quick."""
     if not quick:
         return {"bcq": bcq.Config(), "iql": iql.Config(), "iris": iris.Config()}
-    enc = dataclasses.replace(EncoderConfig().small(), crop_size=36)
+    enc = dataclasses.replace(ObsEncoderConfig().small(), crop_size=36)
     vae = VAEConfig(latent_dim=4, kl_weight=0.05, encoder_dims=(32,), decoder_dims=(32,))
     value = bcq.Config(critic_dims=(32,), vae=vae, encoder=enc, share_encoder=True)
     return {

@@ -41,7 +41,7 @@ from gsrl_jax.data.robomimic_io import RobomimicDataset
 from gsrl_jax.encoder.model import encode
 from gsrl_jax.encoder.train import load_encoder
 from gsrl_jax.io_utils import atomic_write_text
-from gsrl_jax.nets.obs_encoder import EncoderConfig, ObsEncoder
+from gsrl_jax.nets.obs_encoder import ObsEncoderConfig, ObsEncoder
 from gsrl_jax.sim.specs import TASK_SPECS, is_eye_in_hand
 
 TARGET = "gripper_to_cube_pos"  # robosuite Lift's object observation, metres
@@ -118,7 +118,7 @@ def policy_sets(gaussians: np.ndarray, floor: float, num: int, seed: int) -> tup
                                                 "kept_per_step_min": int(valid.min())}
 
 
-def probe(sets, steps, train_idx, test_idx, net: EncoderConfig, num_steps: int, batch: int,
+def probe(sets, steps, train_idx, test_idx, net: ObsEncoderConfig, num_steps: int, batch: int,
           lr: float, eval_every: int, seed: int, pool=None) -> dict:
     """Train and score one set encoder. `pool`: (gaussians (T, M, 14), kept mask (T, M), set
     size) to draw every training batch's sets from afresh; None trains on the fixed `sets`."""
@@ -231,7 +231,7 @@ def main():
         cube_near = np.linalg.norm(sets[..., :3] - (steps["robot0_eef_pos"] + steps[TARGET])[:, None], axis=-1) < 0.035
         counts["within_3.5cm_of_cube_median"] = float(np.median(cube_near.sum(-1)))
         print(f"  sets: {counts}", flush=True)
-        net = EncoderConfig().small()
+        net = ObsEncoderConfig().small()
         net = dataclasses.replace(net, **{k: v for k, v in settings.items() if k in NET_KEYS})
         out = probe(sets, steps, train_idx, test_idx, net, args.steps, args.batch, args.lr,
                     args.eval_every, args.seed,

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from gsrl_jax.nets.obs_encoder import EncoderConfig as ObsEncoderConfig
+from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
 from gsrl_jax.rl.registry import learner
 
 from experiments.presets import Preset

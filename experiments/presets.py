@@ -55,7 +55,7 @@ class Preset:
     # Batches drawn and gathered on the device from the dataset held there (data.device_sampler)
     # instead of formed in numpy and copied in each step.
     sample_on_device: bool
-    small_networks: bool  # EncoderConfig.small() and narrow heads (CPU only)
+    small_networks: bool  # ObsEncoderConfig.small() and narrow heads (CPU only)
     # Every learner learning rate is raised to at least this (0: the algorithms' own rates).
     # robomimic's 1e-4 rates assume 10^5 steps; a few thousand steps need larger ones.
     learner_lr_floor: float

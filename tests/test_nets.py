@@ -9,13 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsrl_jax.nets.obs_encoder import EncoderConfig, ObsEncoder, example_obs, parse_obs_spec
+from gsrl_jax.nets.obs_encoder import ObsEncoderConfig, ObsEncoder, example_obs, parse_obs_spec
 from gsrl_jax.nets.resnet import SpatialSoftmax, center_crop, random_crop
 from gsrl_jax.nets.set_transformer import SetTransformer
 
 # Small shapes: the encoders are size-generic, and compiling an 84x84 ResNet or a 64^3 3D-conv
 # backward pass takes minutes on a shared 2-core CPU. The full sizes run in benchmarks/learners.py.
-SMALL = dataclasses.replace(EncoderConfig().small(), crop_size=36)
+SMALL = dataclasses.replace(ObsEncoderConfig().small(), crop_size=36)
 PROPRIO = {
     "robot0_eef_pos": jax.ShapeDtypeStruct((3,), jnp.float32),
     "robot0_eef_quat": jax.ShapeDtypeStruct((4,), jnp.float32),

@@ -194,12 +194,12 @@ def test_cpu_preset_learner_rates_and_planner_kl():
 
 def _set_encoders(config) -> list:
     """Every observation encoder config in a (nested) learner config."""
-    from gsrl_jax.nets.obs_encoder import EncoderConfig
+    from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
 
     found = []
     for field in dataclasses.fields(config):
         value = getattr(config, field.name)
-        if isinstance(value, EncoderConfig):
+        if isinstance(value, ObsEncoderConfig):
             found.append(value)
         elif dataclasses.is_dataclass(value):
             found += _set_encoders(value)
@@ -223,12 +223,12 @@ def test_presets_set_every_set_encoder_width_and_keypoints(algo):
 
 def _crop_sizes(config) -> list[int]:
     """Every observation encoder's crop_size in a (nested) learner config."""
-    from gsrl_jax.nets.obs_encoder import EncoderConfig
+    from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
 
     found = []
     for field in dataclasses.fields(config):
         value = getattr(config, field.name)
-        if isinstance(value, EncoderConfig):
+        if isinstance(value, ObsEncoderConfig):
             found.append(value.crop_size)
         elif dataclasses.is_dataclass(value):
             found += _crop_sizes(value)

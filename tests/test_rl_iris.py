@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gsrl_jax.nets import obs_encoder
-from gsrl_jax.nets.obs_encoder import EncoderConfig
+from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
 from gsrl_jax.rl import bcq, iris
 from gsrl_jax.rl.vae import VAEConfig
 from gsrl_jax.types import Batch
@@ -28,7 +28,7 @@ B, T = 4, 3
 def config(**changes):
     base = iris.Config(planner_vae=VAE, value=bcq.Config(critic_dims=(8,), vae=VAE, share_encoder=True),
                        rnn_hidden=8, actor_dims=(8,), subgoal_horizon=T, rnn_horizon=T,
-                       encoder=EncoderConfig().small())
+                       encoder=ObsEncoderConfig().small())
     return dataclasses.replace(base, **changes)
 
 

@@ -6,7 +6,6 @@ crash windows are tests/test_run_resume.py's.
 """
 
 import json
-import sys
 from pathlib import Path
 
 import os
@@ -14,9 +13,8 @@ import os
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-
-from test_run_resume import _main as _main_points, _stamp  # noqa: E402
+# pytest puts this folder (no __init__.py) on sys.path, so the sibling module imports as is
+from test_run_resume import _main as _main_points, _stamp
 
 # Three Gaussians runs with their encoder compiles (~8 min on 2 cores): opt-in, beside the
 # points cases of test_run_resume.py; tests/test_run_gpu_fast.py runs the Gaussians path end to end.

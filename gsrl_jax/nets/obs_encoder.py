@@ -33,7 +33,7 @@ SET_FEATURES = {"points": 6, "gaussians": 14}
 
 
 @dataclasses.dataclass(frozen=True)
-class EncoderConfig:
+class ObsEncoderConfig:
     feature_dim: int = 64  # robomimic obs encoder feature_dimension
     # image (robomimic VisualCore / CropRandomizer)
     crop_size: int = 76
@@ -55,7 +55,7 @@ class EncoderConfig:
     voxel_widths: Sequence[int] = (32, 64, 128, 256)
     voxel_blocks: Sequence[int] = (1, 1, 1, 1)
 
-    def small(self) -> "EncoderConfig":
+    def small(self) -> "ObsEncoderConfig":
         """A tiny variant for CPU tests and quick runs (same structure, fewer channels)."""
         return dataclasses.replace(
             self, feature_dim=16, num_kp=8, resnet_widths=(8, 8, 16, 16), resnet_blocks=(1, 1, 1, 1),
@@ -108,7 +108,7 @@ class ObsEncoder(nn.Module):
 
     modality: str
     proprio_keys: tuple[str, ...]
-    config: EncoderConfig = EncoderConfig()
+    config: ObsEncoderConfig = ObsEncoderConfig()
 
     @nn.compact
     def __call__(self, obs: Mapping[str, jax.Array], train: bool = False) -> jax.Array:

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 from flax.training.train_state import TrainState
 
-from gsrl_jax.nets.obs_encoder import EncoderConfig
+from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
 from gsrl_jax.rl import common
 from gsrl_jax.rl.vae import ConditionalVAE, VAEConfig
 from gsrl_jax.types import Batch
@@ -40,7 +40,7 @@ class Config:
         latent_dim=14, kl_weight=0.05, encoder_dims=(1024, 1024), decoder_dims=(1024, 1024)
     )
     vae_lr: float = 1e-4  # image paper config (bcq_config default 1e-3)
-    encoder: EncoderConfig = EncoderConfig()
+    encoder: ObsEncoderConfig = ObsEncoderConfig()
     share_encoder: bool = False  # robomimic: every network has its own observation encoder
 
     def small(self) -> "Config":

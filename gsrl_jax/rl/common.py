@@ -20,7 +20,7 @@ import optax
 from flax.training.train_state import TrainState
 
 from gsrl_jax.nets.mlp import MLP
-from gsrl_jax.nets.obs_encoder import EncoderConfig, ObsEncoder, example_obs, parse_obs_spec
+from gsrl_jax.nets.obs_encoder import ObsEncoderConfig, ObsEncoder, example_obs, parse_obs_spec
 
 Params = Any
 
@@ -48,7 +48,7 @@ class ObsInfo:
     def example(self, batch_shape=(1,)) -> dict:
         return example_obs(self.spec, batch_shape)
 
-    def encoder(self, config: EncoderConfig) -> ObsEncoder:
+    def encoder(self, config: ObsEncoderConfig) -> ObsEncoder:
         return ObsEncoder(self.modality, self.proprio_keys, config)
 
     def batch_shape(self, obs: Mapping[str, jax.Array]) -> tuple[int, ...]:

@@ -24,7 +24,7 @@ from flax import struct
 from flax.training.train_state import TrainState
 
 from gsrl_jax.nets.mlp import MLP
-from gsrl_jax.nets.obs_encoder import EncoderConfig
+from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
 from gsrl_jax.rl import common
 from gsrl_jax.types import Batch
 
@@ -48,7 +48,7 @@ class Config:
     init_last_fc: float = 0.001  # actor.net.gaussian.init_last_fc_weight
     std_limits: tuple[float, float] = (0.007, 7.5)  # GaussianActorNetwork std_limits
     mean_limits: tuple[float, float] = (-9.0, 9.0)  # GaussianActorNetwork mean_limits
-    encoder: EncoderConfig = EncoderConfig()
+    encoder: ObsEncoderConfig = ObsEncoderConfig()
     share_encoder: bool = False  # robomimic: every network has its own observation encoder
 
     def small(self) -> "Config":

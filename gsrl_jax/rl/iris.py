@@ -36,7 +36,7 @@ from flax import struct
 from flax.training.train_state import TrainState
 
 from gsrl_jax.nets.mlp import MLP
-from gsrl_jax.nets.obs_encoder import EncoderConfig
+from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
 from gsrl_jax.rl import bcq, common
 from gsrl_jax.rl import moments as moments_lib
 from gsrl_jax.rl.vae import ConditionalVAE, VAEConfig
@@ -79,7 +79,7 @@ class Config:
     rnn_layers: int = 2  # bc_config rnn.num_layers
     rnn_horizon: int = 10  # bc_config rnn.horizon (LSTM state reset at rollout)
     actor_dims: tuple[int, ...] = (1024, 1024)  # bc_config actor_layer_dims (after the RNN)
-    encoder: EncoderConfig = EncoderConfig()  # IRIS's one observation encoder (the subgoal space)
+    encoder: ObsEncoderConfig = ObsEncoderConfig()  # IRIS's one observation encoder (the subgoal space)
 
     def small(self) -> "Config":
         """Narrow networks for CPU runs and tests: the small observation encoder (here and in the
