@@ -11,6 +11,8 @@ floor, at the same step.
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -94,215 +96,11 @@ class TransportExpert:
     def act(self, state: base.ExpertState, obs: dict, key: jax.Array):
         p, mem = state.params, state.memory
         arm = lambda i: {n: p[n][i] for n in _PER_ARM}
-        eef = [obs["robot0_eef_pos"], obs["robot1_eef_pos"]]
-        quat = [obs["robot0_eef_quat"], obs["robot1_eef_quat"]]
-        hand_yaw = [base.yaw_of(base.quat_xyzw_to_mat(q)) for q in quat]
-        gap = [base.finger_gap(obs["robot0_gripper_qpos"]), base.finger_gap(obs["robot1_gripper_qpos"])]
         ph, t = state.phase, state.timer
-
-        # --- the objects
-        hammer = obs["payload_pos"]
-        axis = base.quat_xyzw_to_mat(obs["payload_quat"])[:, 2]  # along the handle, towards the head
-        axis_yaw = jnp.arctan2(axis[1], axis[0])
-        # robot 0 takes the head's half, about the centre of mass; robot 1 the other half. Held
-        # by the far end of the other half, the head's weight turned the hammer in robot 0's
-        # fingers, up to hanging head down (robosuite), and robot 1 could not take it.
-        grip_s = p["grip_s"]
-        grip = [hammer + axis * grip_s[0], hammer - axis * grip_s[1]]
-        # robot 1's fingers are closed around its half of the handle
-        taken = (gap[1] > TAKEN_GAP) & (jnp.linalg.norm(eef[1] - grip[1]) < 0.03)
-        lid = obs["lid_handle_pos"]
-        lid_long = base.quat_xyzw_to_mat(obs["lid_handle_quat"])[:, 1]  # the handle's long axis
-        lid_yaw = base.nearest_symmetric_yaw(jnp.arctan2(lid_long[1], lid_long[0]), hand_yaw[0], jnp.pi)
-        trash = obs["trash_pos"]
-        trash_yaw = base.nearest_symmetric_yaw(
-            base.yaw_of(base.quat_xyzw_to_mat(obs["trash_quat"])), hand_yaw[1], jnp.pi / 2)
-        target_bin, trash_bin = obs["target_bin_pos"], obs["trash_bin_pos"]
-
-        # hovering over an object in a bin, the fingertips (1.3 cm below the grip site) clear
-        # the walls, which the grippers collide with (in robosuite and in the port)
-        above_walls = WALL_TOP + 0.03 + p["hover"][0] - 0.06
-
-        # --- robot 0
-        e0 = eef[0]
-        z0 = p["carry_z"][0]
-        lid_grasp = lid + jnp.array([0.0, 0.0, p["lid_dz"]])
-        lid_hold = e0 - lid
-        # let the lid go 2-3 cm above the table (its handle is 2.5 cm above its bottom)
-        lid_place = jnp.concatenate([p["lid_xy"], jnp.array([TABLE_Z + 0.05])]) + lid_hold
-        h0_grasp = grip[0] + jnp.array([0.0, 0.0, p["hammer_dz"][0]])
-        h0_yaw = base.nearest_symmetric_yaw(axis_yaw, hand_yaw[0], jnp.pi)
-        # at the hand-over the handle points along y with the head towards robot 0, so robot 1
-        # reaches its half from above: robot 0 turns the hammer round (up to pi) on the way, at
-        # most 1 rad of target ahead of the hand (rotation_log is ill-conditioned near pi)
-        held_rel = base.wrap(hand_yaw[0] - axis_yaw)  # the hand's heading on the handle, ~0 or ~pi
-        give_full = -jnp.pi / 2 + p["handover_yaw"] + held_rel
-        # A turn near pi can go either way; the wrong way ran the last joint (+-2.90 rad; a world
-        # yaw of +d turns it by about -d, robosuite) into its limit, and robot 0 stalled. The way
-        # that leaves it more room is chosen before the carry and kept.
-        turn = base.wrap(give_full - hand_yaw[0])
-        other = turn - 2 * jnp.pi * jnp.sign(turn)
-        q7 = obs["robot0_joint_pos"][6]
-        way = jnp.where(ph[0] < H_CARRY,
-                        jnp.sign(jnp.where(jnp.abs(q7 - turn) <= jnp.abs(q7 - other), turn, other)),
-                        mem["turn"])
-        turn = jnp.where((jnp.sign(turn) != way) & (jnp.abs(turn) > 0.5), other, turn)
-        give_yaw = hand_yaw[0] + jnp.clip(turn, -1.0, 1.0)
-        handover0 = p["handover"] - jnp.array([0.0, grip_s[0] + grip_s[1], 0.0])
-        targets0 = jnp.stack([
-            lid_grasp.at[2].add(p["hover"][0]),                                   # L_HOVER
-            base.descend_target(e0, lid_grasp),                                   # L_DESCEND
-            lid_grasp,                                                            # L_CLOSE
-            jnp.concatenate([e0[:2], z0[None]]),                                  # L_LIFT
-            jnp.concatenate([lid_place[:2], z0[None]]),                           # L_MOVE
-            lid_place,                                                            # L_LOWER
-            e0,                                                                   # L_RELEASE
-            e0.at[2].set(z0),                                                     # L_UP
-            h0_grasp.at[2].set(above_walls),                                      # H_HOVER
-            base.descend_target(e0, h0_grasp),                                    # H_DESCEND
-            h0_grasp,                                                             # H_CLOSE
-            jnp.concatenate([e0[:2], z0[None]]),                                  # H_LIFT
-            handover0,                                                            # H_CARRY
-            handover0,                                                            # H_WAIT
-            e0,                                                                   # H_RELEASE
-            # straight up off the handle first: moving along it, the fingers can catch the head
-            e0.at[2].set(handover0[2] + 0.1),                                     # H_RETREAT
-            p["home0"],                                                           # R0_DONE
-        ])
-        yaws0 = jnp.stack([lid_yaw, lid_yaw, hand_yaw[0], hand_yaw[0], hand_yaw[0], hand_yaw[0],
-                           hand_yaw[0], hand_yaw[0], h0_yaw, h0_yaw, hand_yaw[0], hand_yaw[0],
-                           give_yaw, give_yaw, hand_yaw[0], hand_yaw[0], hand_yaw[0]])
-        grip0 = _gripper(ph[0], (L_CLOSE, L_LIFT, L_MOVE, L_LOWER, H_CLOSE, H_LIFT, H_CARRY, H_WAIT))
-        err0 = targets0[ph[0]] - e0
-        yaw_err0 = jnp.abs(base.wrap(yaws0[ph[0]] - hand_yaw[0]))
-        lid_missed = (gap[0] < MISSED_GAP["lid"]) | (jnp.linalg.norm(lid_hold) > 0.05)
-        # once lifted, the hammer may slide or turn in the fingers (robot 1 bumps it on taking
-        # it): only closed fingers or a hammer far off mean it is gone. A false alarm here opened
-        # the hand over the gap and dropped the hammer on the floor (MJX).
-        slip0 = jnp.where(ph[0] == H_LIFT, 0.05, 0.1)
-        hammer_missed0 = (gap[0] < MISSED_GAP["hammer"]) | (jnp.linalg.norm(e0 - grip[0]) > slip0)
-        lid_held = (ph[0] == L_LIFT) | (ph[0] == L_MOVE) | (ph[0] == L_LOWER)
-        hammer_held0 = (ph[0] == H_LIFT) | (ph[0] == H_CARRY) | (ph[0] == H_WAIT)
-        n0 = jnp.linalg.norm(err0)
-        next0 = jnp.select(
-            [
-                lid_held & lid_missed & (t[0] > 3),
-                hammer_held0 & hammer_missed0 & (t[0] > 3),
-                (ph[0] == L_HOVER) & (((n0 < 0.02) & (yaw_err0 < 0.1)) | (t[0] > 80)),
-                (ph[0] == L_DESCEND) & ((n0 < 0.008) | (t[0] > 30)),
-                (ph[0] == L_CLOSE) & (t[0] >= p["close_steps"][0]),
-                (ph[0] == L_LIFT) & ((err0[2] < 0.02) | (t[0] > 60)),
-                (ph[0] == L_MOVE) & ((n0 < 0.03) | (t[0] > 100)),
-                (ph[0] == L_LOWER) & ((err0[2] > -0.01) | (t[0] > 40)),
-                (ph[0] == L_RELEASE) & (t[0] > 6),
-                (ph[0] == L_UP) & ((err0[2] < 0.03) | (t[0] > 40)),
-                (ph[0] == H_HOVER) & (((n0 < 0.02) & (yaw_err0 < 0.1)) | (t[0] > 80)),
-                (ph[0] == H_DESCEND) & ((n0 < 0.007) | (t[0] > 30)),
-                (ph[0] == H_CLOSE) & (t[0] >= p["close_steps"][0]),
-                (ph[0] == H_LIFT) & ((err0[2] < 0.02) | (t[0] > 60)),
-                (ph[0] == H_CARRY) & (((n0 < 0.015) & (yaw_err0 < 0.1)) | (t[0] > 120)),
-                # let go once robot 1 has closed on its half
-                (ph[0] == H_WAIT) & (ph[1] == G_HOLD) & (t[1] >= 6) & taken,
-                (ph[0] == H_RELEASE) & (t[0] > 8),
-                (ph[0] == H_RETREAT) & ((jnp.abs(err0[2]) < 0.02) | (t[0] > 30)),
-            ],
-            [L_HOVER, H_HOVER, L_DESCEND, L_CLOSE, L_LIFT, L_MOVE, L_LOWER, L_RELEASE, L_UP, H_HOVER,
-             H_DESCEND, H_CLOSE, H_LIFT, H_CARRY, H_WAIT, H_RELEASE, H_RETREAT, R0_DONE],
-            ph[0],
-        )
-
-        # --- robot 1
-        e1 = eef[1]
-        z1 = p["carry_z"][1]
-        trash_grasp = trash + jnp.array([0.0, 0.0, p["trash_dz"]])
-        trash_hold = e1 - trash
-        trash_goal = jnp.concatenate([trash_bin[:2] + p["trash_xy"], p["trash_release_z"][None]]) + trash_hold
-        h1_grasp = grip[1] + jnp.array([0.0, 0.0, p["hammer_dz"][1]])
-        h1_yaw = base.nearest_symmetric_yaw(axis_yaw, hand_yaw[1], jnp.pi)
-        hammer_hold = e1 - hammer
-        # robot 1 takes the held-out hammer with its hand tilted about x towards robot 0, coming
-        # in along its fingers; the tilt grows as the hand reaches out, and goes back to pointing
-        # down on the way home (tilted near the base, the wrist runs into its joint limit)
-        reach_tilt = lambda pos: -p["tilt"] * jnp.clip((BASE_Y[1] - pos[1] - 0.5) / 0.25, 0.0, 1.0)
-        tilt1 = reach_tilt(e1)
-        grasp_tilt = reach_tilt(h1_grasp)
-        approach = jnp.array([0.0, -jnp.sin(grasp_tilt), jnp.cos(grasp_tilt)])
-        R1 = base.quat_xyzw_to_mat(quat[1])
-        tilt_err1 = jnp.abs(jnp.arctan2(R1[1, 2], -R1[2, 2]) - tilt1)
-        # the hammer's extent along its axis runs from -0.1 to about +0.13: centre that span
-        drop_root = jnp.concatenate([target_bin[:2] + p["drop_xy"] - axis[:2] * 0.016, p["drop_z"][None]])
-        drop = drop_root + jnp.concatenate([hammer_hold[:2], jnp.zeros(1)])
-        targets1 = jnp.stack([
-            trash_grasp.at[2].set(above_walls),                                   # T_HOVER
-            base.descend_target(e1, trash_grasp),                                 # T_DESCEND
-            trash_grasp,                                                          # T_CLOSE
-            jnp.concatenate([e1[:2], z1[None]]),                                  # T_LIFT
-            jnp.concatenate([trash_goal[:2], z1[None]]),                          # T_CARRY
-            trash_goal,                                                           # T_LOWER
-            e1,                                                                   # T_RELEASE
-            e1.at[2].set(z1),                                                     # T_UP
-            p["wait_xyz"],                                                        # W_WAIT
-            h1_grasp + approach * p["grasp_hover"],                               # G_HOVER
-            h1_grasp,                                                             # G_DESCEND
-            h1_grasp,                                                             # G_CLOSE
-            e1,                                                                   # G_HOLD
-            jnp.concatenate([drop[:2], z1[None]]),                                # G_CARRY
-            drop,                                                                 # G_LOWER
-            e1,                                                                   # G_RELEASE
-            e1.at[2].set(z1),                                                     # G_UP
-            e1,                                                                   # R1_DONE
-        ])
-        yaws1 = jnp.stack([trash_yaw, trash_yaw, hand_yaw[1], hand_yaw[1], hand_yaw[1], hand_yaw[1],
-                           hand_yaw[1], hand_yaw[1], hand_yaw[1], h1_yaw, h1_yaw, hand_yaw[1],
-                           hand_yaw[1], hand_yaw[1], hand_yaw[1], hand_yaw[1], hand_yaw[1], hand_yaw[1]])
-        tilts1 = jnp.where(jnp.isin(jnp.arange(R1_DONE + 1), jnp.array([G_HOVER, G_DESCEND, G_CLOSE, G_HOLD, G_CARRY, G_LOWER, G_RELEASE])),
-                           tilt1, 0.0)
-        grip1 = _gripper(ph[1], (T_CLOSE, T_LIFT, T_CARRY, T_LOWER, G_CLOSE, G_HOLD, G_CARRY, G_LOWER))
-        err1 = targets1[ph[1]] - e1
-        yaw_err1 = jnp.abs(base.wrap(yaws1[ph[1]] - hand_yaw[1]))
-        n1 = jnp.linalg.norm(err1)
-        trash_missed = (gap[1] < MISSED_GAP["trash"]) | (jnp.linalg.norm(trash_hold) > 0.05)
-        # carrying, the head (the heavy end) may turn the hammer about the grip; as for robot 0
-        slip1 = jnp.where(ph[1] == G_HOLD, 0.06, 0.1)
-        hammer_missed1 = (gap[1] < jnp.where(ph[1] == G_HOLD, TAKEN_GAP, MISSED_GAP["hammer"])) | (
-            jnp.linalg.norm(e1 - grip[1]) > slip1)
-        trash_held = (ph[1] == T_LIFT) | (ph[1] == T_CARRY) | (ph[1] == T_LOWER)
-        hammer_held1 = (ph[1] == G_HOLD) | (ph[1] == G_CARRY) | (ph[1] == G_LOWER)
-        # robot 0 holds the hammer out, still: robot 1 may come for it
-        offered = (ph[0] == H_WAIT) & (t[0] > 3)
-        # the hammer lies somewhere robot 0 no longer holds it: robot 1 picks it up on its own
-        loose = (ph[0] >= H_RETREAT)
-        next1 = jnp.select(
-            [
-                trash_held & trash_missed & (t[1] > 3),
-                hammer_held1 & hammer_missed1 & (t[1] > 3),
-                (ph[1] == T_HOVER) & (((n1 < 0.02) & (yaw_err1 < 0.1)) | (t[1] > 80)),
-                (ph[1] == T_DESCEND) & ((n1 < 0.008) | (t[1] > 30)),
-                (ph[1] == T_CLOSE) & (t[1] >= p["close_steps"][1]),
-                (ph[1] == T_LIFT) & ((err1[2] < 0.02) | (t[1] > 60)),
-                (ph[1] == T_CARRY) & ((n1 < 0.02) | (t[1] > 100)),
-                (ph[1] == T_LOWER) & ((err1[2] > -0.01) | (t[1] > 40)),
-                (ph[1] == T_RELEASE) & (t[1] > 6),
-                (ph[1] == T_UP) & ((err1[2] < 0.03) | (t[1] > 40)),
-                (ph[1] == W_WAIT) & (offered | loose),
-                (ph[1] == G_HOVER) & (((n1 < 0.02) & (yaw_err1 < 0.1) & (tilt_err1 < 0.1)) | (t[1] > 80)),
-                (ph[1] == G_DESCEND) & (n1 < 0.008),
-                (ph[1] == G_DESCEND) & (t[1] > 30),  # stalled: back up and come in again
-                (ph[1] == G_CLOSE) & (t[1] >= p["close_steps"][1]),
-                # carry once robot 0 has let go and lifted its hand off the handle
-                (ph[1] == G_HOLD) & ((ph[0] == R0_DONE) | (~hammer_held0 & (ph[0] != H_RELEASE)
-                                                            & (ph[0] != H_RETREAT) & (t[1] > 20))),
-                (ph[1] == G_CARRY) & ((n1 < 0.02) | (t[1] > 100)),
-                (ph[1] == G_LOWER) & ((err1[2] > -0.01) | (t[1] > 40)),
-                (ph[1] == G_RELEASE) & (t[1] > 8),
-            ],
-            [T_HOVER, G_HOVER, T_DESCEND, T_CLOSE, T_LIFT, T_CARRY, T_LOWER, T_RELEASE, T_UP, W_WAIT,
-             G_HOVER, G_DESCEND, G_CLOSE, G_HOVER, G_HOLD, G_CARRY, G_LOWER, G_RELEASE, G_UP],
-            ph[1],
-        )
-        # after a drop, wait for the hammer to settle, then check (success ends the episode)
-        next1 = jnp.where((ph[1] == G_UP) & (t[1] > 30) & (jnp.ravel(obs["payload_in_target_bin"])[0] < 0.5),
-                          G_HOVER, next1)
+        scene = _read_scene(obs, p)
+        eef, quat = scene.eef, scene.quat
+        targets0, yaws0, grip0, err0, next0, way, hammer_held0 = _plan_robot0(scene, obs, p, ph, t, mem)
+        targets1, yaws1, tilts1, grip1, err1, next1 = _plan_robot1(scene, obs, p, ph, t, hammer_held0)
 
         # --- actions
         k0, k1 = jax.random.split(key)
@@ -325,3 +123,252 @@ _FREE_MOTION = ((L_HOVER, L_MOVE, H_HOVER, H_CARRY, H_RETREAT), (T_HOVER, T_CARR
 
 def _gripper(phase: jax.Array, closed: tuple[int, ...]) -> jax.Array:
     return jnp.where(jnp.isin(phase, jnp.array(closed)), base.CLOSE, base.OPEN)
+
+
+class _Scene(NamedTuple):
+    """What both hands' plans read off one observation: the hands, the objects, the grips."""
+
+    eef: Any
+    quat: Any
+    hand_yaw: Any
+    gap: Any
+    hammer: Any
+    axis: Any
+    axis_yaw: Any
+    grip_s: Any
+    grip: Any
+    taken: Any
+    lid: Any
+    lid_yaw: Any
+    trash: Any
+    trash_yaw: Any
+    target_bin: Any
+    trash_bin: Any
+    above_walls: Any
+
+
+def _read_scene(obs: dict, p: dict) -> _Scene:
+    eef = [obs["robot0_eef_pos"], obs["robot1_eef_pos"]]
+    quat = [obs["robot0_eef_quat"], obs["robot1_eef_quat"]]
+    hand_yaw = [base.yaw_of(base.quat_xyzw_to_mat(q)) for q in quat]
+    gap = [base.finger_gap(obs["robot0_gripper_qpos"]), base.finger_gap(obs["robot1_gripper_qpos"])]
+
+    # the objects
+    hammer = obs["payload_pos"]
+    axis = base.quat_xyzw_to_mat(obs["payload_quat"])[:, 2]  # along the handle, towards the head
+    axis_yaw = jnp.arctan2(axis[1], axis[0])
+    # robot 0 takes the head's half, about the centre of mass; robot 1 the other half. Held
+    # by the far end of the other half, the head's weight turned the hammer in robot 0's
+    # fingers, up to hanging head down (robosuite), and robot 1 could not take it.
+    grip_s = p["grip_s"]
+    grip = [hammer + axis * grip_s[0], hammer - axis * grip_s[1]]
+    # robot 1's fingers are closed around its half of the handle
+    taken = (gap[1] > TAKEN_GAP) & (jnp.linalg.norm(eef[1] - grip[1]) < 0.03)
+    lid = obs["lid_handle_pos"]
+    lid_long = base.quat_xyzw_to_mat(obs["lid_handle_quat"])[:, 1]  # the handle's long axis
+    lid_yaw = base.nearest_symmetric_yaw(jnp.arctan2(lid_long[1], lid_long[0]), hand_yaw[0], jnp.pi)
+    trash = obs["trash_pos"]
+    trash_yaw = base.nearest_symmetric_yaw(
+        base.yaw_of(base.quat_xyzw_to_mat(obs["trash_quat"])), hand_yaw[1], jnp.pi / 2)
+    target_bin, trash_bin = obs["target_bin_pos"], obs["trash_bin_pos"]
+
+    # hovering over an object in a bin, the fingertips (1.3 cm below the grip site) clear
+    # the walls, which the grippers collide with (in robosuite and in the port)
+    above_walls = WALL_TOP + 0.03 + p["hover"][0] - 0.06
+
+    return _Scene(eef, quat, hand_yaw, gap, hammer, axis, axis_yaw, grip_s, grip, taken, lid, lid_yaw, trash,
+                  trash_yaw, target_bin, trash_bin, above_walls)
+
+
+def _plan_robot0(scene: _Scene, obs: dict, p: dict, ph, t, mem: dict):
+    """Robot 0 (the lid, then the hammer's hand-over): per-phase targets and yaws, the gripper
+    command, the position error, the next phase, the turn direction kept for the carry, and
+    whether it holds the hammer."""
+    (eef, quat, hand_yaw, gap, hammer, axis, axis_yaw, grip_s, grip, taken, lid, lid_yaw, trash,
+     trash_yaw, target_bin, trash_bin, above_walls) = scene
+    e0 = eef[0]
+    z0 = p["carry_z"][0]
+    lid_grasp = lid + jnp.array([0.0, 0.0, p["lid_dz"]])
+    lid_hold = e0 - lid
+    # let the lid go 2-3 cm above the table (its handle is 2.5 cm above its bottom)
+    lid_place = jnp.concatenate([p["lid_xy"], jnp.array([TABLE_Z + 0.05])]) + lid_hold
+    h0_grasp = grip[0] + jnp.array([0.0, 0.0, p["hammer_dz"][0]])
+    h0_yaw = base.nearest_symmetric_yaw(axis_yaw, hand_yaw[0], jnp.pi)
+    # at the hand-over the handle points along y with the head towards robot 0, so robot 1
+    # reaches its half from above: robot 0 turns the hammer round (up to pi) on the way, at
+    # most 1 rad of target ahead of the hand (rotation_log is ill-conditioned near pi)
+    held_rel = base.wrap(hand_yaw[0] - axis_yaw)  # the hand's heading on the handle, ~0 or ~pi
+    give_full = -jnp.pi / 2 + p["handover_yaw"] + held_rel
+    # A turn near pi can go either way; the wrong way ran the last joint (+-2.90 rad; a world
+    # yaw of +d turns it by about -d, robosuite) into its limit, and robot 0 stalled. The way
+    # that leaves it more room is chosen before the carry and kept.
+    turn = base.wrap(give_full - hand_yaw[0])
+    other = turn - 2 * jnp.pi * jnp.sign(turn)
+    q7 = obs["robot0_joint_pos"][6]
+    way = jnp.where(ph[0] < H_CARRY,
+                    jnp.sign(jnp.where(jnp.abs(q7 - turn) <= jnp.abs(q7 - other), turn, other)),
+                    mem["turn"])
+    turn = jnp.where((jnp.sign(turn) != way) & (jnp.abs(turn) > 0.5), other, turn)
+    give_yaw = hand_yaw[0] + jnp.clip(turn, -1.0, 1.0)
+    handover0 = p["handover"] - jnp.array([0.0, grip_s[0] + grip_s[1], 0.0])
+    targets0 = jnp.stack([
+        lid_grasp.at[2].add(p["hover"][0]),                                   # L_HOVER
+        base.descend_target(e0, lid_grasp),                                   # L_DESCEND
+        lid_grasp,                                                            # L_CLOSE
+        jnp.concatenate([e0[:2], z0[None]]),                                  # L_LIFT
+        jnp.concatenate([lid_place[:2], z0[None]]),                           # L_MOVE
+        lid_place,                                                            # L_LOWER
+        e0,                                                                   # L_RELEASE
+        e0.at[2].set(z0),                                                     # L_UP
+        h0_grasp.at[2].set(above_walls),                                      # H_HOVER
+        base.descend_target(e0, h0_grasp),                                    # H_DESCEND
+        h0_grasp,                                                             # H_CLOSE
+        jnp.concatenate([e0[:2], z0[None]]),                                  # H_LIFT
+        handover0,                                                            # H_CARRY
+        handover0,                                                            # H_WAIT
+        e0,                                                                   # H_RELEASE
+        # straight up off the handle first: moving along it, the fingers can catch the head
+        e0.at[2].set(handover0[2] + 0.1),                                     # H_RETREAT
+        p["home0"],                                                           # R0_DONE
+    ])
+    yaws0 = jnp.stack([lid_yaw, lid_yaw, hand_yaw[0], hand_yaw[0], hand_yaw[0], hand_yaw[0],
+                       hand_yaw[0], hand_yaw[0], h0_yaw, h0_yaw, hand_yaw[0], hand_yaw[0],
+                       give_yaw, give_yaw, hand_yaw[0], hand_yaw[0], hand_yaw[0]])
+    grip0 = _gripper(ph[0], (L_CLOSE, L_LIFT, L_MOVE, L_LOWER, H_CLOSE, H_LIFT, H_CARRY, H_WAIT))
+    err0 = targets0[ph[0]] - e0
+    yaw_err0 = jnp.abs(base.wrap(yaws0[ph[0]] - hand_yaw[0]))
+    lid_missed = (gap[0] < MISSED_GAP["lid"]) | (jnp.linalg.norm(lid_hold) > 0.05)
+    # once lifted, the hammer may slide or turn in the fingers (robot 1 bumps it on taking
+    # it): only closed fingers or a hammer far off mean it is gone. A false alarm here opened
+    # the hand over the gap and dropped the hammer on the floor (MJX).
+    slip0 = jnp.where(ph[0] == H_LIFT, 0.05, 0.1)
+    hammer_missed0 = (gap[0] < MISSED_GAP["hammer"]) | (jnp.linalg.norm(e0 - grip[0]) > slip0)
+    lid_held = (ph[0] == L_LIFT) | (ph[0] == L_MOVE) | (ph[0] == L_LOWER)
+    hammer_held0 = (ph[0] == H_LIFT) | (ph[0] == H_CARRY) | (ph[0] == H_WAIT)
+    n0 = jnp.linalg.norm(err0)
+    next0 = jnp.select(
+        [
+            lid_held & lid_missed & (t[0] > 3),
+            hammer_held0 & hammer_missed0 & (t[0] > 3),
+            (ph[0] == L_HOVER) & (((n0 < 0.02) & (yaw_err0 < 0.1)) | (t[0] > 80)),
+            (ph[0] == L_DESCEND) & ((n0 < 0.008) | (t[0] > 30)),
+            (ph[0] == L_CLOSE) & (t[0] >= p["close_steps"][0]),
+            (ph[0] == L_LIFT) & ((err0[2] < 0.02) | (t[0] > 60)),
+            (ph[0] == L_MOVE) & ((n0 < 0.03) | (t[0] > 100)),
+            (ph[0] == L_LOWER) & ((err0[2] > -0.01) | (t[0] > 40)),
+            (ph[0] == L_RELEASE) & (t[0] > 6),
+            (ph[0] == L_UP) & ((err0[2] < 0.03) | (t[0] > 40)),
+            (ph[0] == H_HOVER) & (((n0 < 0.02) & (yaw_err0 < 0.1)) | (t[0] > 80)),
+            (ph[0] == H_DESCEND) & ((n0 < 0.007) | (t[0] > 30)),
+            (ph[0] == H_CLOSE) & (t[0] >= p["close_steps"][0]),
+            (ph[0] == H_LIFT) & ((err0[2] < 0.02) | (t[0] > 60)),
+            (ph[0] == H_CARRY) & (((n0 < 0.015) & (yaw_err0 < 0.1)) | (t[0] > 120)),
+            # let go once robot 1 has closed on its half
+            (ph[0] == H_WAIT) & (ph[1] == G_HOLD) & (t[1] >= 6) & taken,
+            (ph[0] == H_RELEASE) & (t[0] > 8),
+            (ph[0] == H_RETREAT) & ((jnp.abs(err0[2]) < 0.02) | (t[0] > 30)),
+        ],
+        [L_HOVER, H_HOVER, L_DESCEND, L_CLOSE, L_LIFT, L_MOVE, L_LOWER, L_RELEASE, L_UP, H_HOVER,
+         H_DESCEND, H_CLOSE, H_LIFT, H_CARRY, H_WAIT, H_RELEASE, H_RETREAT, R0_DONE],
+        ph[0],
+    )
+    return targets0, yaws0, grip0, err0, next0, way, hammer_held0
+
+
+def _plan_robot1(scene: _Scene, obs: dict, p: dict, ph, t, hammer_held0):
+    """Robot 1 (the trash, then taking the hammer to the target bin): per-phase targets, yaws and
+    tilts, the gripper command, the position error and the next phase."""
+    (eef, quat, hand_yaw, gap, hammer, axis, axis_yaw, grip_s, grip, taken, lid, lid_yaw, trash,
+     trash_yaw, target_bin, trash_bin, above_walls) = scene
+    e1 = eef[1]
+    z1 = p["carry_z"][1]
+    trash_grasp = trash + jnp.array([0.0, 0.0, p["trash_dz"]])
+    trash_hold = e1 - trash
+    trash_goal = jnp.concatenate([trash_bin[:2] + p["trash_xy"], p["trash_release_z"][None]]) + trash_hold
+    h1_grasp = grip[1] + jnp.array([0.0, 0.0, p["hammer_dz"][1]])
+    h1_yaw = base.nearest_symmetric_yaw(axis_yaw, hand_yaw[1], jnp.pi)
+    hammer_hold = e1 - hammer
+    # robot 1 takes the held-out hammer with its hand tilted about x towards robot 0, coming
+    # in along its fingers; the tilt grows as the hand reaches out, and goes back to pointing
+    # down on the way home (tilted near the base, the wrist runs into its joint limit)
+    reach_tilt = lambda pos: -p["tilt"] * jnp.clip((BASE_Y[1] - pos[1] - 0.5) / 0.25, 0.0, 1.0)
+    tilt1 = reach_tilt(e1)
+    grasp_tilt = reach_tilt(h1_grasp)
+    approach = jnp.array([0.0, -jnp.sin(grasp_tilt), jnp.cos(grasp_tilt)])
+    R1 = base.quat_xyzw_to_mat(quat[1])
+    tilt_err1 = jnp.abs(jnp.arctan2(R1[1, 2], -R1[2, 2]) - tilt1)
+    # the hammer's extent along its axis runs from -0.1 to about +0.13: centre that span
+    drop_root = jnp.concatenate([target_bin[:2] + p["drop_xy"] - axis[:2] * 0.016, p["drop_z"][None]])
+    drop = drop_root + jnp.concatenate([hammer_hold[:2], jnp.zeros(1)])
+    targets1 = jnp.stack([
+        trash_grasp.at[2].set(above_walls),                                   # T_HOVER
+        base.descend_target(e1, trash_grasp),                                 # T_DESCEND
+        trash_grasp,                                                          # T_CLOSE
+        jnp.concatenate([e1[:2], z1[None]]),                                  # T_LIFT
+        jnp.concatenate([trash_goal[:2], z1[None]]),                          # T_CARRY
+        trash_goal,                                                           # T_LOWER
+        e1,                                                                   # T_RELEASE
+        e1.at[2].set(z1),                                                     # T_UP
+        p["wait_xyz"],                                                        # W_WAIT
+        h1_grasp + approach * p["grasp_hover"],                               # G_HOVER
+        h1_grasp,                                                             # G_DESCEND
+        h1_grasp,                                                             # G_CLOSE
+        e1,                                                                   # G_HOLD
+        jnp.concatenate([drop[:2], z1[None]]),                                # G_CARRY
+        drop,                                                                 # G_LOWER
+        e1,                                                                   # G_RELEASE
+        e1.at[2].set(z1),                                                     # G_UP
+        e1,                                                                   # R1_DONE
+    ])
+    yaws1 = jnp.stack([trash_yaw, trash_yaw, hand_yaw[1], hand_yaw[1], hand_yaw[1], hand_yaw[1],
+                       hand_yaw[1], hand_yaw[1], hand_yaw[1], h1_yaw, h1_yaw, hand_yaw[1],
+                       hand_yaw[1], hand_yaw[1], hand_yaw[1], hand_yaw[1], hand_yaw[1], hand_yaw[1]])
+    tilts1 = jnp.where(jnp.isin(jnp.arange(R1_DONE + 1), jnp.array([G_HOVER, G_DESCEND, G_CLOSE, G_HOLD, G_CARRY, G_LOWER, G_RELEASE])),
+                       tilt1, 0.0)
+    grip1 = _gripper(ph[1], (T_CLOSE, T_LIFT, T_CARRY, T_LOWER, G_CLOSE, G_HOLD, G_CARRY, G_LOWER))
+    err1 = targets1[ph[1]] - e1
+    yaw_err1 = jnp.abs(base.wrap(yaws1[ph[1]] - hand_yaw[1]))
+    n1 = jnp.linalg.norm(err1)
+    trash_missed = (gap[1] < MISSED_GAP["trash"]) | (jnp.linalg.norm(trash_hold) > 0.05)
+    # carrying, the head (the heavy end) may turn the hammer about the grip; as for robot 0
+    slip1 = jnp.where(ph[1] == G_HOLD, 0.06, 0.1)
+    hammer_missed1 = (gap[1] < jnp.where(ph[1] == G_HOLD, TAKEN_GAP, MISSED_GAP["hammer"])) | (
+        jnp.linalg.norm(e1 - grip[1]) > slip1)
+    trash_held = (ph[1] == T_LIFT) | (ph[1] == T_CARRY) | (ph[1] == T_LOWER)
+    hammer_held1 = (ph[1] == G_HOLD) | (ph[1] == G_CARRY) | (ph[1] == G_LOWER)
+    # robot 0 holds the hammer out, still: robot 1 may come for it
+    offered = (ph[0] == H_WAIT) & (t[0] > 3)
+    # the hammer lies somewhere robot 0 no longer holds it: robot 1 picks it up on its own
+    loose = (ph[0] >= H_RETREAT)
+    next1 = jnp.select(
+        [
+            trash_held & trash_missed & (t[1] > 3),
+            hammer_held1 & hammer_missed1 & (t[1] > 3),
+            (ph[1] == T_HOVER) & (((n1 < 0.02) & (yaw_err1 < 0.1)) | (t[1] > 80)),
+            (ph[1] == T_DESCEND) & ((n1 < 0.008) | (t[1] > 30)),
+            (ph[1] == T_CLOSE) & (t[1] >= p["close_steps"][1]),
+            (ph[1] == T_LIFT) & ((err1[2] < 0.02) | (t[1] > 60)),
+            (ph[1] == T_CARRY) & ((n1 < 0.02) | (t[1] > 100)),
+            (ph[1] == T_LOWER) & ((err1[2] > -0.01) | (t[1] > 40)),
+            (ph[1] == T_RELEASE) & (t[1] > 6),
+            (ph[1] == T_UP) & ((err1[2] < 0.03) | (t[1] > 40)),
+            (ph[1] == W_WAIT) & (offered | loose),
+            (ph[1] == G_HOVER) & (((n1 < 0.02) & (yaw_err1 < 0.1) & (tilt_err1 < 0.1)) | (t[1] > 80)),
+            (ph[1] == G_DESCEND) & (n1 < 0.008),
+            (ph[1] == G_DESCEND) & (t[1] > 30),  # stalled: back up and come in again
+            (ph[1] == G_CLOSE) & (t[1] >= p["close_steps"][1]),
+            # carry once robot 0 has let go and lifted its hand off the handle
+            (ph[1] == G_HOLD) & ((ph[0] == R0_DONE) | (~hammer_held0 & (ph[0] != H_RELEASE)
+                                                        & (ph[0] != H_RETREAT) & (t[1] > 20))),
+            (ph[1] == G_CARRY) & ((n1 < 0.02) | (t[1] > 100)),
+            (ph[1] == G_LOWER) & ((err1[2] > -0.01) | (t[1] > 40)),
+            (ph[1] == G_RELEASE) & (t[1] > 8),
+        ],
+        [T_HOVER, G_HOVER, T_DESCEND, T_CLOSE, T_LIFT, T_CARRY, T_LOWER, T_RELEASE, T_UP, W_WAIT,
+         G_HOVER, G_DESCEND, G_CLOSE, G_HOVER, G_HOLD, G_CARRY, G_LOWER, G_RELEASE, G_UP],
+        ph[1],
+    )
+    # after a drop, wait for the hammer to settle, then check (success ends the episode)
+    next1 = jnp.where((ph[1] == G_UP) & (t[1] > 30) & (jnp.ravel(obs["payload_in_target_bin"])[0] < 0.5),
+                      G_HOVER, next1)
+    return targets1, yaws1, tilts1, grip1, err1, next1
