@@ -28,8 +28,8 @@ import numpy as np
 from experiments.learner_configs import learner_config
 from experiments.presets import apply_overrides, preset_from_record
 from gsrl_jax.data.robomimic_io import RobomimicDataset
-from gsrl_jax.io_utils import atomic_write_text
 from gsrl_jax.rl import checkpoint, iris
+from harness import write_results
 
 TARGET = "gripper_to_cube_pos"
 
@@ -103,7 +103,7 @@ def main():
               "device": jax.devices()[0].device_kind, "jax": jax.__version__,
               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
     if args.out:
-        atomic_write_text(args.out, json.dumps(report, indent=2) + "\n")
+        write_results(args.out, report)
         print(f"[probe] wrote {args.out}")
 
 

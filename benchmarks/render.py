@@ -31,6 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gsrl_jax.io_utils import atomic_path  # noqa: E402
+from harness import write_results  # noqa: E402
 from gsrl_jax.sim.render import Poses, RenderConfig, camera_id, camera_from_pose, cull_stats, render_cameras  # noqa: E402
 
 TASK_ROBOTS = {"Lift": "Panda", "PickPlaceCan": "Panda", "NutAssemblySquare": "Panda", "TwoArmTransport": ["Panda", "Panda"]}
@@ -218,9 +219,7 @@ def main(argv=None):
                 runs.append(r)
     result["runs"] = runs
     print(json.dumps({k: v for k, v in result.items() if k != "runs"}, indent=1))
-    if args.out:
-        with atomic_path(args.out) as tmp, open(tmp, "w") as f:
-            json.dump(result, f, indent=1)
+    write_results(args.out, result, indent=1)
 
 
 if __name__ == "__main__":

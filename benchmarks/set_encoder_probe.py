@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import platform
 import time
 from pathlib import Path
@@ -40,7 +39,7 @@ from gsrl_jax.data import modalities
 from gsrl_jax.data.robomimic_io import RobomimicDataset
 from gsrl_jax.encoder.model import encode
 from gsrl_jax.encoder.train import load_encoder
-from gsrl_jax.io_utils import atomic_write_text
+from harness import write_results
 from gsrl_jax.nets.obs_encoder import ObsEncoderConfig, ObsEncoder
 from gsrl_jax.sim.specs import TASK_SPECS, is_eye_in_hand
 
@@ -245,7 +244,7 @@ def main():
               "jax": jax.__version__, "python": platform.python_version(),
               "date": time.strftime("%Y-%m-%d"), "results": results}
     if args.out:
-        atomic_write_text(args.out, json.dumps(report, indent=2) + "\n")
+        write_results(args.out, report)
         print(f"[probe] wrote {args.out}")
 
 
