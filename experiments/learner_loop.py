@@ -20,6 +20,7 @@ from gsrl_jax.data.encoded_dataset import encode_dataset
 from gsrl_jax.data.robomimic_io import camera_keys
 from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
 from gsrl_jax.io_utils import atomic_path, atomic_write_text
+from gsrl_jax.metrics_log import MetricsLog
 from gsrl_jax.rl import checkpoint
 from gsrl_jax.rl.registry import learner
 from gsrl_jax.sim.specs import TASK_SPECS
@@ -188,9 +189,8 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     # are purged (hidden by TensorBoard) from the older events files
     resumed_tb = tb_dir.is_dir() and any(tb_dir.iterdir())
     tb = SummaryWriter(str(tb_dir), purge_step=start + 1 if resumed_tb else None)
-    csv_file = open(csv_path, "a", newline="")
+    metrics_log = MetricsLog(csv_path)
     log_every = min(50, preset.checkpoint_every)  # every checkpoint interval has its rows
-    writer = None
     bar = tqdm(total=preset.learner_steps, initial=start, desc=f"{args.algo}/{args.modality}", unit="step")
     t_train = time.time()
     if timer.clock is not None:
@@ -204,12 +204,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         state, metrics = update(state, batch)
         if step % log_every == 0 or step == preset.learner_steps:
             row = {"step": step, **{k: float(v) for k, v in metrics.items()}}
-            if writer is None:
-                writer = csv.DictWriter(csv_file, fieldnames=list(row))
-                if csv_file.tell() == 0:
-                    writer.writeheader()
-            writer.writerow({k: row.get(k) for k in writer.fieldnames})
-            csv_file.flush()
+            metrics_log.write(row)
             for k, v in row.items():
                 if k != "step":
                     tb.add_scalar(k, v, step)
@@ -231,7 +226,6 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
             checkpoint.save(ckpt_dir, step, state)
             crash_point("checkpoint", step)
     bar.close()
-    csv_file.close()
     tb.close()
     timer.seconds["learner_train"] = learner_seconds()
 

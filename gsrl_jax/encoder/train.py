@@ -36,6 +36,7 @@ from gsrl_jax.encoder.model import (
 )
 from gsrl_jax.encoder.training_views import MultiViewData
 from gsrl_jax.io_utils import atomic_path, atomic_write_text
+from gsrl_jax.metrics_log import MetricsLog
 from gsrl_jax.splat import RasterConfig, render
 from gsrl_jax.types import Camera
 
@@ -168,27 +169,6 @@ def make_step(loss_fn: Callable, optimizer: optax.GradientTransformation):
     return step
 
 
-class _Logger:
-    """Append-only CSV and JSON-lines logs (one row per logged step)."""
-
-    def __init__(self, workdir: Path, name: str):
-        self.csv = workdir / f"{name}.csv"
-        self.jsonl = workdir / f"{name}.jsonl"
-        self.fields: list[str] | None = None
-
-    def write(self, row: dict):
-        row = {k: (float(v) if not isinstance(v, (str, int)) else v) for k, v in row.items()}
-        with open(self.jsonl, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        new = not self.csv.exists()
-        with open(self.csv, "a") as f:
-            if new or self.fields is None:
-                self.fields = list(row)
-                if new:
-                    f.write(",".join(self.fields) + "\n")
-            f.write(",".join(str(row.get(k, "")) for k in self.fields) + "\n")
-
-
 def _depth_to_rgb(depth, lo, hi):
     t = np.clip((np.log(np.maximum(depth, 1e-6)) - np.log(lo)) / np.log(hi / lo), 0, 1)
     try:
@@ -246,7 +226,7 @@ def _run_stage(name, steps, trainable, frozen, loss_fns, data, sample, train, wo
         return trainable
     compiled = {id(fn): make_step(fn, optimizer) for fn in loss_fns}  # one compile per distinct loss
     step_fns = [compiled[id(fn)] for fn in loss_fns]
-    logger = _Logger(workdir, f"{name}_log")
+    logger = MetricsLog(workdir / f"{name}_log.csv", workdir / f"{name}_log.jsonl")
     bar = tqdm(range(start, steps), desc=name, disable=not train.progress, initial=start, total=steps)
     t0 = time.time()
     warned_overflow = False
@@ -329,7 +309,8 @@ def train_stage2(
             current = EncoderParams(variables=_merge(trainable, frozen), config=config)
             m = evaluate(current, heldout, train, max_items=train.eval_items, with_lpips=False)
             curve.append({"step": step, "psnr": m["psnr"], "ssim": m["ssim"]})
-            _Logger(workdir, "eval_log").write({"stage": "eval", "step": step, "psnr": m["psnr"], "ssim": m["ssim"]})
+            MetricsLog(workdir / "eval_log.csv", workdir / "eval_log.jsonl").write(
+                {"stage": "eval", "step": step, "psnr": m["psnr"], "ssim": m["ssim"]})
 
     trainable = _run_stage("stage2", train.stage2_steps, trainable, frozen, tuple(loss_fns), data,
                            lambda rng: data.stage2_batch(rng, train.batch_size), train, workdir, on_log)
