@@ -28,7 +28,7 @@ import numpy as np
 from experiments.learner_configs import learner_config
 from experiments.presets import apply_overrides, preset_from_record
 from gsrl_jax.data.robomimic_io import RobomimicDataset
-from gsrl_jax.rl import checkpoint, iris
+from gsrl_jax.rl import checkpoint, iris, policy_average
 from harness import write_results
 
 TARGET = "gripper_to_cube_pos"
@@ -79,7 +79,8 @@ def main():
     config = learner_config("iris", preset)
     spec = {k: jax.ShapeDtypeStruct(v.shape[1:], jnp.float32) for k, v in obs["train"].items()}
     template = iris.init(jax.random.PRNGKey(0), spec, 7, config)
-    features = jax.jit(iris.features)
+    # the features the policy acts with: the averaged encoder where the preset keeps one
+    features = jax.jit(lambda state, obs: iris.features(policy_average.policy_view(state), obs))
 
     def probe(state) -> float:
         z = {s: np.concatenate([np.asarray(features(state, {k: jnp.asarray(v[i:i + 64]) for k, v in obs[s].items()}))

@@ -63,6 +63,9 @@ class Preset:
     # weak KL lets the posteriors drift from the prior, so prior samples decode to subgoals
     # far from any data; that takes many steps and much data to close.
     planner_kl_weight: float
+    # Rollouts act with an exponential moving average of the networks' parameters of this decay
+    # (rl.policy_average); 0: with the last parameters, as robomimic does.
+    policy_average_decay: float
     # evaluation (robomimic: 50 rollouts, the task's horizon)
     num_rollouts: int
     horizon: int | None  # None: the task's robomimic horizon
@@ -101,6 +104,7 @@ GPU = Preset(
     small_networks=False,
     learner_lr_floor=0.0,  # robomimic's rates
     planner_kl_weight=5e-4,  # the paper (= gsrl_jax.rl.iris.Config)
+    policy_average_decay=0.0,  # robomimic rolls out the last parameters
     num_rollouts=50,  # robomimic
     horizon=None,
     video_envs=4,
@@ -150,6 +154,9 @@ CPU = Preset(
     small_networks=True,
     learner_lr_floor=1e-3,  # IRIS on Lift state, 9 demos, 1500 steps: actor MSE 0.044 at 1e-4, 0.014 at 1e-3
     planner_kl_weight=1.0,  # robomimic GLConfig default; 5e-4 here: planned subgoals 15-18 cm off
+    # ~200 steps of averaging: an IRIS seed fell from 10/24 to 3/24 between its evaluations 750
+    # steps apart with the last parameters (BENCHMARKS, "without resampling")
+    policy_average_decay=0.995,
     num_rollouts=24,  # 12 could not tell 1/12 from 3/12 across seeds; 24 in one batched unroll
     horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
     video_envs=1,
@@ -218,10 +225,11 @@ def preset_from_record(fields: dict) -> Preset:
     """The Preset a run's results.json recorded (`config.preset`). Runs recorded before
     `gaussian_crop_fill` existed resampled the cropped Gaussians, and those recorded before
     `set_keypoints` existed had no keypoints, the learner's set width in float32, and sampled in
-    numpy. Unknown or missing fields
+    numpy; those before `policy_average_decay` acted with the last parameters. Unknown or missing fields
     raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
-                     "set_compute_dtype": "float32", "sample_on_device": False, **fields})
+                     "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
+                     **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:
@@ -278,6 +286,8 @@ def check(preset: Preset) -> None:
         value = getattr(preset, name)
         if not math.isfinite(value) or value < 0:
             raise ValueError(f"{name}={value}: must be a finite number >= 0")
+    if not 0.0 <= preset.policy_average_decay < 1.0:
+        raise ValueError(f"policy_average_decay={preset.policy_average_decay}: must be in [0, 1)")
     if preset.set_compute_dtype not in ("float32", "bfloat16"):
         raise ValueError(f"set_compute_dtype={preset.set_compute_dtype!r}: must be 'float32' or 'bfloat16'")
     if preset.gaussian_crop_fill not in ("resample", "empty"):

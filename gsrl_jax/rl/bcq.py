@@ -42,6 +42,8 @@ class Config:
     vae_lr: float = 1e-4  # image paper config (bcq_config default 1e-3)
     encoder: ObsEncoderConfig = ObsEncoderConfig()
     share_encoder: bool = False  # robomimic: every network has its own observation encoder
+    # rollouts act with the parameters' moving average (policy_average); robomimic: 0, the last ones
+    policy_average_decay: float = 0.0
 
     def small(self) -> "Config":
         """Narrow networks for CPU runs and tests: the small observation encoder, 64-wide critics
@@ -85,9 +87,9 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
     if not config.share_encoder:
         vae_params["encoder"] = common.init_encoder(encoder, k_venc, obs_info, None)
     return State(
-        critic=common.make_train_state(critic_params, config.critic_lr),
+        critic=common.make_train_state(critic_params, config.critic_lr, config.policy_average_decay),
         critic_target=critic_params,
-        vae=common.make_train_state(vae_params, config.vae_lr),
+        vae=common.make_train_state(vae_params, config.vae_lr, config.policy_average_decay),
         rng=rng, config=config, obs_info=obs_info, action_dim=action_dim,
     )
 

@@ -21,6 +21,7 @@ from flax.training.train_state import TrainState
 
 from gsrl_jax.nets.mlp import MLP
 from gsrl_jax.nets.obs_encoder import ObsEncoderConfig, ObsEncoder, example_obs, parse_obs_spec
+from gsrl_jax.rl import policy_average
 
 Params = Any
 
@@ -65,8 +66,10 @@ def adam(learning_rate: float) -> optax.GradientTransformation:
     return optax.adam(learning_rate)
 
 
-def make_train_state(params: Params, learning_rate: float) -> TrainState:
-    return TrainState.create(apply_fn=None, params=params, tx=adam(learning_rate))
+def make_train_state(params: Params, learning_rate: float, average_decay: float = 0.0) -> TrainState:
+    """Adam over `params`; with `average_decay` > 0 the state also keeps the parameters' moving
+    average, which rollouts act with (policy_average.policy_view)."""
+    return policy_average.create(params, adam(learning_rate), average_decay)
 
 
 def soft_update(target: Params, online: Params, tau: float) -> Params:
@@ -149,7 +152,7 @@ def stateless_policy(act: Callable) -> tuple[Callable, Callable]:
         return ()
 
     def policy_step(state, obs, carry, key):
-        return act(state, obs, key), carry
+        return act(policy_average.policy_view(state), obs, key), carry
 
     return initial_policy_state, policy_step
 

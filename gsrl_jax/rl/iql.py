@@ -50,6 +50,8 @@ class Config:
     mean_limits: tuple[float, float] = (-9.0, 9.0)  # GaussianActorNetwork mean_limits
     encoder: ObsEncoderConfig = ObsEncoderConfig()
     share_encoder: bool = False  # robomimic: every network has its own observation encoder
+    # rollouts act with the parameters' moving average (policy_average); robomimic: 0, the last ones
+    policy_average_decay: float = 0.0
 
     def small(self) -> "Config":
         """Narrow networks for CPU runs and tests: the small observation encoder and 64-wide
@@ -125,8 +127,9 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
         vf["encoder"] = common.init_encoder(encoder, keys[4], obs_info, None)
         pi["encoder"] = common.init_encoder(encoder, keys[5], obs_info, None)
     return State(
-        critic=common.make_train_state(critic, config.critic_lr), critic_target=critic,
-        vf=common.make_train_state(vf, config.vf_lr), actor=common.make_train_state(pi, config.actor_lr),
+        critic=common.make_train_state(critic, config.critic_lr, config.policy_average_decay), critic_target=critic,
+        vf=common.make_train_state(vf, config.vf_lr, config.policy_average_decay),
+        actor=common.make_train_state(pi, config.actor_lr, config.policy_average_decay),
         rng=keys[6], config=config, obs_info=obs_info, action_dim=action_dim,
     )
 

@@ -39,6 +39,7 @@ from gsrl_jax.nets.mlp import MLP
 from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
 from gsrl_jax.rl import bcq, common
 from gsrl_jax.rl import moments as moments_lib
+from gsrl_jax.rl import policy_average
 from gsrl_jax.rl.vae import ConditionalVAE, VAEConfig
 from gsrl_jax.types import Batch
 
@@ -80,6 +81,8 @@ class Config:
     rnn_horizon: int = 10  # bc_config rnn.horizon (LSTM state reset at rollout)
     actor_dims: tuple[int, ...] = (1024, 1024)  # bc_config actor_layer_dims (after the RNN)
     encoder: ObsEncoderConfig = ObsEncoderConfig()  # IRIS's one observation encoder (the subgoal space)
+    # rollouts act with the parameters' moving average (policy_average); robomimic: 0, the last ones
+    policy_average_decay: float = 0.0
 
     def small(self) -> "Config":
         """Narrow networks for CPU runs and tests: the small observation encoder (here and in the
@@ -165,8 +168,9 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
     x = jnp.concatenate([feats, jnp.zeros((1, 1, fdim))], -1)
     head = common.init_head(actor, k_actor, x, actor.initial_carry((1,)))
     return State(
-        value=value, planner=common.make_train_state(planner_params, config.planner_lr),
-        actor=common.make_train_state({"encoder": enc_params, "head": head}, config.actor_lr),
+        value=value, planner=common.make_train_state(planner_params, config.planner_lr, config.policy_average_decay),
+        actor=common.make_train_state({"encoder": enc_params, "head": head}, config.actor_lr,
+                                      config.policy_average_decay),
         moments=moments_lib.init(fdim), rng=rng, config=config, obs_info=obs_info, action_dim=action_dim,
         feature_dim=fdim,
     )
@@ -303,7 +307,9 @@ def initial_policy_state(state: State) -> PolicyState:
 
 
 def policy_step(state: State, obs, carry: PolicyState, key: jax.Array):
-    """One observation (no batch dim) + carry -> (action (A,), new carry)."""
+    """One observation (no batch dim) + carry -> (action (A,), new carry), acting with the
+    networks' averaged parameters where the config keeps them."""
+    state = policy_average.policy_view(state)
     c = state.config
     _, _, actor = _nets(c, state.obs_info, state.action_dim, state.feature_dim)
     feats = features(state, common.add_batch_dim(obs))  # (1, F): the actor's input and the planner's
