@@ -242,8 +242,8 @@ def _nearest_hits(n_c, d_c, visible, rays, near, planes_per_step):
     """Scan polytopes, keep the nearest hit per pixel.
 
     n_c (C, G, F, 3), d_c (C, G, F) camera-frame planes; visible (C, G) bound-culling mask;
-    rays (C, P, 2). Returns depth (C, P) (inf where nothing is hit), polytope index (C, P)
-    and entry-face index (C, P).
+    rays (C, P, 2); near the near clip, a scalar or (C, P, 1). Returns depth (C, P) (inf where
+    nothing is hit), polytope index (C, P) and entry-face index (C, P).
 
     A scan step takes `planes_per_step // F` polytopes; within it the per-plane arithmetic feeds
     reductions over the plane axis, which XLA fuses on GPU (the pixel x plane values stay in
@@ -324,30 +324,35 @@ def _view_visible(c_cam, radius, half_angle, near):
     return ((dist <= radius) | (off_axis - half_angle[:, None] <= reach)) & (c_cam[..., 2] + radius > near)
 
 
-def _cast_view(scene, n_all, rays, config, offsets):
-    """The "view" cull: every ray against every polytope of the view, in scanned chunks."""
+def _cast_view(scene, n_all, rays, config, offsets, near=None, opaque_only=False):
+    """The "view" cull: every ray against every polytope of the view, in scanned chunks.
+    near, opaque_only: as in `_cast_tiles`."""
     C, P = rays.shape[:2]
     half_angle = jnp.arctan(jnp.max(jnp.linalg.norm(rays, axis=-1), axis=-1))  # (C,)
+    near_px = jnp.full((C, P), scene.near_depth) if near is None else jnp.maximum(near, scene.near_depth)
 
-    def cast_set(rays_part, transparent):
+    def cast_set(rays_part, near_part, transparent):
         best = None
         for i, ((n_c, d_c, c_cam, _, _), grp) in enumerate(zip(n_all, scene.groups)):
             if grp.transparent != transparent:
                 continue
             vis = _view_visible(c_cam, grp.radius[None], half_angle, scene.near_depth)
-            t, g, f = _nearest_hits(n_c, d_c, vis, rays_part, scene.near_depth, config.planes_per_step)
+            t, g, f = _nearest_hits(n_c, d_c, vis, rays_part, near_part[..., None], config.planes_per_step)
             best = _merge(best, (t, jnp.where(g >= 0, g + offsets[i], -1), f))
         return _no_hits(rays_part.shape[:2]) if best is None else best
 
-    def cast(rays_part):
-        return cast_set(rays_part, False) + cast_set(rays_part, True)
+    def cast(part):
+        rays_part, near_part = part
+        opaque = cast_set(rays_part, near_part, False)
+        return opaque + (_no_hits(rays_part.shape[:2]) if opaque_only else cast_set(rays_part, near_part, True))
 
     chunk = config.pixel_chunk
     if chunk is None or chunk >= P:
-        return cast(rays)
+        return cast((rays, near_px))
     pad = (-P) % chunk
     rays_p = jnp.concatenate([rays, jnp.zeros((C, pad, 2), rays.dtype)], 1)
-    parts = jnp.moveaxis(rays_p.reshape(C, -1, chunk, 2), 1, 0)
+    near_p = jnp.concatenate([near_px, jnp.full((C, pad), scene.near_depth)], 1)
+    parts = (jnp.moveaxis(rays_p.reshape(C, -1, chunk, 2), 1, 0), jnp.moveaxis(near_p.reshape(C, -1, chunk), 1, 0))
     hits = jax.lax.map(cast, parts)
     return tuple(jnp.moveaxis(a, 0, 1).reshape(C, -1)[:, :P] for a in hits)
 
@@ -388,7 +393,9 @@ def _tile_visible(c_cam, box_axes, half, radius, lo, hi, near):
             side = sign * (cu - b * cz) + jnp.minimum(box, ball) >= 0
             ok = side if ok is None else ok & side
     z_far = c_cam[..., 2] + jnp.minimum(jnp.sum(jnp.abs(box_axes[:, :, 2, :]) * half, -1), radius)
-    return ok & (z_far > near)[:, None]
+    if jnp.ndim(near) == 0:
+        return ok & (z_far > near)[:, None]
+    return ok & (z_far[:, None, :] > near[..., None])  # near (C, T): each tile's nearest allowed depth
 
 
 def _pairs_per_step(C: int, T: int, Q: int, G: int, F: int, step_tests: int) -> int:
@@ -399,13 +406,14 @@ def _pair_nearest_hits(n_c, d_c, vis, rays_t, near, step_tests):
     """Nearest hit per pixel, testing each tile's pixels against its visible polytopes only.
 
     n_c (C, G, F, 3), d_c (C, G, F) camera-frame planes; vis (C, T, G) from `_tile_visible`;
-    rays_t (C, T, Q, 2) the tiles' pixels. The visible (camera, tile, polytope) pairs are
-    compacted into a fixed-size list (`jnp.nonzero` with size C*T*G) and a while loop casts
-    S = step_tests // (Q F) pairs per step until the list is used up, so the work follows the
-    number of visible pairs, not tiles x polytopes; under vmap the loop runs for the env with
-    the most pairs. Per step the largest value set is S x Q x F (fused into the reductions where
-    XLA can), and hits land in the tiles by scatter-min. Among equally near hits the lowest
-    polytope index wins, as in `_nearest_hits`' ordered scan, so both give the same result.
+    rays_t (C, T, Q, 2) the tiles' pixels; near the near clip, a scalar or per pixel (C, T, Q). The
+    visible (camera, tile, polytope) pairs are compacted into a fixed-size list (`jnp.nonzero` with
+    size C*T*G) and a while loop casts S = step_tests // (Q F) pairs per step until the list is used
+    up, so the work follows the number of visible pairs, not tiles x polytopes; under vmap the loop
+    runs for the env with the most pairs. Per step the largest value set is S x Q x F (fused into
+    the reductions where XLA can), and hits land in the tiles by scatter-min. Among equally near
+    hits the lowest polytope index wins, as in `_nearest_hits`' ordered scan, so both give the same
+    result.
     Returns depth (C, T, Q) (inf: no hit), group-local polytope index (-1: none), entry face.
     """
     C, G, F, _ = n_c.shape
@@ -416,6 +424,7 @@ def _pair_nearest_hits(n_c, d_c, vis, rays_t, near, step_tests):
     (pairs,) = jnp.nonzero(vis.reshape(-1), size=total + (-total) % S, fill_value=0)
     pairs = pairs.astype(jnp.int32)
     rays_f = rays_t.reshape(C * T, Q, 2)
+    near_f = None if jnp.ndim(near) == 0 else near.reshape(C * T, Q)
     n_f = n_c.reshape(C * G, F, 3)
     d_f = d_c.reshape(C * G, F)
 
@@ -437,7 +446,8 @@ def _pair_nearest_hits(n_c, d_c, vis, rays_t, near, step_tests):
         t_in = jnp.max(entry, axis=-1)  # (S, Q)
         f_in = jnp.argmax(entry, axis=-1).astype(jnp.int32)
         t_out = jnp.min(exit_, axis=-1)
-        hit = (t_in <= t_out) & (t_in > near) & ~jnp.any(outside, axis=-1) & valid[:, None]
+        near_q = near if near_f is None else near_f[tile]
+        hit = (t_in <= t_out) & (t_in > near_q) & ~jnp.any(outside, axis=-1) & valid[:, None]
         t_hit = jnp.where(hit, t_in, jnp.inf)
         # Nearest per pixel among this step's pairs, then the lowest index among ties, then its face.
         step_t = jnp.full((C * T, Q), jnp.inf).at[tile].min(t_hit)
@@ -467,22 +477,31 @@ def _tiles(rays, H: int, W: int, tile: int):
     return layout, rays_t, jnp.min(rays_t, axis=2) - _RAY_MARGIN, jnp.max(rays_t, axis=2) + _RAY_MARGIN
 
 
-def _cast_tiles(scene, n_all, rays, H, W, config, offsets):
-    """The "tiles" cull: each tile casts against the polytopes its pyramid of rays may meet."""
+def _cast_tiles(scene, n_all, rays, H, W, config, offsets, near=None, opaque_only=False):
+    """The "tiles" cull: each tile casts against the polytopes its pyramid of rays may meet.
+
+    near: None (the scene's near clip) or per pixel (C, P), nothing at or before it is hit (a
+    tile culls the polytopes wholly nearer than its pixels' smallest). opaque_only: the
+    transparent layer's hits come back empty."""
     C, P = rays.shape[:2]
     layout, rays_t, lo, hi = _tiles(rays, H, W, config.tile)
+    if near is None:
+        near_px = near_tile = scene.near_depth
+    else:
+        near_px = jnp.maximum(near[:, layout], scene.near_depth)  # (C, T, Q)
+        near_tile = jnp.min(near_px, axis=-1)
 
     def cast_set(transparent):
         best = None
         for i, ((n_c, d_c, c_cam, box_axes, _), grp) in enumerate(zip(n_all, scene.groups)):
             if grp.transparent != transparent:
                 continue
-            vis = _tile_visible(c_cam, box_axes, grp.half, grp.radius, lo, hi, scene.near_depth)
-            t, g, f = _pair_nearest_hits(n_c, d_c, vis, rays_t, scene.near_depth, config.step_tests)
+            vis = _tile_visible(c_cam, box_axes, grp.half, grp.radius, lo, hi, near_tile)
+            t, g, f = _pair_nearest_hits(n_c, d_c, vis, rays_t, near_px, config.step_tests)
             best = _merge(best, (t, jnp.where(g >= 0, g + offsets[i], -1), f))
         return _no_hits(rays_t.shape[:3]) if best is None else best
 
-    hits = cast_set(False) + cast_set(True)
+    hits = cast_set(False) + (_no_hits(rays_t.shape[:3]) if opaque_only else cast_set(True))
     # Back to (C, P): each pixel's first place in the tiles (border repeats dropped).
     first = np.full(P, -1)
     flat = layout.reshape(-1)
@@ -592,10 +611,13 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
         forward = rot[:, 2, :]  # OpenCV +z, world frame
         focal = cams.K[:, 0, 0].astype(jnp.float32)
 
-        def shaded(g, f, t):  # noqa: F811  (MuJoCo's lighting replaces the flat look)
+        def shade_view(g, f, t, rot_v, eye_v, rgb_scale=1.0):
+            """MuJoCo's lighting of the hits (g, f, t) of rays cast from a camera at eye_v with
+            world-to-camera rotation rot_v (the view's own, or its mirror image); the headlight
+            stays along the view's `forward`."""
             gi = jnp.maximum(g, 0)
-            ray_w = jnp.einsum("cji,cpj->cpi", rot, jnp.concatenate([rays, jnp.ones_like(rays[..., :1])], -1))
-            p_w = eye[:, None] + jnp.where(jnp.isfinite(t), t, 0.0)[..., None] * ray_w
+            ray_w = jnp.einsum("cji,cpj->cpi", rot_v, jnp.concatenate([rays, jnp.ones_like(rays[..., :1])], -1))
+            p_w = eye_v[:, None] + jnp.where(jnp.isfinite(t), t, 0.0)[..., None] * ray_w
             geom = geom_tab[gi]
             R = jnp.asarray(data.geom_xmat, jnp.float32).reshape(-1, 3, 3)[geom]  # (C, P, 3, 3)
             x = jnp.asarray(data.geom_xpos, jnp.float32)[geom]
@@ -603,12 +625,25 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
             face_l = jnp.einsum("cpji,cpj->cpi", R, normals_w[gi, f])
             n_l = shading_normals(scene.shade.surfaces, gi, p_l, face_l, jnp.einsum("cpji,cpj->cpi", R, ray_w))
             n_w = jnp.einsum("cpij,cpj->cpi", R, n_l)
-            # Metres of surface under the pixel, for the texture's mip level.
-            cos_in = jnp.abs(jnp.sum(normals_w[gi, f] * ray_w, -1)) / jnp.linalg.norm(ray_w, axis=-1)
-            footprint = jnp.where(jnp.isfinite(t), t, 0.0) / focal[:, None] / jnp.maximum(cos_in, 1e-3)
+            # Metres of surface per pixel step, for the texture's mip level: OpenGL's level uses
+            # the longer of the surface steps of one pixel right and one pixel down, (t / f)
+            # (e - ray (n.e) / (n.ray)) for the camera axis e on the face plane n.
+            n_face = normals_w[gi, f]
+            n_ray = jnp.sum(n_face * ray_w, -1, keepdims=True)
+            n_ray = jnp.where(jnp.abs(n_ray) < 1e-3, jnp.where(n_ray < 0, -1e-3, 1e-3), n_ray)
+
+            def pixel_step(axis):
+                e = rot_v[:, axis][:, None]  # (C, 1, 3) camera axis, world frame
+                return jnp.linalg.norm(e - ray_w * jnp.sum(n_face * e, -1, keepdims=True) / n_ray, axis=-1)
+
+            depth_t = jnp.where(jnp.isfinite(t), t, 0.0)
+            footprint = depth_t / focal[:, None] * jnp.maximum(pixel_step(0), pixel_step(1))
             tex = sample_texture(scene.shade.textures, gi, p_l, footprint, scene.shade.surfaces.tex_mean[gi])
             return light_surface(scene.shade.lights, scene.shade.surfaces, gi, p_w, n_w,
-                                 eye[:, None], forward[:, None], tex)
+                                 eye_v[:, None], forward[:, None], tex, rgb_scale=rgb_scale)
+
+        def shaded(g, f, t):  # noqa: F811  (MuJoCo's lighting replaces the flat look)
+            return shade_view(g, f, t, rot, eye)
     else:
         def shaded(g, f, t):
             return shaded_flat(g, f)
@@ -616,14 +651,57 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
     hit = g >= 0
     background = jnp.asarray(config.background_rgb, jnp.float32) / 255.0
     color = jnp.where(hit[..., None], shaded(g, f, t), background)
+    if config.shading == "mujoco" and scene.shade.mirror_geom >= 0:
+        color = _add_reflection(scene, data, cams, config, rays, rot, eye, offsets, g, f, color,
+                                normals_w, geom_tab, shade_view)
     # One transparent layer in front of the opaque hit: alpha-blend it, and label it.
     front = (g_tr >= 0) & (t_tr < t)
     a = jnp.where(front, alpha_tab[jnp.maximum(g_tr, 0)], 0.0)[..., None]
+    if config.shading == "mujoco":
+        # mjr_render draws the transparent geoms twice, front to back and then back to front,
+        # each time blended with alpha a: one layer shows with alpha 1 - (1 - a)^2.
+        a = 1.0 - (1.0 - a) ** 2
     color = a * shaded(g_tr, f_tr, t_tr) + (1.0 - a) * color
     depth = jnp.where(hit, t, scene.background_depth).astype(jnp.float32).reshape(C, H, W)
     label = jnp.where(front, g_tr, g)
     seg = jnp.where(label >= 0, body_tab[jnp.maximum(label, 0)], -1).astype(jnp.int32).reshape(C, H, W)
     return color.reshape(C, H, W, 3), depth, seg
+
+
+def _add_reflection(scene, data, cams, config, rays, rot, eye, offsets, g, f, color, normals_w, geom_tab,
+                    shade_view):
+    """MuJoCo's reflection in the mirror geom (`gsrl_jax.sim.shading.reflecting_geom`): where a
+    pixel shows the mirror's plane, the scene seen from the camera's mirror image, beyond the
+    plane, lit with rgb times the reflectance, is added to the pixel's colour (then clamped)."""
+    shade = scene.shade
+    mg = shade.mirror_geom
+    R_m = jnp.asarray(data.geom_xmat, jnp.float32).reshape(-1, 3, 3)[mg]
+    n_m = R_m[:, 2]  # the mirror plane's normal: the geom's z axis
+    p_m = jnp.asarray(data.geom_xpos, jnp.float32)[mg] + shade.mirror_offset * n_m
+    height = jnp.sum((eye - p_m) * n_m, -1)  # (C,) camera above the plane; behind it, no reflection
+    eye_m = eye - 2.0 * height[:, None] * n_m
+    # A point's coordinates in the mirrored camera are its mirror image's in the real one, so a
+    # pixel's mirrored ray crosses the plane where its real ray does, at the same depth.
+    rot_m = rot - 2.0 * jnp.einsum("cij,j->ci", rot, n_m)[..., None] * n_m
+    trans_m = -jnp.einsum("cij,cj->ci", rot_m, eye_m)
+    w2c_m = cams.world_to_cam.astype(jnp.float32).at[:, :3, :3].set(rot_m).at[:, :3, 3].set(trans_m)
+    cams_m = Camera(K=cams.K, world_to_cam=w2c_m, height=cams.height, width=cams.width)
+    _, _, n_all_m = _camera_geometry(scene, data, cams_m)
+    gi = jnp.maximum(g, 0)
+    ray_w = jnp.einsum("cji,cpj->cpi", rot, jnp.concatenate([rays, jnp.ones_like(rays[..., :1])], -1))
+    den = jnp.sum(ray_w * n_m, -1)
+    t_plane = -height[:, None] / jnp.where(jnp.abs(den) < 1e-9, -1e-9, den)
+    on = ((g >= 0) & (geom_tab[gi] == mg) & (jnp.sum(normals_w[gi, f] * n_m, -1) > 0.99)
+          & (height[:, None] > 0) & (t_plane > 0))
+    near = jnp.where(on, t_plane, jnp.inf)
+    if config.cull == "tiles":
+        hits = _cast_tiles(scene, n_all_m, rays, cams.height, cams.width, config, offsets, near, opaque_only=True)
+    else:
+        hits = _cast_view(scene, n_all_m, rays, config, offsets, near, opaque_only=True)
+    t_r, g_r, f_r = hits[:3]
+    refl = shade_view(g_r, f_r, t_r, rot_m, eye_m, rgb_scale=shade.mirror_reflectance)
+    refl = jnp.where((on & (g_r >= 0))[..., None], refl, 0.0)
+    return jnp.clip(color + refl, 0.0, 1.0)
 
 
 def render_cameras(

@@ -21,9 +21,11 @@ What robosuite 1.5.1 renders with (installed sources, mujoco 3.9.0):
   castshadow="false" (model.light_castshadow), so no task casts shadows although the scene's
   shadow flag is on.
 - Materials: rgba, specular, shininess (OpenGL exponent 128 x shininess), emission,
-  reflectance (only the floor, 0.01, and the table legs, which are not planes). Textures: a
-  gradient skybox, 2D textures on the floor (texrepeat 2 2, texuniform) and walls (3 3), cube
-  textures on the table and the objects.
+  reflectance (the floor, 0.01, reflects: `reflecting_geom`; the table legs' 0.8 does nothing,
+  they are cylinders). Textures: a gradient skybox, 2D textures on the floor (texrepeat 2 2,
+  texuniform) and walls (3 3), cube textures on the table and the objects.
+- Transparent geoms (alpha < 1: Transport's bin walls and lid, 0.3) are drawn twice, front to
+  back and back to front, so a single layer shows with alpha 1 - (1 - a)^2 (gsrl_jax.sim.render).
 """
 
 from __future__ import annotations
@@ -98,6 +100,39 @@ class ShadeModel:
     surfaces: Surfaces
     lights: Lights
     textures: Textures
+    # The reflecting geom (`reflecting_geom`): MuJoCo geom id (-1: none), its material's
+    # reflectance, and the height of its mirror plane above the geom frame (a box's top face).
+    mirror_geom: int = struct.field(pytree_node=False, default=-1)
+    mirror_reflectance: float = struct.field(pytree_node=False, default=0.0)
+    mirror_offset: float = struct.field(pytree_node=False, default=0.0)
+
+
+def reflecting_geom(m: mujoco.MjModel, geoms) -> tuple[int, float, float]:
+    """(geom id, reflectance, mirror height) of the geom MuJoCo's renderer draws a reflection in,
+    or (-1, 0, 0).
+
+    mjr_render (render_gl3.c) reflects in one geom only: the first in scene order (model order
+    here) that is a plane or a box, opaque (alpha >= 0.995) and of reflectance > 0, mirrored at its
+    plane (a box's +z face). Inside that geom's pixels it first draws every other opaque geom
+    mirrored, with rgb times the reflectance (ambient, diffuse and emission scale, the
+    material's specular does not), clipped to the mirror's front, and no skybox; then the geom
+    itself is drawn with additive blending on top. All robosuite arenas have a floor of
+    reflectance 0.01: its reflection adds 4-5 levels to Can's floor (agentview, 84 px), mostly
+    the specular highlights of what stands on it.
+    """
+    for g in sorted(int(x) for x in geoms):
+        if int(m.geom_type[g]) not in (_PLANE, _BOX):
+            continue
+        mat = int(m.geom_matid[g])
+        if mat < 0 or float(m.mat_reflectance[mat]) <= 0:
+            continue
+        default_rgba = np.allclose(m.geom_rgba[g], _DEFAULT_GEOM_RGBA)
+        alpha = float(m.mat_rgba[mat, 3]) if default_rgba else float(m.geom_rgba[g, 3])
+        if alpha < 0.995:
+            continue
+        offset = float(m.geom_size[g, 2]) if int(m.geom_type[g]) == _BOX else 0.0
+        return g, float(m.mat_reflectance[mat]), offset
+    return -1, 0.0, 0.0
 
 
 def _material(m: mujoco.MjModel, geom: int):
@@ -222,7 +257,9 @@ def build_shade_model(m: mujoco.MjModel, groups, grid_cells: int = 8, candidates
         grid_step=f32("grid_step"), samp_pos=jnp.asarray(np.stack(grid_p)), samp_nrm=jnp.asarray(np.stack(grid_n)),
         samp_w=jnp.asarray(np.stack(grid_ok).astype(np.float32)), grid_cells=grid_cells,
     )
-    return ShadeModel(surfaces=surfaces, lights=build_lights(m), textures=build_textures(m, groups))
+    mirror, reflectance, offset = reflecting_geom(m, np.concatenate([np.asarray(grp.geom) for grp in groups]))
+    return ShadeModel(surfaces=surfaces, lights=build_lights(m), textures=build_textures(m, groups),
+                      mirror_geom=mirror, mirror_reflectance=reflectance, mirror_offset=offset)
 
 
 def build_lights(m: mujoco.MjModel) -> Lights:
@@ -295,7 +332,7 @@ def shading_normals(surf: Surfaces, gi, p_local, face_local, ray_local):
 
 
 def light_surface(lights: Lights, surf: Surfaces, gi, p_world, n_world, eye, forward, tex=None,
-                  model: LightingModel = LightingModel()):
+                  model: LightingModel = LightingModel(), rgb_scale: float = 1.0):
     """OpenGL fixed-function lighting of hit points: rgb in [0, 1] (..., 3).
 
     p_world, n_world (..., 3); eye, forward (..., 3): the camera's position and unit view
@@ -303,9 +340,11 @@ def light_surface(lights: Lights, surf: Surfaces, gi, p_world, n_world, eye, for
     texture's mean). Per light: ambient x colour + max(n.L, 0) diffuse x colour
     + (n.L > 0) max(n.H, 0)^(128 shininess) specular x material specular, scaled by attenuation
     1 / (c + l d + q d^2) and the spot factor (cos angle)^exponent inside the cutoff (0 outside);
-    plus emission x colour. The headlight is a directional light along the view.
+    plus emission x colour. The headlight is a directional light along the view (`forward`).
+    rgb_scale scales the colour (and so the emission) but not the specular term, as MuJoCo's
+    reflection pass does.
     """
-    rgb = surf.rgb[gi]
+    rgb = surf.rgb[gi] * rgb_scale
     spec_m = surf.specular[gi][..., None]
     expo = (model.shininess_scale * surf.shininess[gi])[..., None]
     view = _normalize(eye - p_world) if model.local_viewer else -forward

@@ -11,10 +11,23 @@ encodes its own coordinates, in geom-frame coordinates (x, y, z) and geom size (
   each box face shows one whole face image; texuniform="true" looks up (x, y, z) unscaled.
 Other geoms (meshes, cylinders, spheres) keep their texture's mean colour (Surfaces.tex_mean).
 
-Lookups are bilinear in a mip pyramid (each level the 2x2 mean of the one above, the finest
-level the image area-averaged to at most `base` texels a side), between the two levels around
-log2(texels per pixel) where a pixel's footprint is depth / (focal length x |cos incidence|), as
-OpenGL's trilinear filtering picks the level from the longer side of the footprint.
+Lookups are bilinear in a mip pyramid, between the two levels around log2(texels per pixel),
+as OpenGL's trilinear filtering picks the level from the longer of the surface steps of one
+pixel right and one pixel down (`footprint`, gsrl_jax.sim.render), with a cube face's texel
+density taken along its own two axes. The levels are the ones the GL
+driver makes (`gl_mip_chain`): MuJoCo uploads each texture at its own size and calls
+glGenerateMipmap, and Mesa's llvmpipe (what MUJOCO_GL=egl / osmesa run on a machine without a
+GPU) makes each level by one bilinear tap per texel from the level above, at (i + 1/2) n / m - 1/2
+for n texels down to m = floor(n / 2). For a power-of-two side that is the 2x2 mean; for an odd
+side (robosuite's floor tiles are 255 texels, the plaster 880 -> 55 -> 27) the taps drift towards
+the centre, so the coarse levels are samples near the image's middle, not its mean: the floor's
+1x1 level is 1.00 / 0.98 / 0.95 (its mean is 0.55 / 0.49 / 0.44), and a floor seen at a distance
+comes out up to 8% brighter than its mean (measured on Can's agentview and on flat test planes,
+mujoco 3.9.0, Mesa 22.3.6). The port's level j (res / 2^j texels a side, all textures stacked at
+one res) takes the driver's level of the nearest texel density, area-resampled to that size; on
+a flat test plane under 60 degree incidence the port's rows then stay within 1% of MuJoCo's
+(up to 9% brighter with 2x2-mean levels). A GPU driver that filters its mips properly would
+render these textures darker in the distance than this port does.
 """
 
 from __future__ import annotations
@@ -41,19 +54,7 @@ class Textures:
     slot: jax.Array  # (G,) int32 texture row (0 where mode is NONE)
     mode: jax.Array  # (G,) int32 NONE, PLANAR or CUBE
     scale: jax.Array  # (G, 3) PLANAR: (r_u, r_v, 0); CUBE: 1 / size or 1 (texuniform)
-    texels: jax.Array  # (G,) texels per metre at the finest level, for the level choice
-
-
-def _area_resize(img: np.ndarray, s: int) -> np.ndarray:
-    """Box-filter an (H, W, 3) image to (s, s, 3) (area averaging over each target texel)."""
-    h, w = img.shape[:2]
-    ys = np.minimum((np.arange(h) * s) // h, s - 1)
-    xs = np.minimum((np.arange(w) * s) // w, s - 1)
-    out = np.zeros((s, s, 3))
-    cnt = np.zeros((s, s, 1))
-    np.add.at(out, (ys[:, None], xs[None, :]), img)
-    np.add.at(cnt, (ys[:, None], xs[None, :]), 1.0)
-    return out / np.maximum(cnt, 1.0)
+    texels: jax.Array  # (G, 3) texels per metre at the finest level along each geom axis, for the level choice
 
 
 def texture_image(m: mujoco.MjModel, tex: int) -> np.ndarray:
@@ -70,17 +71,71 @@ def texture_image(m: mujoco.MjModel, tex: int) -> np.ndarray:
     return data
 
 
-def _faces(m: mujoco.MjModel, tex: int, base: int) -> np.ndarray:
-    """(6, base', base', 3) float images of a texture's faces in [0, 1]."""
+def _gl_downsample(img: np.ndarray) -> np.ndarray:
+    """The next mip level of an (H, W, 3) image as Mesa's glGenerateMipmap makes it: one bilinear
+    tap per texel at (i + 1/2) n / m - 1/2, m = max(floor(n / 2), 1) per side."""
+
+    def taps(n):
+        m = max(n // 2, 1)
+        x = (np.arange(m) + 0.5) * n / m - 0.5
+        x0 = np.clip(np.floor(x).astype(np.int64), 0, n - 1)
+        return x0, np.minimum(x0 + 1, n - 1), (x - np.floor(x))
+
+    y0, y1, fy = taps(img.shape[0])
+    x0, x1, fx = taps(img.shape[1])
+    rows = img[y0] * (1 - fy)[:, None, None] + img[y1] * fy[:, None, None]
+    return rows[:, x0] * (1 - fx)[None, :, None] + rows[:, x1] * fx[None, :, None]
+
+
+def gl_mip_chain(img: np.ndarray) -> list[np.ndarray]:
+    """Every mip level of an (H, W, 3) image, finest first, down to 1 x 1 (see the module doc)."""
+    levels = [img]
+    while max(levels[-1].shape[:2]) > 1:
+        levels.append(_gl_downsample(levels[-1]))
+    return levels
+
+
+def _overlap_weights(n: int, s: int) -> np.ndarray:
+    """(s, n) weights of n source texels in each of s target texels over the same span: the
+    fraction of the target texel each source texel covers (rows sum to 1)."""
+    edges = np.arange(s + 1) * (n / s)
+    lo, hi = edges[:-1, None], edges[1:, None]
+    src = np.arange(n)[None, :]
+    return np.clip(np.minimum(hi, src + 1) - np.maximum(lo, src), 0.0, None) / (n / s)
+
+
+def _resample(img: np.ndarray, s: int) -> np.ndarray:
+    """An (H, W, 3) image at (s, s), each target texel the area-weighted mean of the source
+    texels it covers: a level of 15 texels standing in for one of 16 keeps its mean (taking the
+    nearest texel would count the middle one twice, and the middle of a coarse level is what
+    its drift makes brightest)."""
+    wy = _overlap_weights(img.shape[0], s)
+    wx = _overlap_weights(img.shape[1], s)
+    rows = np.tensordot(wy, img, axes=(1, 0))  # (s, W, 3)
+    return np.transpose(np.tensordot(wx, rows, axes=(1, 1)), (1, 0, 2))
+
+
+def _face_images(m: mujoco.MjModel, tex: int) -> list[np.ndarray]:
+    """The six face images (H, W, 3) of a texture in [0, 1] (a 2D texture: six copies)."""
     w, h = int(m.tex_width[tex]), int(m.tex_height[tex])
     data = texture_image(m, tex)
     if int(m.tex_type[tex]) == _TEX_CUBE and h == 6 * w:
-        faces = [data[i * w : (i + 1) * w] for i in range(6)]
-    else:
-        faces = [data] * 6
-    s = min(base, max(w, 1))
-    s = 1 << int(np.floor(np.log2(s)))
-    return np.stack([_area_resize(f, s) for f in faces])
+        return [data[i * w : (i + 1) * w] for i in range(6)]
+    return [data] * 6
+
+
+def _levels(m: mujoco.MjModel, tex: int, res: int) -> list[np.ndarray]:
+    """(6, res / 2^j, res / 2^j, 3) per port level j: the driver's level whose texel density is
+    nearest to res / 2^j texels a side."""
+    faces = _face_images(m, tex)
+    chains = [gl_mip_chain(f) for f in faces]
+    n0 = max(faces[0].shape[:2])
+    out = []
+    for j in range(int(np.log2(res)) + 1):
+        s = res >> j
+        k = int(np.clip(np.round(np.log2(n0 / s)), 0, len(chains[0]) - 1))
+        out.append(np.stack([_resample(c[k], s) for c in chains]))
+    return out
 
 
 def build_textures(m: mujoco.MjModel, groups, base: int = 128) -> Textures:
@@ -95,7 +150,7 @@ def build_textures(m: mujoco.MjModel, groups, base: int = 128) -> Textures:
             if mat >= 0 and np.allclose(m.geom_rgba[g], _DEFAULT_GEOM_RGBA):
                 tex = int(np.asarray(m.mat_texid).reshape(m.nmat, -1)[mat, _TEXROLE_RGB])
             gtype = int(m.geom_type[g])
-            mode, scale, texels = NONE, np.zeros(3), 1.0
+            mode, scale, texels = NONE, np.zeros(3), np.ones(3)
             if tex >= 0 and gtype in (_PLANE, _BOX) and int(m.tex_type[tex]) in (_TEX_2D, _TEX_CUBE):
                 size = np.asarray(m.geom_size[g], np.float64).copy()
                 if gtype == _PLANE:
@@ -103,35 +158,37 @@ def build_textures(m: mujoco.MjModel, groups, base: int = 128) -> Textures:
                 uniform = bool(m.mat_texuniform[mat])
                 if tex not in slots:
                     slots[tex] = len(images)
-                    images.append(_faces(m, tex, base))
+                    images.append(tex)
                 if int(m.tex_type[tex]) == _TEX_2D:
                     rep = np.asarray(m.mat_texrepeat[mat], np.float64)
                     r = rep if uniform else rep / np.maximum(size[:2], 1e-9)
                     mode, scale = PLANAR, np.array([r[0], r[1], 0.0])
-                    texels = 0.5 * float(np.max(r))
+                    texels = np.full(3, 0.5 * float(np.max(r)))
                 else:
                     mode = CUBE
                     scale = np.ones(3) if uniform else 1.0 / np.maximum(size, 1e-9)
-                    texels = 0.5 * float(np.max(scale[:2] if gtype == _PLANE else scale))
+                    # A cube face spans its two in-plane axes: a thin box's thickness sets no
+                    # density on its broad faces.
+                    texels = 0.5 * scale
             cols["slot"].append(slots.get(tex, 0) if mode != NONE else 0)
             cols["mode"].append(mode)
             cols["scale"].append(scale)
             cols["texels"].append(texels)
-    if not images:
-        images = [np.ones((6, 1, 1, 3))]
-    res = max(im.shape[1] for im in images)
-    # Every texture at the largest resolution (smaller ones repeated), so levels stack.
-    stack = np.stack([np.repeat(np.repeat(im, res // im.shape[1], 1), res // im.shape[2], 2) for im in images])
-    levels = [stack]
-    while levels[-1].shape[2] > 1:
-        a = levels[-1]
-        levels.append(0.25 * (a[:, :, 0::2, 0::2] + a[:, :, 1::2, 0::2] + a[:, :, 0::2, 1::2] + a[:, :, 1::2, 1::2]))
+    if images:
+        # One resolution for all, so that levels stack: the largest power of two <= `base` that
+        # some texture's width reaches.
+        res = max(1 << int(np.floor(np.log2(min(base, max(int(m.tex_width[t]), 1))))) for t in images)
+        per_tex = [_levels(m, t, res) for t in images]
+        levels = [np.stack([lv[j] for lv in per_tex]) for j in range(len(per_tex[0]))]
+    else:
+        res = 1
+        levels = [np.ones((1, 6, 1, 1, 3))]
     return Textures(
         levels=tuple(jnp.asarray(lv, jnp.float32) for lv in levels),
         slot=jnp.asarray(np.asarray(cols["slot"], np.int32)),
         mode=jnp.asarray(np.asarray(cols["mode"], np.int32)),
         scale=jnp.asarray(np.stack(cols["scale"]).astype(np.float32)),
-        texels=jnp.asarray(np.asarray(cols["texels"], np.float32) * res),  # level 0 holds res texels a side
+        texels=jnp.asarray(np.stack(cols["texels"]).astype(np.float32) * res),  # level 0 holds res texels a side
     )
 
 
@@ -183,7 +240,11 @@ def sample(tex: Textures, gi, p_local, footprint, fallback):
     s = jnp.where(planar, planar_s, cube_s)
     t = jnp.where(planar, planar_t, cube_t)
     face = jnp.where(planar, 4, face)
-    lod = jnp.clip(jnp.log2(jnp.maximum(footprint * tex.texels[gi], 1e-6)), 0.0, len(tex.levels) - 1.0)
+    # Texels per metre: a cube face's two in-plane axes (face // 2 is the axis it faces).
+    axis_texels = tex.texels[gi]
+    normal_axis = (face // 2)[..., None] == jnp.arange(3)
+    texels = jnp.where(planar, axis_texels[..., 0], jnp.max(jnp.where(normal_axis, 0.0, axis_texels), -1))
+    lod = jnp.clip(jnp.log2(jnp.maximum(footprint * texels, 1e-6)), 0.0, len(tex.levels) - 1.0)
     color = jnp.zeros(s.shape + (3,), jnp.float32)
     for i, level in enumerate(tex.levels):
         w = jnp.maximum(1.0 - jnp.abs(lod - i), 0.0)[..., None]  # linear between the two nearest levels
