@@ -154,9 +154,9 @@ CPU = Preset(
     small_networks=True,
     learner_lr_floor=1e-3,  # IRIS on Lift state, 9 demos, 1500 steps: actor MSE 0.044 at 1e-4, 0.014 at 1e-3
     planner_kl_weight=1.0,  # robomimic GLConfig default; 5e-4 here: planned subgoals 15-18 cm off
-    # ~200 steps of averaging: an IRIS seed fell from 10/24 to 3/24 between its evaluations 750
-    # steps apart with the last parameters (BENCHMARKS, "without resampling")
-    policy_average_decay=0.995,
+    # The last parameters: acting with a 0.995 average of the same training runs scored 19.4% best
+    # and 6.9% final over seeds 0-2, against 45.8% and 36.1% (BENCHMARKS, "A parameter average")
+    policy_average_decay=0.0,
     num_rollouts=24,  # 12 could not tell 1/12 from 3/12 across seeds; 24 in one batched unroll
     horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
     video_envs=1,

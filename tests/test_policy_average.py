@@ -127,7 +127,8 @@ def test_preset_decay_reaches_every_nested_learner_config():
     from experiments.learner_configs import learner_config
     from experiments.presets import CPU, GPU
 
+    averaged = dataclasses.replace(CPU, policy_average_decay=0.99)
     for algo in ("bcq", "iql", "iris"):
-        assert learner_config(algo, CPU).policy_average_decay == CPU.policy_average_decay > 0
+        assert learner_config(algo, averaged).policy_average_decay == 0.99
         assert learner_config(algo, GPU).policy_average_decay == 0.0
-    assert learner_config("iris", CPU).value.policy_average_decay == CPU.policy_average_decay
+    assert learner_config("iris", averaged).value.policy_average_decay == 0.99
