@@ -122,9 +122,13 @@ def learner_updates():
             s1, m1 = single(s1, batch)
             s4, m4 = sharded(s4, parallel.shard_leading_axis(batch, mesh))
         scale = max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(s1.critic.params))
+        diffs = jnp.concatenate([jnp.abs(x - y).ravel() for x, y in
+                                 zip(jax.tree.leaves(s1.critic.params), jax.tree.leaves(s4.critic.params))])
         out[name] = {"param_diff": _max_diff(s1.critic.params, s4.critic.params), "scale": scale,
+                     "fraction_over_half_lr": float(jnp.mean(diffs > 0.5 * config.critic_lr)),
                      "lr": config.critic_lr, "steps": 3,
-                     "metric_diff": max(abs(float(m1[k]) - float(m4[k])) for k in m1)}
+                     # relative above 1: with set keypoints, BCQ's VAE KL on these random sets is ~1e5
+                     "metric_diff": max(abs(float(m1[k]) - float(m4[k])) / max(1.0, abs(float(m1[k]))) for k in m1)}
     return out
 
 

@@ -50,11 +50,14 @@ def test_indivisible_batch_is_rejected_with_shape(results):
 @pytest.mark.parametrize("algo", ["bcq", "iql"])
 def test_sharded_learner_update_equals_single_device(results, algo):
     r = results["learner_updates"][algo]
-    # Losses (computed from the whole global batch) agree to float rounding. Parameters may
-    # differ by part of one Adam step where a gradient is ~0 and rounding flips its sign
-    # (Adam's step is ~lr * sign(g) there), so the bound is in units of the learning rate.
+    # Losses (computed from the whole global batch) agree to float rounding, relative to their
+    # size where it is above 1. A parameter whose gradient is ~0 may take Adam's full step
+    # (~lr * sign(g)) either way when rounding flips the sign, so it may differ by up to 2 lr a
+    # step (the set keypoints' softmax leaves a few such parameters); all but a few of them
+    # must agree to half a step.
     assert r["metric_diff"] < 1e-4
-    assert r["param_diff"] <= 0.5 * r["lr"] * r["steps"]
+    assert r["param_diff"] <= 2.0 * r["lr"] * r["steps"]
+    assert r["fraction_over_half_lr"] < 0.01
 
 
 def test_sharded_evaluation_equals_unsharded(results):
