@@ -37,12 +37,12 @@ from gsrl_jax.sim.render import Poses, RenderConfig, camera_id, camera_from_pose
 TASK_ROBOTS = {"Lift": "Panda", "PickPlaceCan": "Panda", "NutAssemblySquare": "Panda", "TwoArmTransport": ["Panda", "Panda"]}
 
 
-def _robosuite_case(task, cameras, batch, seed=0):
+def _robosuite_case(task, cameras, batch, seed=0, shading="flat"):
     import mujoco
     import robosuite
     from robosuite.controllers import load_composite_controller_config
 
-    from gsrl_jax.sim.proxies import build_render_scene
+    from gsrl_jax.sim.render import build_render_scene
 
     kwargs = dict(env_configuration="opposed") if task == "TwoArmTransport" else {}
     env = robosuite.make(
@@ -76,7 +76,7 @@ def _robosuite_case(task, cameras, batch, seed=0):
     stacked = [np.stack(a).astype(np.float32) for a in zip(*poses)]
     poses = dict(geom_xpos=stacked[0], geom_xmat=stacked[1].reshape(batch, -1, 3, 3),
                  cam_xpos=stacked[2], cam_xmat=stacked[3].reshape(batch, -1, 3, 3))
-    return env, m, build_render_scene(m), poses
+    return env, m, build_render_scene(m, shading=shading), poses
 
 
 def _time_robosuite(env, cameras, sizes, frames):
@@ -124,6 +124,7 @@ def _bench(scene, poses_np, cameras, batch, size, config, iters):
 
 def _settings(config):
     keys = ("cull", "tile", "step_tests") if config.cull == "tiles" else ("cull", "planes_per_step", "pixel_chunk")
+    keys += ("shading", "num_samples")
     return {k: getattr(config, k) for k in keys}
 
 
@@ -157,6 +158,8 @@ def main(argv=None):
     ap.add_argument("--step-tests", type=int, default=RenderConfig.step_tests, help="RenderConfig.step_tests (tiles)")
     ap.add_argument("--planes-per-step", default="192", help="comma list of RenderConfig.planes_per_step (view cull)")
     ap.add_argument("--pixel-chunk", type=int, default=None, help="RenderConfig.pixel_chunk (view cull)")
+    ap.add_argument("--shadings", default="flat", help="comma list of RenderConfig.shading: flat, mujoco "
+                    "(MuJoCo's lighting with 4x supersampling, what robosuite draws)")
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--robosuite-frames", type=int, default=20)
     ap.add_argument("--scene-file", default=None, help="pickled (scene, poses) from --save-scene")
@@ -170,14 +173,19 @@ def main(argv=None):
     iters = args.iters
     if args.quick:
         sizes, batches, chunks, iters, args.robosuite_frames = [24], [2], chunks[:1], 1, 2
+    shadings = args.shadings.split(",")
+    if any(sh not in ("flat", "mujoco") for sh in shadings):
+        ap.error(f"--shadings takes flat and/or mujoco, got {args.shadings!r}")
     configs = []
-    for cull in culls:
-        if cull == "tiles":
-            configs.append(RenderConfig(cull="tiles", tile=args.tile, step_tests=args.step_tests))
-        elif cull == "view":
-            configs += [RenderConfig(cull="view", planes_per_step=c, pixel_chunk=args.pixel_chunk) for c in chunks]
-        else:
-            ap.error(f"--cull takes tiles and/or view, got {cull!r}")
+    for shading in shadings:
+        for cull in culls:
+            if cull == "tiles":
+                configs.append(RenderConfig(cull="tiles", tile=args.tile, step_tests=args.step_tests, shading=shading))
+            elif cull == "view":
+                configs += [RenderConfig(cull="view", planes_per_step=c, pixel_chunk=args.pixel_chunk, shading=shading)
+                            for c in chunks]
+            else:
+                ap.error(f"--cull takes tiles and/or view, got {cull!r}")
     print("settings:", json.dumps([_settings(c) for c in configs]), flush=True)
 
     result = {
@@ -193,7 +201,9 @@ def main(argv=None):
             scene, poses = pickle.load(f)
         result["robosuite"] = {"skipped": "scene loaded from file"}
     else:
-        env, _, scene, poses = _robosuite_case(args.task, cameras, max(batches))
+        # a "mujoco" scene carries the lighting tables as well; "flat" configs ignore them
+        env, _, scene, poses = _robosuite_case(args.task, cameras, max(batches),
+                                               shading="mujoco" if "mujoco" in shadings else "flat")
         if args.save_scene:
             with atomic_path(args.save_scene) as tmp, open(tmp, "wb") as f:
                 pickle.dump((jax.tree.map(np.asarray, scene), poses), f)
