@@ -12,7 +12,8 @@ File layout (hdf5; `load_multiview` returns the same names as numpy arrays):
     world_to_cam  (S, V, 4, 4)    float32, OpenCV camera frame (gsrl_jax.types)
     is_hand       (V,)            bool, eye-in-hand cameras (they move with the arm)
     camera_names  (V,)            bytes
-    source        (S, 2)          int64 (demo index, step) each state came from
+    source        (S, 2)          int64 (demo index, step) each state came from (where known)
+    states        (S, D)          the flat simulator states rendered (robomimic `states` rows)
 attrs: task, renderer, dataset (source path).
 """
 
@@ -99,13 +100,10 @@ def make_multiview_renderer(env, config: MultiviewConfig):
     return render, names, is_hand
 
 
-def build_multiview(dataset_path: str | os.PathLike, out: str | os.PathLike,
-                    config: MultiviewConfig = MultiviewConfig(), env=None, progress: bool = True) -> dict:
-    """Render config.num_states dataset states from all views into `out` (written atomically)."""
-    import jax
-    import jax.numpy as jnp
-    from tqdm import tqdm
-
+def select_states(dataset_path: str | os.PathLike, config: MultiviewConfig = MultiviewConfig()):
+    """(task, flat states (S, D), source (S, 2) demo index and step) of the dataset states that
+    `build_multiview` renders: config.num_states of them drawn without replacement by
+    config.seed, in dataset order."""
     from gsrl_jax.data.robomimic_io import DatasetError, RobomimicDataset
 
     with RobomimicDataset(dataset_path) as ds:
@@ -120,6 +118,33 @@ def build_multiview(dataset_path: str | os.PathLike, out: str | os.PathLike,
         demo_of = np.searchsorted(np.cumsum(lengths), flat_index, side="right")
         step_of = flat_index - np.concatenate([[0], np.cumsum(lengths)[:-1]])[demo_of]
         states = np.stack([ds.read(names[d], "states", int(t)) for d, t in zip(demo_of, step_of)])
+    return task, states, np.stack([demo_of, step_of], 1).astype(np.int64)
+
+
+def build_multiview(dataset_path: str | os.PathLike, out: str | os.PathLike,
+                    config: MultiviewConfig = MultiviewConfig(), env=None, progress: bool = True) -> dict:
+    """Render config.num_states dataset states from all views into `out` (written atomically)."""
+    task, states, source = select_states(dataset_path, config)
+    return render_multiview(task, states, out, config, source=source, env=env, progress=progress,
+                            dataset=str(dataset_path))
+
+
+def render_multiview(task: str, states: np.ndarray, out: str | os.PathLike,
+                     config: MultiviewConfig = MultiviewConfig(), source: np.ndarray | None = None, env=None,
+                     progress: bool = True, dataset: str = "") -> dict:
+    """Render flat simulator `states` (S, D) of `task` from all views into `out` (atomically).
+
+    The file also keeps `states`, so the same renders can be made again from it alone. The arc
+    cameras' jitter comes from config.seed and each state's position in `states`."""
+    import jax
+    import jax.numpy as jnp
+    from tqdm import tqdm
+
+    states = np.asarray(states)
+    if states.ndim != 2 or len(states) == 0:
+        raise ValueError(f"states must be a non-empty (S, D) array of flat simulator states, got {states.shape}")
+    if source is not None and np.shape(source) != (len(states), 2):
+        raise ValueError(f"source must be (S, 2) = ({len(states)}, 2), got {np.shape(source)}")
     if env is None:
         from gsrl_jax.sim.env import make_env
         env = make_env(task)
@@ -145,10 +170,12 @@ def build_multiview(dataset_path: str | os.PathLike, out: str | os.PathLike,
                 dset[start:start + n] = np.asarray(res[name])[:n]
         f.create_dataset("is_hand", data=is_hand)
         f.create_dataset("camera_names", data=np.array(cam_names, dtype="S"))
-        f.create_dataset("source", data=np.stack([demo_of, step_of], 1).astype(np.int64))
+        f.create_dataset("states", data=states)
+        if source is not None:
+            f.create_dataset("source", data=np.asarray(source, np.int64))
         f.attrs["task"] = task
         f.attrs["renderer"] = RENDERER
-        f.attrs["dataset"] = str(dataset_path)
+        f.attrs["dataset"] = dataset
     return {"path": str(out), "states": S, "views": V, "bytes": Path(out).stat().st_size}
 
 

@@ -6,7 +6,8 @@ L_r is the squared error of the target view rendered by `gsrl_jax.splat` from th
 its two nearest source views.
 
 Each stage checkpoints (orbax) into `<workdir>/stage{1,2}` and resumes from its latest step;
-logs go to `<workdir>/stage{1,2}_log.csv`, `eval_log.csv` and `.jsonl` twins; PNGs of target | render | depth go to
+a `should_stop(step)` callback may end a stage early, after a checkpoint (`StageStopped`), so a
+run can be cut into time-bounded slices that together take the same steps as one run. Logs go to `<workdir>/stage{1,2}_log.csv`, `eval_log.csv` and `.jsonl` twins; PNGs of target | render | depth go to
 `<workdir>/images/`. The final encoder is written with `save_encoder`.
 """
 
@@ -125,13 +126,17 @@ def stage1_loss(trainable, frozen, batch, config: GaussianEncoderConfig):
     return sum(losses.values()), (losses, depth)
 
 
-def render_target(variables, item, config: GaussianEncoderConfig, train: TrainConfig, mono_only: bool = False):
-    """Encode the two source views and render the target view: (RenderOutput, aux)."""
+def render_target(variables, item, config: GaussianEncoderConfig, train: TrainConfig, mono_only: bool = False,
+                  is_hand: tuple[bool, ...] = (False, False)):
+    """Encode the source views and render the target view: (RenderOutput, aux).
+
+    `is_hand` flags the sources that are eye-in-hand cameras (their depth comes from the hand
+    net): training pairs two global views, a policy at run time agentview and the hand camera."""
     net = GaussianEncoderNet(config)
     h, w = item["src_rgb"].shape[-3:-1]
     cams = _cameras(item["src_K"], item["src_world_to_cam"], h, w)
     depths = item["src_depth"] if train.real_depth else None
-    g, aux = net.apply(variables, _images(item["src_rgb"]), cams, (False, False), depths, mono_only)
+    g, aux = net.apply(variables, _images(item["src_rgb"]), cams, tuple(is_hand), depths, mono_only)
     tcam = _cameras(item["tgt_K"], item["tgt_world_to_cam"], h, w)
     out = render(g, tcam, jnp.asarray(train.background, jnp.float32), train.raster)
     return out, aux
@@ -205,11 +210,21 @@ def warn_if_tiles_overflowed(stage: str, step: int, overflow_tiles: float, raste
     return True
 
 
-def _run_stage(name, steps, trainable, frozen, loss_fns, data, sample, train, workdir, on_log):
+class StageStopped(Exception):
+    """A stage ended early at `step` of `steps` because its `should_stop` asked; the checkpoint
+    of that step is saved, so calling the stage again resumes there."""
+
+    def __init__(self, stage: str, step: int, steps: int):
+        super().__init__(f"encoder {stage} stopped at step {step} of {steps} (checkpoint saved)")
+        self.stage, self.step, self.steps = stage, step, steps
+
+
+def _run_stage(name, steps, trainable, frozen, loss_fns, data, sample, train, workdir, on_log, should_stop=None):
     """Generic resumable loop: orbax checkpoint of (trainable, opt_state) every ckpt_every steps.
 
     `loss_fns` is a tuple cycled by step number (step s uses loss_fns[s % len]), so a resumed run
-    takes the same steps an uninterrupted one would.
+    takes the same steps an uninterrupted one would. `should_stop(done)`, asked after every step
+    but the last, ends the stage with a checkpoint of that step and raises `StageStopped`.
     """
     optimizer = make_optimizer(train, steps)
     opt_state = optimizer.init(trainable)
@@ -245,8 +260,16 @@ def _run_stage(name, steps, trainable, frozen, loss_fns, data, sample, train, wo
             if not warned_overflow:  # once per stage: the log's overflow column has the rest
                 warned_overflow = warn_if_tiles_overflowed(name, done, row.get("overflow", 0.0), train.raster)
         on_log(done, trainable, batch, extra)
-        if done % train.ckpt_every == 0 or done == steps:
+        saved = done % train.ckpt_every == 0 or done == steps
+        if saved:
             mngr.save(done, args=ocp.args.StandardSave({"trainable": trainable, "opt_state": opt_state}))
+        if should_stop is not None and done < steps and should_stop(done):
+            if not saved:
+                mngr.save(done, args=ocp.args.StandardSave({"trainable": trainable, "opt_state": opt_state}))
+            mngr.wait_until_finished()
+            mngr.close()
+            bar.close()
+            raise StageStopped(name, done, steps)
     mngr.wait_until_finished()
     mngr.close()
     return trainable
@@ -254,9 +277,11 @@ def _run_stage(name, steps, trainable, frozen, loss_fns, data, sample, train, wo
 
 def train_stage1(
     data: MultiViewData, config: GaussianEncoderConfig, train: TrainConfig, workdir: str | Path,
-    params: EncoderParams | None = None,
+    params: EncoderParams | None = None, should_stop: Callable[[int], bool] | None = None,
 ) -> EncoderParams:
-    """Stage 1: depth nets with L1 to the GT depth. Returns the full parameter set."""
+    """Stage 1: depth nets with L1 to the GT depth. Returns the full parameter set.
+
+    `should_stop`: see `_run_stage` (raises `StageStopped` after a checkpoint)."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     params = params or init_params(jax.random.PRNGKey(train.seed), config)
@@ -271,7 +296,8 @@ def train_stage1(
                       _depth_to_rgb(batch["pair_depth"][0, 0], config.depth_min, config.depth_max)])
 
     trainable = _run_stage("stage1", train.stage1_steps, trainable, frozen, (loss_fn,), data,
-                           lambda rng: data.stage1_batch(rng, train.batch_size), train, workdir, on_log)
+                           lambda rng: data.stage1_batch(rng, train.batch_size), train, workdir, on_log,
+                           should_stop)
     return EncoderParams(variables=_merge(trainable, frozen), config=config)
 
 
@@ -286,11 +312,15 @@ def with_depth_from(params: EncoderParams, depth_source: EncoderParams) -> Encod
 def train_stage2(
     params: EncoderParams, data: MultiViewData, train: TrainConfig, workdir: str | Path,
     heldout: MultiViewData | None = None, curve: list | None = None,
+    on_step: Callable[[int, EncoderParams], None] | None = None,
+    should_stop: Callable[[int], bool] | None = None,
 ) -> EncoderParams:
     """Stage 2: depth frozen; regressor + refiner with L_r + 0.15 L_recon through the renderer.
 
     If `heldout` is given, held-out PSNR is measured every `eval_every` steps and appended to
-    `curve` as {"step", "psnr"} (the PSNR-vs-steps curve of Table III).
+    `curve` as {"step", "psnr"} (the PSNR-vs-steps curve of Table III). `on_step(step, params)`
+    sees the parameters after every step (e.g. to score them at chosen steps); `should_stop`:
+    see `_run_stage`.
     """
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -311,9 +341,12 @@ def train_stage2(
             curve.append({"step": step, "psnr": m["psnr"], "ssim": m["ssim"]})
             MetricsLog(workdir / "eval_log.csv", workdir / "eval_log.jsonl").write(
                 {"stage": "eval", "step": step, "psnr": m["psnr"], "ssim": m["ssim"]})
+        if on_step is not None:
+            on_step(step, EncoderParams(variables=_merge(trainable, frozen), config=config))
 
     trainable = _run_stage("stage2", train.stage2_steps, trainable, frozen, tuple(loss_fns), data,
-                           lambda rng: data.stage2_batch(rng, train.batch_size), train, workdir, on_log)
+                           lambda rng: data.stage2_batch(rng, train.batch_size), train, workdir, on_log,
+                           should_stop)
     return EncoderParams(variables=_merge(trainable, frozen), config=config)
 
 

@@ -40,6 +40,16 @@ def load_multiview(path: str | Path) -> dict[str, np.ndarray]:
     raise ValueError(f"unknown multi-view file type {path.suffix!r}; expected .npz, .h5 or .hdf5")
 
 
+def holdout_size(num_states: int, holdout_fraction: float) -> int:
+    """How many of the last states `MultiViewData.split` holds out: ceil(f * S), at least one."""
+    if not 0.0 <= holdout_fraction < 1.0:
+        raise ValueError(f"holdout_fraction must lie in [0, 1), got {holdout_fraction}")
+    n_hold = max(1, int(np.ceil(holdout_fraction * num_states)))
+    if n_hold >= num_states:
+        raise ValueError(f"holdout_fraction={holdout_fraction} leaves no training states of {num_states}")
+    return n_hold
+
+
 @dataclasses.dataclass
 class MultiViewData:
     rgb: np.ndarray
@@ -94,12 +104,8 @@ class MultiViewData:
 
     def split(self, holdout_fraction: float) -> tuple["MultiViewData", "MultiViewData"]:
         """(train, held-out) by state: the last ceil(f * S) states are never trained on."""
-        n_hold = max(1, int(np.ceil(holdout_fraction * self.num_states)))
-        if n_hold >= self.num_states:
-            raise ValueError(f"holdout_fraction={holdout_fraction} leaves no training states of {self.num_states}")
-        cut = self.num_states - n_hold
-        take = lambda sl: MultiViewData(self.rgb[sl], self.depth[sl], self.K[sl], self.world_to_cam[sl], self.is_hand)  # noqa: E731
-        return take(slice(0, cut)), take(slice(cut, None))
+        cut = self.num_states - holdout_size(self.num_states, holdout_fraction)
+        return self.take_states(slice(0, cut)), self.take_states(slice(cut, None))
 
     def nearest_views(self, state: int, view: int, k: int) -> np.ndarray:
         """The k non-hand views closest to `view` (camera-centre distance + viewing angle)."""
@@ -111,6 +117,11 @@ class MultiViewData:
         scale = np.mean(np.linalg.norm(pos[self.global_views][:, None] - pos[self.global_views][None], axis=-1))
         cost = dist + scale * (1.0 - axis[cand] @ axis[view])
         return cand[np.argsort(cost, kind="stable")[:k]]
+
+    def take_states(self, states) -> "MultiViewData":
+        """The same views of the given states only (an index array or slice)."""
+        return MultiViewData(self.rgb[states], self.depth[states], self.K[states], self.world_to_cam[states],
+                             self.is_hand)
 
     def _views(self, s, views):
         return {"rgb": self.rgb[s, views], "depth": self.depth[s, views], "K": self.K[s, views],
