@@ -510,9 +510,9 @@ def summarize(record: dict, workdir: str | Path | None = None) -> dict:
     table_iv = {name: {p: {k: s.get(k) for k in ("psnr", "ssim", "lpips", "psnr_seen", "num_views")}
                        for p, s in rec["final"].items() if isinstance(s, dict)}
                 for name, rec in record["ablations"].items() if rec.get("final")}
-    coverage = {}
+    coverage = {}  # the same for every variant: taken from the most views scored
     for rec in record["ablations"].values():
-        for row in [*rec.get("milestones", {}).values(), *([rec["final"]] if rec.get("final") else [])]:
+        for row in [*([rec["final"]] if rec.get("final") else []), *rec.get("milestones", {}).values()]:
             for p, s in row.items():
                 if isinstance(s, dict):
                     coverage.setdefault(p, {"coverage": s["coverage"], "source_angle_deg": s["source_angle_deg"],
