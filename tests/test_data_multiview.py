@@ -84,3 +84,15 @@ def test_visible_from_sources_frustum_and_occlusion():
     occluded[4:9, 2:12] = 1.0
     mask = seen(0.0, occluded)
     assert not mask[4:9, 2:12].any() and mask.sum() == size * size - 5 * 10
+
+
+def test_render_multiview_rejects_bad_states_before_building_anything(tmp_path):
+    from gsrl_jax.data.multiview_dataset import render_multiview
+
+    with pytest.raises(ValueError, match=r"non-empty \(S, D\)"):
+        render_multiview("lift", np.zeros((0, 10)), tmp_path / "mv.hdf5")
+    with pytest.raises(ValueError, match=r"non-empty \(S, D\)"):
+        render_multiview("lift", np.zeros(10), tmp_path / "mv.hdf5")
+    with pytest.raises(ValueError, match=r"source must be \(S, 2\)"):
+        render_multiview("lift", np.zeros((3, 10)), tmp_path / "mv.hdf5", source=np.zeros((2, 2)))
+    assert not (tmp_path / "mv.hdf5").exists()
