@@ -720,7 +720,8 @@ def main():
                    help="slice: start an evaluation only with this long left (raised to the longest one seen)")
     p.add_argument("--state-in", type=Path, help="slice: folder holding the packed state of the slice before")
     p.add_argument("--state-out", type=Path, help="slice: folder for this slice's packed state (e.g. $OUT)")
-    p.add_argument("--part-mib", type=float, default=15.0, help="slice: largest state part (the tool returns <= 16 MiB)")
+    p.add_argument("--part-mib", type=float, default=15.0,
+                   help="slice: largest state part (the device tool returns files of <= 16 MiB)")
     p.add_argument("--regenerate-demos", action="store_true",
                    help="slice: run the experts again from the seed and check they draw the carried states")
     p.add_argument("--allow-data-change", action="store_true",

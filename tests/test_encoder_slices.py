@@ -106,6 +106,13 @@ def test_changed_data_or_settings_are_refused(setup, tmp_path):
     assert any("not bit-equal" in n for n in notes)
     with pytest.raises(ValueError, match=r"train.stage2_steps"):
         run_slice(plan, config, dataclasses.replace(train, stage2_steps=4), data, work, StepBudget(1))
+    with pytest.raises(ValueError, match=r"encoder.refine"):
+        run_slice(plan, dataclasses.replace(config, refine=False), train, data, work, StepBudget(1))
+    notes = []  # scoring and the variants still to train may change; the record keeps the new plan
+    budget = StepBudget(1)
+    budget.steps_left = 0
+    run_slice(dataclasses.replace(plan, eval_items=2), config, train, data, work, budget, log=notes.append)
+    assert any("plan.eval_items" in n for n in notes) and read_record(work)["config"]["plan"]["eval_items"] == 2
     with pytest.raises(ValueError, match="beyond stage 2"):
         run_slice(dataclasses.replace(plan, milestones=(9,)), config, train, data, tmp_path / "x", StepBudget(1))
     with pytest.raises(ValueError, match="ablations"):

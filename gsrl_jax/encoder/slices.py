@@ -132,7 +132,10 @@ class TimeBudget(NoBudget):
     A step is stopped before when the time left would not hold the next step (twice the median
     of the recent ones), the evaluation due after it, and `reserve_s` for the checkpoint and the
     packing. A phase starts only with `start_s` left for its compile and first step, and an
-    evaluation with `eval_s`; the longest evaluation of the slice raises that estimate."""
+    evaluation with `eval_s`; the longest evaluation of the slice raises that estimate.
+    Defaults: an H100 compiled the 64 px stage steps in about 22 s (stage 1) and 35 s (stage 2's
+    two losses) (BENCHMARKS, gpu_fast cell 2), so 90 s holds a compile and a first step; 60 s for
+    an evaluation and 20 s for a checkpoint and packing of ~24 MiB are our margins."""
 
     def __init__(self, seconds: float, reserve_s: float = 20.0, start_s: float = 90.0, eval_s: float = 60.0,
                  clock: Callable[[], float] = time.monotonic):
@@ -303,11 +306,15 @@ def _open_record(workdir: Path, plan, config, train, data: SliceData, allow_data
             if not allow_data_change:
                 raise DataChanged(msg + ", or allow the change explicitly")
             notes.append("allowed: " + msg)
-    if record["config"] != wanted:
-        diff = {f"{part}.{k}" for part in wanted for k in set(wanted[part]) | set(record["config"].get(part, {}))
-                if wanted[part].get(k) != record["config"].get(part, {}).get(k)}
+    diff = sorted(f"{part}.{k}" for part in wanted for k in set(wanted[part]) | set(record["config"].get(part, {}))
+                  if wanted[part].get(k) != record["config"].get(part, {}).get(k))
+    trained = [d for d in diff if not d.startswith("plan.")]
+    if trained:  # the networks or their training: the checkpoints belong to another run
         raise ValueError(f"{workdir / RECORD} was written with another configuration (differs in "
-                         f"{sorted(diff)}); resume with the same settings or use a fresh workdir")
+                         f"{trained}); resume with the same settings or use a fresh workdir")
+    if diff:  # what is scored, or which variants are trained next: the scores so far stand
+        notes.append(f"plan changed in {diff}: {json.dumps({d: wanted['plan'][d[5:]] for d in diff})}")
+        record["config"]["plan"] = wanted["plan"]
     for note in notes:
         log(f"[slices] {note}")
     return record, notes
