@@ -16,7 +16,7 @@ has() { case " $PARTS " in *" $1 "*) return 0;; esac; return 1; }
 if has splat; then (python3 benchmarks/splat.py --gsplat-build-only > "$OUT/gsplat_build.log" 2>&1) & fi
 # Caps: first compiles take 30-45 s each on the H100, so each part gets 150-200 s by default.
 has render && part "${RENDER_CAP:-180}" python3 benchmarks/render.py --sizes ${RENDER_SIZES:-84,128} --batches ${RENDER_BATCHES:-64,256,1024} --iters 5 \
-     --robosuite-frames 20 --out "$OUT/render.json"
+     --robosuite-frames 20 ${RENDER_ARGS:-} --out "$OUT/render.json"
 has sim && part "${SIM_CAP:-200}" python3 benchmarks/sim.py --tasks ${SIM_TASKS:-lift} --batch-sizes ${SIM_BATCHES:-1,256,1024,4096} --steps 20 \
      --physics-batch-sizes ${SIM_PHYSICS:-4096} --physics-variants "${SIM_PHYSICS_VARIANTS:-no_constraint,no_contact,no_hand}" --cones "${SIM_CONES:-}" --robosuite-steps 100 --out "$OUT/sim.json"
 # The same sim timing with extra XLA GPU flags (e.g. SIM_FLAGS_VARIANT=--xla_gpu_triton_gemm_any=true,
