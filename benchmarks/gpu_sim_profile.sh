@@ -1,0 +1,66 @@
+#!/usr/bin/env bash
+# Where a Lift control step at 4096 envs goes on the GPU (issue 25), as one device call:
+#   bash benchmarks/gpu_sim_profile.sh OUT_DIR
+# e.g. run(command="bash benchmarks/gpu_sim_profile.sh $OUT", carry=[".whl", ".devpkgs", ".gl"])
+# Installs the carried wheels (benchmarks/device_env.sh), then runs the parts below one after
+# the other, most valuable first, so no two share the GPU and a run cut off still delivers the
+# first ones. Each part has its own cap, and all of them end within PROFILE_BUDGET_S (default
+# 510 s) of the start; a part with less than MIN_PART_S (30 s) left is skipped.
+#   1. sim_stages.py: Lift, B=4096, stage by stage, and collision by pair group;
+#   2. sim.py: Lift's env step and physics substep at 4096, the physics also with the solver
+#      off, with solver and collision off, and with the palm meshes out of collision;
+#   3. sim.py: Lift's env step with the pyramidal cone (the model's elliptic one again beside it);
+#   4. sim.py: Lift's env step with 4 solver and 4 line-search iterations (the model has 10/10);
+#   5. sim.py: Can, Square and Transport env steps at 4096;
+#   6. sim.py: Lift's env step with extra XLA GPU flags (SIM_FLAGS_VARIANT), if time is left.
+# PARTS (default "stages variants pyramidal iterations tasks flags") picks parts (run in the order above), e.g.
+# PARTS="tasks flags" for a second call that runs what a first one had no time left for.
+# First compiles take 30-45 s each on the H100, which is what the caps are made of. sim.py's
+# rollouts are SIM_STEPS (5) control steps: at 4096 envs one takes about 0.5 s.
+# OUT_DIR gets profile.log (the GPU line and every part's output) and one JSON per part.
+set -u
+RESULTS=${1:?usage: gpu_sim_profile.sh OUT_DIR}
+mkdir -p "$RESULTS"
+T0=$(date +%s)
+# device_env.sh writes install.log and gpu.txt into $OUT; a scratch folder keeps OUT_DIR to the results
+OUT=$(mktemp -d)
+source benchmarks/device_env.sh
+SETUP=$OUT
+OUT=$RESULTS
+LOG="$OUT/profile.log"
+cat "$SETUP/gpu.txt" > "$LOG"
+echo "setup $(( $(date +%s) - T0 )) s" | tee -a "$LOG"
+# Parts 2 and 3 both time Lift's plain env step at 4096: the persistent compilation cache lets
+# part 3 load part 2's executable instead of compiling it again (its compile_s is then a load time).
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cc}
+BUDGET=${PROFILE_BUDGET_S:-510}
+STEPS=${SIM_STEPS:-5}
+PARTS=${PARTS:-"stages variants pyramidal iterations tasks flags"}
+part() {
+  local name=$1 cap=$2; shift 2
+  case " $PARTS " in *" $name "*) ;; *) return;; esac
+  local left=$(( BUDGET - ($(date +%s) - T0) ))
+  (( cap > left )) && cap=$left
+  if (( cap < ${MIN_PART_S:-30} )); then echo "=== $(date +%T) skip $name: $left s left" | tee -a "$LOG"; return; fi
+  echo "=== $(date +%T) [$cap s] $name: $*" | tee -a "$LOG"
+  timeout --kill-after=5 "$cap" "$@" >>"$LOG" 2>&1
+  echo "=== rc=$? $name, $(( $(date +%s) - T0 )) s since start" | tee -a "$LOG"
+}
+SIM="python3 benchmarks/sim.py --batch-sizes 4096 --steps $STEPS --robosuite-steps 0"
+part stages "${STAGES_CAP:-230}" python3 benchmarks/sim_stages.py --task lift --batch 4096 --out "$OUT/sim_stages_lift.json"
+part variants "${VARIANTS_CAP:-160}" $SIM --tasks lift --physics-batch-sizes 4096 \
+     --physics-variants no_constraint,no_contact,no_hand --out "$OUT/sim_lift_variants.json"
+part pyramidal "${PYRAMIDAL_CAP:-80}" $SIM --tasks lift --physics-batch-sizes "" --cones pyramidal \
+     --out "$OUT/sim_lift_pyramidal.json"
+part iterations "${ITERATIONS_CAP:-80}" $SIM --tasks lift --physics-batch-sizes "" --iterations "${SIM_ITERATIONS:-4}" \
+     --out "$OUT/sim_lift_iterations.json"
+part tasks "${TASKS_CAP:-200}" $SIM --tasks can,square,transport --physics-batch-sizes "" --out "$OUT/sim_tasks.json"
+# XLA reads its flags once at start, so the variant is a fresh process (and misses the cache).
+# An XLA that does not know a flag stops at once, which costs this last part only.
+FLAGS=${SIM_FLAGS_VARIANT---xla_gpu_triton_gemm_any=true}  # SIM_FLAGS_VARIANT="" skips the part
+if [ -n "$FLAGS" ]; then
+  XLA_FLAGS="${XLA_FLAGS:-} $FLAGS" part flags "${FLAGS_CAP:-80}" $SIM --tasks lift --physics-batch-sizes "" \
+     --out "$OUT/sim_lift_flags.json"
+fi
+echo "total $(( $(date +%s) - T0 )) s" | tee -a "$LOG"
+grep -E "^===|^== |ms/call|env B=|physics\[|sum of parts|^total|^setup" "$LOG" | tail -n 60
