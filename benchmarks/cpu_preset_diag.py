@@ -57,40 +57,37 @@ def probe(state, sampler, algo, key):
     c = state.config
     h = c.subgoal_horizon
     o0 = jax.tree.map(lambda x: x[:, 0], obs)
-    true_goal = iris.features(state, jax.tree.map(lambda x: x[:, h - 1], nxt))
+    true_goal = iris.subgoal_of(state, iris.features(state, jax.tree.map(lambda x: x[:, h - 1], nxt)))
     planned = iris.plan(state, o0, key)
-    fdim = true_goal.shape[-1]
-    from gsrl_jax.rl.vae import ConditionalVAE
-    _, planner, _ = iris._nets(c, state.obs_info, state.action_dim, fdim)
+    gdim = state.subgoal_dim
     z_now = iris.features(state, o0)
-    cond = jnp.broadcast_to(z_now[:, None], (z_now.shape[0], 100, fdim))
-    samples = planner.apply({"params": state.planner.params}, cond, key, method=ConditionalVAE.sample)
-    if c.planner_residual:
-        samples = samples + cond
-    # subgoals live in IRIS's standardized feature space: back to metres for the distances
+    samples = iris.sample_subgoals(state, z_now, key)
+    # subgoals live in IRIS's standardized feature space (its first gdim dims): back to metres
     from gsrl_jax.rl import moments
 
-    metres = ((lambda z: moments.unstandardize(state.moments, z)) if c.standardize_features else (lambda z: z))
+    lead = moments.Moments(mean=state.moments.mean[:gdim], var=state.moments.var[:gdim], count=state.moments.count)
+    metres = ((lambda z: moments.unstandardize(lead, z)) if c.standardize_features else (lambda z: z))
     samples_m, true_m, planned_m = metres(samples), metres(true_goal), metres(planned)
     err = jnp.linalg.norm(samples_m[..., :3] - true_m[:, None, :3], axis=-1)  # (B, 100)
     print("PROBE_SAMPLES", json.dumps({"one_sample_err_m": float(err[:, 0].mean()),
                                        "best_of_100_err_m": float(err.min(1).mean()),
                                        "median_err_m": float(jnp.median(err))}), flush=True)
     mean_goal = samples.mean(1)
-    encoder, _, actor = iris._nets(c, state.obs_info, state.action_dim, fdim)
+    encoder, _, actor = iris._nets(c, state.obs_info, state.action_dim, gdim)
     feats = iris.features(state, obs)
     out = {}
     goals = {"true": true_goal, "planned": planned, "zero": jnp.zeros_like(true_goal),
              "sample": samples[:, 0], "mean": mean_goal}
     for name, goal in goals.items():
-        g = jnp.broadcast_to(goal[:, None], feats.shape[:2] + (fdim,))
+        g = jnp.broadcast_to(goal[:, None], feats.shape[:2] + (gdim,))
         pred, _ = actor.apply({"params": state.actor.params["head"]}, jnp.concatenate([feats, g], -1),
                               actor.initial_carry(feats.shape[:1]))
         out[f"actor_mse_{name}"] = float(jnp.mean((pred - batch.actions) ** 2))
         out[f"actor_mse_{name}_t0"] = float(jnp.mean((pred[:, 0] - batch.actions[:, 0]) ** 2))
     out["goal_err_eef_m"] = float(jnp.mean(jnp.linalg.norm(planned_m[:, :3] - true_m[:, :3], axis=-1)))
     out["goal_err_feat_rms"] = float(jnp.sqrt(jnp.mean((planned - true_goal) ** 2)))
-    out["true_goal_move_m"] = float(jnp.mean(jnp.linalg.norm(true_m[:, :3] - metres(feats[:, 0])[:, :3], axis=-1)))
+    out["true_goal_move_m"] = float(jnp.mean(jnp.linalg.norm(
+        true_m[:, :3] - metres(iris.subgoal_of(state, feats[:, 0]))[:, :3], axis=-1)))
     print("PROBE", json.dumps(out), flush=True)
 
 

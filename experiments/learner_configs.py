@@ -1,5 +1,5 @@
 """A learner's config at a preset's sizes: robomimic's crop ratio, the set encoder's fields,
-the learning-rate floor, the policy's parameter average and IRIS's planner KL, over each
+the learning-rate floor, the policy's parameter average and IRIS's planner KL and subgoal, over each
 learner's own (or small) config."""
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def learner_config(algo: str, preset: Preset):
                              if name == "policy_average_decay" else value)
     if algo == "iris":
         config = dataclasses.replace(config, planner_vae=dataclasses.replace(
-            config.planner_vae, kl_weight=preset.planner_kl_weight))
+            config.planner_vae, kl_weight=preset.planner_kl_weight), subgoal=preset.iris_subgoal)
     return config
 
 

@@ -63,6 +63,9 @@ class Preset:
     # weak KL lets the posteriors drift from the prior, so prior samples decode to subgoals
     # far from any data; that takes many steps and much data to close.
     planner_kl_weight: float
+    # What IRIS's planner predicts and its actor is conditioned on (iris.Config.subgoal):
+    # "features", all of the observation encoder's output, or "proprio", the hands' part of it.
+    iris_subgoal: str
     # Rollouts act with an exponential moving average of the networks' parameters of this decay
     # (rl.policy_average); 0: with the last parameters, as robomimic does.
     policy_average_decay: float
@@ -104,6 +107,7 @@ GPU = Preset(
     small_networks=False,
     learner_lr_floor=0.0,  # robomimic's rates
     planner_kl_weight=5e-4,  # the paper (= gsrl_jax.rl.iris.Config)
+    iris_subgoal="features",  # iris.Config's
     policy_average_decay=0.0,  # robomimic rolls out the last parameters
     num_rollouts=50,  # robomimic
     horizon=None,
@@ -156,6 +160,7 @@ CPU = Preset(
     planner_kl_weight=1.0,  # robomimic GLConfig default; 5e-4 here: planned subgoals 15-18 cm off
     # The last parameters: acting with a 0.995 average of the same training runs scored 19.4% best
     # and 6.9% final over seeds 0-2, against 45.8% and 36.1% (BENCHMARKS, "A parameter average")
+    iris_subgoal="features",
     policy_average_decay=0.0,
     num_rollouts=24,  # 12 could not tell 1/12 from 3/12 across seeds; 24 in one batched unroll
     horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
@@ -225,11 +230,12 @@ def preset_from_record(fields: dict) -> Preset:
     """The Preset a run's results.json recorded (`config.preset`). Runs recorded before
     `gaussian_crop_fill` existed resampled the cropped Gaussians, and those recorded before
     `set_keypoints` existed had no keypoints, the learner's set width in float32, and sampled in
-    numpy; those before `policy_average_decay` acted with the last parameters. Unknown or missing fields
+    numpy; those before `policy_average_decay` acted with the last parameters, and those before
+    `iris_subgoal` planned all of IRIS's features. Unknown or missing fields
     raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
-                     **fields})
+                     "iris_subgoal": "features", **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:
@@ -288,6 +294,8 @@ def check(preset: Preset) -> None:
             raise ValueError(f"{name}={value}: must be a finite number >= 0")
     if not 0.0 <= preset.policy_average_decay < 1.0:
         raise ValueError(f"policy_average_decay={preset.policy_average_decay}: must be in [0, 1)")
+    if preset.iris_subgoal not in ("features", "proprio"):
+        raise ValueError(f"iris_subgoal={preset.iris_subgoal!r}: must be 'features' or 'proprio'")
     if preset.set_compute_dtype not in ("float32", "bfloat16"):
         raise ValueError(f"set_compute_dtype={preset.set_compute_dtype!r}: must be 'float32' or 'bfloat16'")
     if preset.gaussian_crop_fill not in ("resample", "empty"):

@@ -56,11 +56,12 @@ def test_an_update_encodes_every_observation_once(monkeypatch):
     assert calls == [(B * (T + 2), 8, 6)], calls
 
 
+@pytest.mark.parametrize("subgoal", iris.SUBGOALS)
 @pytest.mark.parametrize("trains", [True, False])
-def test_planner_gradient_reaches_the_encoder_only_when_asked(trains):
+def test_planner_gradient_reaches_the_encoder_only_when_asked(trains, subgoal):
     """With the actor's head zeroed the actor's loss sends the encoder no gradient, so the
-    encoder moves iff the planner's loss trains it."""
-    c = config(planner_trains_encoder=trains)
+    encoder moves iff the planner's loss trains it, whichever part of z(s) the subgoal is."""
+    c = config(planner_trains_encoder=trains, subgoal=subgoal)
     state = iris.init(jax.random.PRNGKey(0), SPEC, 3, c)
     b = batch(jax.random.PRNGKey(2))
     head = jax.tree.map(jnp.zeros_like, state.actor.params["head"])
@@ -87,3 +88,33 @@ def test_policy_step_replans_in_standardized_feature_space():
     np.testing.assert_allclose(raw[0, :3], obs["robot0_eef_pos"], rtol=1e-4, atol=1e-4)
     action, carry = iris.policy_step(state, obs, iris.initial_policy_state(state), jax.random.PRNGKey(3))
     assert action.shape == (3,) and carry.subgoal.shape == (state.feature_dim,)
+
+
+def test_proprio_subgoal_is_the_hands_part_of_the_features():
+    """subgoal="proprio": the planner, the value and the actor's goal live in the 9 proprio dims
+    at the front of z(s); a planned subgoal is z_now's proprio plus the cVAE's offset."""
+    state = iris.init(jax.random.PRNGKey(0), SPEC, 3, config(subgoal="proprio"))
+    assert state.subgoal_dim == 9 and state.feature_dim > 9
+    for i in range(2):
+        state, _ = iris.update(state, batch(jax.random.PRNGKey(30 + i)))
+    obs = batch(jax.random.PRNGKey(40)).obs
+    o0 = jax.tree.map(lambda x: x[:, 0], obs)
+    z = iris.features(state, o0)
+    key = jax.random.PRNGKey(5)
+    goals = iris.sample_subgoals(state, z, key)
+    assert goals.shape == (B, state.config.num_subgoal_samples, 9)
+    # the cVAE's offsets, taken from the same draw, put back on the proprio part of z_now
+    _, planner, _ = iris._nets(state.config, state.obs_info, 3, 9)
+    cond = jnp.broadcast_to(z[:, None], (B, state.config.num_subgoal_samples, z.shape[-1]))
+    offsets = planner.apply({"params": state.planner.params}, cond, key, method=iris.ConditionalVAE.sample)
+    np.testing.assert_allclose(goals, offsets + z[:, None, :9], rtol=1e-6, atol=1e-6)
+    planned = iris.plan(state, o0, key)
+    assert planned.shape == (B, 9)
+    one = jax.tree.map(lambda x: x[0], o0)
+    action, carry = iris.policy_step(state, one, iris.initial_policy_state(state), key)
+    assert action.shape == (3,) and carry.subgoal.shape == (9,)
+
+
+def test_unknown_subgoal_is_refused():
+    with pytest.raises(ValueError, match="subgoal"):
+        iris.init(jax.random.PRNGKey(0), SPEC, 3, config(subgoal="object"))

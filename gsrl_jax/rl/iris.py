@@ -27,6 +27,7 @@ transitions at t = 0, the actor the whole sequence.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import flax.linen as nn
@@ -72,6 +73,12 @@ class Config:
     # most of the action away, so behaviour cloning needs little of where the object is, while
     # predicting that future from the present needs exactly that.
     planner_trains_encoder: bool = True
+    # Which part of z(s) the planner predicts and the actor is conditioned on (robomimic's
+    # `observation.modalities.subgoal` keys): "features" is all of z(s); "proprio" is only its
+    # proprioception (the hands' poses and grippers), so that the planner's target is fixed data
+    # rather than the encoder's own, moving outputs, and predicting where the hand goes next
+    # needs the object's position from the condition z(s_0).
+    subgoal: str = "features"
     feature_momentum: float = 0.01  # the moments' EMA weight once past the first 100 updates
     # scores subgoal features; its own encoder is the identity on them (so `encoder` is unused)
     value: bcq.Config = bcq.Config(share_encoder=True)
@@ -130,20 +137,38 @@ class State:
     obs_info: common.ObsInfo = struct.field(pytree_node=False)
     action_dim: int = struct.field(pytree_node=False)
     feature_dim: int = struct.field(pytree_node=False)
+    subgoal_dim: int = struct.field(pytree_node=False)  # the leading dims of z(s) that form a subgoal
 
 
 @struct.dataclass
 class PolicyState:
     """What IRIS carries between rollout steps (one environment)."""
 
-    subgoal: jax.Array  # (F,) current subgoal features
+    subgoal: jax.Array  # (G,) current subgoal
     lstm: Any  # per-layer (c, h)
     step: jax.Array  # int32 steps taken so far
 
 
-def _nets(c: Config, obs_info: common.ObsInfo, action_dim: int, feature_dim: int):
-    return (obs_info.encoder(c.encoder), ConditionalVAE(feature_dim, c.planner_vae, squash=False),
+SUBGOALS = ("features", "proprio")
+
+
+def _nets(c: Config, obs_info: common.ObsInfo, action_dim: int, subgoal_dim: int):
+    return (obs_info.encoder(c.encoder), ConditionalVAE(subgoal_dim, c.planner_vae, squash=False),
             RNNActor(action_dim, c.rnn_hidden, c.rnn_layers, tuple(c.actor_dims)))
+
+
+def subgoal_dim(config: Config, obs_info: common.ObsInfo, feature_dim: int) -> int:
+    """How many leading dims of z(s) a subgoal keeps: all, or the proprio keys' (which the
+    observation encoder puts first, in `obs_info.proprio_keys` order)."""
+    if config.subgoal == "features":
+        return feature_dim
+    shapes = {k: shape for k, shape, _ in obs_info.shapes}
+    return sum(math.prod(shapes[k]) for k in obs_info.proprio_keys)
+
+
+def subgoal_of(state: "State", feats: jax.Array) -> jax.Array:
+    """The subgoal part (..., G) of features z(s) (..., F)."""
+    return feats[..., : state.subgoal_dim]
 
 
 def _value_obs(features: jax.Array) -> dict:
@@ -153,6 +178,8 @@ def _value_obs(features: jax.Array) -> dict:
 def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -> State:
     if not config.value.share_encoder:
         raise ValueError("IRIS's value BCQ must use share_encoder=True (it scores subgoal features)")
+    if config.subgoal not in SUBGOALS:
+        raise ValueError(f"IRIS subgoal must be one of {SUBGOALS}, got {config.subgoal!r}")
     if config.subgoal_horizon < 1:
         raise ValueError(f"subgoal_horizon must be >= 1, got {config.subgoal_horizon}")
     k_value, k_plan, k_enc, k_actor, rng = jax.random.split(key, 5)
@@ -161,18 +188,20 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
     enc_params = common.init_encoder(encoder, k_enc, obs_info, None)
     feats = encoder.apply({"params": enc_params}, obs_info.example((1, 1)))  # (1, 1, F)
     fdim = int(feats.shape[-1])
-    value = bcq.init(k_value, _value_obs(jax.ShapeDtypeStruct((fdim,), jnp.float32)), action_dim, config.value)
-    _, planner, actor = _nets(config, obs_info, action_dim, fdim)
-    z = jnp.zeros((1, fdim))
-    planner_params = common.init_head(planner, k_plan, z, z, k_plan)
-    x = jnp.concatenate([feats, jnp.zeros((1, 1, fdim))], -1)
+    gdim = subgoal_dim(config, obs_info, fdim)
+    if gdim == 0:
+        raise ValueError("IRIS subgoal='proprio' needs proprio keys in the observation")
+    value = bcq.init(k_value, _value_obs(jax.ShapeDtypeStruct((gdim,), jnp.float32)), action_dim, config.value)
+    _, planner, actor = _nets(config, obs_info, action_dim, gdim)
+    planner_params = common.init_head(planner, k_plan, jnp.zeros((1, gdim)), jnp.zeros((1, fdim)), k_plan)
+    x = jnp.concatenate([feats, jnp.zeros((1, 1, gdim))], -1)
     head = common.init_head(actor, k_actor, x, actor.initial_carry((1,)))
     return State(
         value=value, planner=common.make_train_state(planner_params, config.planner_lr, config.policy_average_decay),
         actor=common.make_train_state({"encoder": enc_params, "head": head}, config.actor_lr,
                                       config.policy_average_decay),
         moments=moments_lib.init(fdim), rng=rng, config=config, obs_info=obs_info, action_dim=action_dim,
-        feature_dim=fdim,
+        feature_dim=fdim, subgoal_dim=gdim,
     )
 
 
@@ -188,8 +217,8 @@ def update_step(state: State, batch: Batch):
     if batch.actions.ndim != 3 or batch.actions.shape[1] < h:
         raise ValueError(f"IRIS needs sequence batches (B, T >= {h}, A), got actions {batch.actions.shape}")
     rng, k_plan, k_actor = jax.random.split(state.rng, 3)
-    fdim = state.feature_dim
-    encoder, planner, actor = _nets(c, state.obs_info, state.action_dim, fdim)
+    gdim = state.subgoal_dim
+    encoder, planner, actor = _nets(c, state.obs_info, state.action_dim, gdim)
     seq = batch.actions.shape[1]
     # Every observation this update reads, in one (B, T + 2) batch: the sequence, s_1 (the
     # value's next observation) and s_H (the subgoal).
@@ -198,17 +227,19 @@ def update_step(state: State, batch: Batch):
     actions = batch.actions.astype(jnp.float32)
 
     # Actor: goal-conditioned BC-RNN over the sequence, goal z(s_H) at every step. Planner:
-    # p(z(s_H) | z(s_0)). One loss, so that the planner's gradient can reach the encoder.
+    # p(g(s_H) | z(s_0)), g the subgoal part of z. One loss, so that the planner's gradient can
+    # reach the encoder.
     def losses(params, planner_params):
         raw = common.encode(encoder, params["encoder"], every_obs, True, k_actor, None)  # (B, T + 2, F)
         feats = _standardize(state, raw)
-        z_goal = jax.lax.stop_gradient(feats[:, seq + 1])
-        goal = jnp.broadcast_to(z_goal[:, None, :], (feats.shape[0], seq, fdim))
+        z_goal = jax.lax.stop_gradient(subgoal_of(state, feats[:, seq + 1]))
+        goal = jnp.broadcast_to(z_goal[:, None, :], (feats.shape[0], seq, gdim))
         pred, _ = actor.apply({"params": params["head"]}, jnp.concatenate([feats[:, :seq], goal], -1),
                               actor.initial_carry(feats.shape[:1]))
         loss_actor = jnp.mean((pred - actions) ** 2)
         z_now = feats[:, 0] if c.planner_trains_encoder else jax.lax.stop_gradient(feats[:, 0])
-        target = z_goal - jax.lax.stop_gradient(z_now) if c.planner_residual else z_goal
+        g_now = jax.lax.stop_gradient(subgoal_of(state, z_now))
+        target = z_goal - g_now if c.planner_residual else z_goal
         loss_plan, recon, kl = planner.apply({"params": planner_params}, target, z_now, k_plan)
         return loss_actor + loss_plan, (loss_actor, loss_plan, recon, kl, feats, raw)
 
@@ -220,9 +251,10 @@ def update_step(state: State, batch: Batch):
     feats = jax.lax.stop_gradient(feats)
     z_now, z_next = feats[:, 0], feats[:, seq]
 
-    # Value: BCQ on the first transition of every sequence, in feature space.
-    first = Batch(_value_obs(z_now), batch.actions[:, 0], batch.rewards[:, 0], _value_obs(z_next),
-                  batch.dones[:, 0])
+    # Value: BCQ on the first transition of every sequence, in subgoal space (robomimic's value
+    # scores subgoals, so it reads what a subgoal holds).
+    first = Batch(_value_obs(subgoal_of(state, z_now)), batch.actions[:, 0], batch.rewards[:, 0],
+                  _value_obs(subgoal_of(state, z_next)), batch.dones[:, 0])
     value_state, value_metrics = bcq.update_step(state.value, first)
 
     metrics = {f"value/{k}": v for k, v in value_metrics.items()}
@@ -243,28 +275,31 @@ def _standardize(state: State, raw: jax.Array) -> jax.Array:
 
 def features(state: State, obs) -> jax.Array:
     """Evaluation-mode features z(s) of IRIS's encoder (the subgoal space), (..., F)."""
-    encoder, _, _ = _nets(state.config, state.obs_info, state.action_dim, state.feature_dim)
+    encoder, _, _ = _nets(state.config, state.obs_info, state.action_dim, state.subgoal_dim)
     raw = common.encode(encoder, state.actor.params["encoder"], obs, False, jax.random.PRNGKey(0), None)
     return _standardize(state, raw)
 
 
-def plan_from_features(state: State, z_now: jax.Array, key: jax.Array) -> jax.Array:
-    """Best of `num_subgoal_samples` cVAE subgoals by BCQ value, for features (B, F) -> (B, F)."""
+def sample_subgoals(state: State, z_now: jax.Array, key: jax.Array) -> jax.Array:
+    """`num_subgoal_samples` cVAE subgoals for features (B, F) -> (B, S, G)."""
     c = state.config
-    fdim = state.feature_dim
-    _, planner, _ = _nets(c, state.obs_info, state.action_dim, fdim)
+    _, planner, _ = _nets(c, state.obs_info, state.action_dim, state.subgoal_dim)
+    cond = jnp.broadcast_to(z_now[:, None, :], z_now.shape[:1] + (c.num_subgoal_samples, z_now.shape[-1]))
+    goals = planner.apply({"params": state.planner.params}, cond, key, method=ConditionalVAE.sample)
+    return goals + subgoal_of(state, cond) if c.planner_residual else goals
+
+
+def plan_from_features(state: State, z_now: jax.Array, key: jax.Array) -> jax.Array:
+    """Best of `num_subgoal_samples` cVAE subgoals by BCQ value, for features (B, F) -> (B, G)."""
     k_goal, k_value = jax.random.split(key)
-    cond = jnp.broadcast_to(z_now[:, None, :], z_now.shape[:1] + (c.num_subgoal_samples, fdim))
-    goals = planner.apply({"params": state.planner.params}, cond, k_goal, method=ConditionalVAE.sample)
-    if c.planner_residual:
-        goals = goals + cond
+    goals = sample_subgoals(state, z_now, k_goal)
     values = bcq.value_of_features(state.value, goals, k_value)  # (B, S)
     best = jnp.argmax(values, axis=-1)
     return jnp.take_along_axis(goals, best[:, None, None], axis=1)[:, 0]
 
 
 def plan(state: State, obs, key: jax.Array) -> jax.Array:
-    """Best of `num_subgoal_samples` cVAE subgoals by BCQ value, for a batch of obs -> (B, F)."""
+    """Best of `num_subgoal_samples` cVAE subgoals by BCQ value, for a batch of obs -> (B, G)."""
     return plan_from_features(state, features(state, obs), key)
 
 
@@ -301,9 +336,9 @@ def _replan_where_due_batched(axis_size, in_batched, replan, state, z_now, key, 
 
 
 def initial_policy_state(state: State) -> PolicyState:
-    _, _, actor = _nets(state.config, state.obs_info, state.action_dim, state.feature_dim)
+    _, _, actor = _nets(state.config, state.obs_info, state.action_dim, state.subgoal_dim)
     lstm = jax.tree.map(lambda x: x[0], actor.initial_carry((1,)))
-    return PolicyState(subgoal=jnp.zeros((state.feature_dim,)), lstm=lstm, step=jnp.zeros((), jnp.int32))
+    return PolicyState(subgoal=jnp.zeros((state.subgoal_dim,)), lstm=lstm, step=jnp.zeros((), jnp.int32))
 
 
 def policy_step(state: State, obs, carry: PolicyState, key: jax.Array):
@@ -311,7 +346,7 @@ def policy_step(state: State, obs, carry: PolicyState, key: jax.Array):
     networks' averaged parameters where the config keeps them."""
     state = policy_average.policy_view(state)
     c = state.config
-    _, _, actor = _nets(c, state.obs_info, state.action_dim, state.feature_dim)
+    _, _, actor = _nets(c, state.obs_info, state.action_dim, state.subgoal_dim)
     feats = features(state, common.add_batch_dim(obs))  # (1, F): the actor's input and the planner's
     replan = carry.step % c.subgoal_update_interval == 0
     subgoal = _replan_where_due(replan, state, feats[0], key, carry.subgoal)
