@@ -71,8 +71,7 @@ def readings(params, obs: dict[str, np.ndarray], real_depth: bool) -> dict:
         return g.means, g.colors, g.opacities
 
     per_view = None
-    counts, near, err = {c: [] for c in CAMERAS + ("both",)}, {c: [] for c in CAMERAS + ("both",)}, \
-        {c: [] for c in CAMERAS + ("both",)}
+    counts, near, err = ({c: [] for c in CAMERAS + ("both",)} for _ in range(3))
     for i in range(n_steps):
         o = {k: jnp.asarray(v[i]) for k, v in obs.items() if k != "cube_pos"}
         means, colors, opac = (np.asarray(a) for a in one(o))

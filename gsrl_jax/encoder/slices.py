@@ -394,8 +394,9 @@ class _Run:
     def _save(self):
         _write_record(self.workdir, self.record)
 
-    def _train(self, name: str, fn, eval_marks=frozenset()):
-        """fn(should_stop) trains a stage; its steps and rate go into this slice's row."""
+    def _train(self, name: str, fn, record: dict, seconds_key: str, eval_marks=frozenset()):
+        """fn(should_stop) trains a stage; its steps and rate go into this slice's row, and its
+        wall seconds are added to record[seconds_key] (saved), stopped or not."""
         if not self.budget.can_start("train"):
             raise SliceEnded(f"too little time left to start {name}")
         self.budget.phase_started()
@@ -405,11 +406,15 @@ class _Run:
             clock.seen(done)
             return self.budget.should_stop(done, (done + 1) in eval_marks)
 
+        t0 = time.monotonic()
         try:
             out = fn(should_stop)
         except StageStopped:
             self.this["phases"].append(clock.row())
             raise
+        finally:
+            record[seconds_key] += time.monotonic() - t0
+            self._save()
         self.this["phases"].append(clock.row())
         return out
 
@@ -418,13 +423,8 @@ class _Run:
         folder, stage = self.workdir / "depth", self.record["stage1"]
         template = _subtree(variables_shape(self.config), DEPTH_MODULES)
         if not stage["done"]:
-            t0 = time.monotonic()
-            try:
-                params = self._train("stage1", lambda stop: train_stage1(
-                    self.data.train, self.config, self.train, folder, should_stop=stop))
-            finally:
-                stage["seconds"] += time.monotonic() - t0
-                self._save()
+            params = self._train("stage1", lambda stop: train_stage1(
+                self.data.train, self.config, self.train, folder, should_stop=stop), stage, "seconds")
             _save_tree(folder / "final", _subtree(params.variables, DEPTH_MODULES))
             stage["done"] = True
             self._save()
@@ -460,13 +460,8 @@ class _Run:
                              + json.dumps({p: round(v["psnr"], 3) for p, v in scores.items()}))
                     self._save()
 
-            t0 = time.monotonic()
-            try:
-                params = self._train(f"{name} stage2", lambda stop: train_stage2(
-                    start, self.data.train, tr, folder, on_step=on_step, should_stop=stop), marks)
-            finally:
-                rec["stage2_seconds"] += time.monotonic() - t0
-                self._save()
+            params = self._train(f"{name} stage2", lambda stop: train_stage2(
+                start, self.data.train, tr, folder, on_step=on_step, should_stop=stop), rec, "stage2_seconds", marks)
             _save_tree(folder / "final", _subtree(params.variables, GAUSSIAN_MODULES))
             rec["trained"] = True
             self._save()
