@@ -3,7 +3,7 @@
 file at other git revisions, in one process on one machine (a before/after of an IRIS change).
 
     python benchmarks/iris_update.py --revisions 6b04deb WORKTREE --preset cpu --out iris.json
-    python benchmarks/iris_update.py --preset gpu_fast --set num_gaussians=1024 --out iris.json
+    python benchmarks/iris_update.py --preset gpu_fast --set num_gaussians=1024 --set encoder_gaussians=1024 --out iris.json
 
 Each revision's iris.py is read with `git show` and imported as a module of its own; the rest
 of gsrl_jax (BCQ, the networks) is this tree's. The batch is synthetic, with the preset's batch
@@ -69,7 +69,7 @@ def main():
     p.add_argument("--preset", default="cpu")
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a preset field (as run.py --set), e.g. num_gaussians=1024")
+                   help="override a preset field (as run.py --set), e.g. num_gaussians=1024 (with encoder_gaussians=1024)")
     p.add_argument("--encoder", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an ObsEncoderConfig field of IRIS's encoder, e.g. set_compute_dtype=bfloat16")
     p.add_argument("--skip-encoder-row", action="store_true", help="time the whole update only")

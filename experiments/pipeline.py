@@ -179,7 +179,7 @@ def ensure_encoder(args, preset: Preset, dataset: Path, size: int):
     train_data, heldout = data.split(0.1)
     lo, hi = data.depth_range()
     config = GaussianEncoderConfig(height=size, width=size, depth_min=lo, depth_max=hi,
-                           num_gaussians=preset.num_gaussians)
+                           num_gaussians=preset.encoder_gaussians or None)
     train = TrainConfig(stage1_steps=preset.encoder_depth_steps, stage2_steps=preset.encoder_render_steps,
                         seed=args.seed, real_depth=preset.real_depth, eval_every=max(preset.encoder_render_steps // 4, 1),
                         ckpt_every=max(preset.encoder_render_steps // 4, 1),

@@ -30,6 +30,10 @@ class Preset:
     # overflows drops the farther ones and blurs the render (encoder.train.warn_if_tiles_overflowed)
     encoder_raster_capacity: int
     num_gaussians: int  # Gaussians fed to the policy (paper Table II: 2048 / 4096 / 8192)
+    # Gaussians the encoder makes per observation (model.stratified_indices), before the
+    # workspace crop; 0: one per pixel. "empty" crop fill needs it equal to num_gaussians;
+    # "compact" chooses the policy's num_gaussians among the cropped ones.
+    encoder_gaussians: int
     # Paper Table IV "real depth" ablation: the encoder trains and acts on the cameras' true
     # depth instead of its predicted depth. Every preset keeps the paper's method (False).
     real_depth: bool
@@ -91,6 +95,7 @@ GPU = Preset(
     # sources; 2048 overflowed none in 300 steps (BENCHMARKS, "Encoder training at 128x128")
     encoder_raster_capacity=2048,
     num_gaussians=8192,  # paper Table II largest (Table I setting)
+    encoder_gaussians=8192,  # the policy's set, chosen before the crop
     real_depth=False,
     gaussian_crop_fill="empty",  # ours; see the CPU preset
     set_keypoints=32,  # robomimic's image keypoints (SpatialSoftmax num_kp)
@@ -132,6 +137,7 @@ CPU = Preset(
     encoder_render_steps=150,
     encoder_raster_capacity=1024,  # RasterConfig's default; 32 px sources hold 2048 Gaussians
     num_gaussians=512,
+    encoder_gaussians=512,
     real_depth=False,
     # Over seeds 0-2: best 45.8% (final 36.1%) against 43.1% (36.1%) with "resample", which is
     # no measured difference at 24 rollouts; "empty" costs nothing and gives one set per state
@@ -195,6 +201,7 @@ GPU_FAST = dataclasses.replace(
     # and failed; XLA's CPU cost model gives it 8.6 TFLOP and 1083 GB moved per step, against
     # 1.26 TFLOP and 318 GB at 2048 Gaussians and width 64 (BENCHMARKS, gpu_fast).
     num_gaussians=2048,
+    encoder_gaussians=2048,
     num_points=2048,
     set_width=64,
     # An H100 ran this IRIS update at 12.7 steps/s in float32 and 21.9 in bfloat16; a bfloat16
@@ -218,7 +225,7 @@ GPU_FAST = dataclasses.replace(
 TINY = dataclasses.replace(
     CPU, name="tiny", num_demos=2, demo_batch_size=2, image_size=16, multiview_states=4,
     multiview_arc_views=2,  # stage 2 needs 3 global views: a target and two sources
-    encoder_image_size=16, encoder_depth_steps=2, encoder_render_steps=2, num_gaussians=64,
+    encoder_image_size=16, encoder_depth_steps=2, encoder_render_steps=2, num_gaussians=64, encoder_gaussians=64,
     num_points=64, voxel_resolution=8, learner_steps=4, eval_every=2, batch_size=4, voxel_batch_size=2,
     num_rollouts=2, horizon=3, video_envs=1, checkpoint_every=2,
 )
@@ -231,11 +238,11 @@ def preset_from_record(fields: dict) -> Preset:
     `gaussian_crop_fill` existed resampled the cropped Gaussians, and those recorded before
     `set_keypoints` existed had no keypoints, the learner's set width in float32, and sampled in
     numpy; those before `policy_average_decay` acted with the last parameters, and those before
-    `iris_subgoal` planned all of IRIS's features. Unknown or missing fields
-    raise TypeError."""
+    `iris_subgoal` planned all of IRIS's features, and those before `encoder_gaussians` encoded
+    the policy's count. Unknown or missing fields raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
-                     "iris_subgoal": "features", **fields})
+                     "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0), **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:
@@ -298,8 +305,16 @@ def check(preset: Preset) -> None:
         raise ValueError(f"iris_subgoal={preset.iris_subgoal!r}: must be 'features' or 'proprio'")
     if preset.set_compute_dtype not in ("float32", "bfloat16"):
         raise ValueError(f"set_compute_dtype={preset.set_compute_dtype!r}: must be 'float32' or 'bfloat16'")
-    if preset.gaussian_crop_fill not in ("resample", "empty"):
-        raise ValueError(f"gaussian_crop_fill={preset.gaussian_crop_fill!r}: must be 'resample' or 'empty'")
+    from gsrl_jax.data.modalities import CROP_FILLS
+
+    if preset.gaussian_crop_fill not in CROP_FILLS:
+        raise ValueError(f"gaussian_crop_fill={preset.gaussian_crop_fill!r}: must be one of {CROP_FILLS}")
+    if preset.gaussian_crop_fill == "empty" and preset.encoder_gaussians != preset.num_gaussians:
+        raise ValueError(f"gaussian_crop_fill='empty' hands the policy the encoder's own Gaussians: "
+                         f"encoder_gaussians={preset.encoder_gaussians} must equal num_gaussians={preset.num_gaussians}")
+    if 0 < preset.encoder_gaussians < preset.num_gaussians:
+        raise ValueError(f"encoder_gaussians={preset.encoder_gaussians} < num_gaussians={preset.num_gaussians}: "
+                         f"the policy cannot read more Gaussians than the encoder makes")
     if preset.video_envs > preset.num_rollouts:
         raise ValueError(f"video_envs={preset.video_envs}: must be <= num_rollouts={preset.num_rollouts}")
     if preset.encoder_image_size % 16:

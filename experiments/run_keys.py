@@ -28,7 +28,7 @@ class StaleRunError(RuntimeError):
 SCHEDULE_FIELDS = ("learner_steps", "eval_every", "checkpoint_every", "video_envs")
 # Preset fields the Gaussian encoder (and its multi-view data) depends on.
 ENCODER_FIELDS = ("multiview_states", "multiview_arc_views", "encoder_image_size", "encoder_depth_steps",
-                  "encoder_render_steps", "encoder_raster_capacity", "num_gaussians", "real_depth")
+                  "encoder_render_steps", "encoder_raster_capacity", "encoder_gaussians", "real_depth")
 
 
 def fingerprint(value) -> str:

@@ -245,3 +245,39 @@ def test_gaussians_crop_fill_empty_keeps_the_encoders_order():
                                       workspace=BOX, crop_fill="empty"), line_encode)(obs, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="crop_fill"):
         ModalityConfig(modality="gaussians", crop_fill="pad")
+
+
+def test_gaussians_crop_fill_compact_crops_first_then_chooses():
+    """crop_fill='compact': num_points of the kept Gaussians (a uniform subset, fixed by the mask
+    alone), zero rows once fewer are kept; more than the encoder makes is refused."""
+    obs = synthetic_obs(0.0)
+    n = 2 * H * W
+
+    def line_encode(images, cameras):  # as above: centres on a line through BOX
+        x = jnp.linspace(-1.0, 1.0, n)
+        means = jnp.stack([x, jnp.zeros(n), jnp.full(n, 1.0)], -1)
+        opacity = jnp.where(jnp.arange(n) % 7 == 0, 0.0, 0.5)[:, None]
+        return Gaussians(means=means, quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (n, 1)),
+                         scales=jnp.full((n, 3), 0.01), colors=images.reshape(n, 3), opacities=opacity)
+
+    x = np.linspace(-1.0, 1.0, n)
+    kept = (x >= BOX.low[0]) & (x <= BOX.high[0]) & (np.arange(n) % 7 != 0)
+    full = np.asarray(line_encode(jnp.zeros((2, H, W, 3)), None).features())
+    for num in (kept.sum() // 2, kept.sum() + 20):
+        cfg = ModalityConfig(modality="gaussians", camera_names=CAMS, num_points=int(num), workspace=BOX,
+                             crop_fill="compact")
+        fn = jax.jit(make_transform(cfg, line_encode))
+        out = np.asarray(fn(obs, jax.random.PRNGKey(3))["gaussians"])
+        np.testing.assert_array_equal(out, np.asarray(fn(obs, jax.random.PRNGKey(4))["gaussians"]))
+        live = out[:, -1] > 0
+        assert live.sum() == min(num, kept.sum())  # every slot used while enough are kept
+        assert np.all(out[~live] == 0.0)
+        rows = {tuple(r) for r in np.round(full[kept, :3], 5)}  # centres: the colours come from obs
+        assert all(tuple(r) in rows for r in np.round(out[live, :3], 5))  # only kept ones, none twice
+        assert len({tuple(r) for r in np.round(out[live, :3], 5)}) == live.sum()
+    half = out[:kept.sum() // 2]
+    assert half[:, 0].min() < BOX.low[0] + 0.1 * (BOX.high[0] - BOX.low[0])  # spread over the box,
+    assert half[:, 0].max() > BOX.high[0] - 0.1 * (BOX.high[0] - BOX.low[0])  # not its first rows
+    with pytest.raises(ValueError, match="num_points must not exceed"):
+        make_transform(ModalityConfig(modality="gaussians", camera_names=CAMS, num_points=n + 1,
+                                      workspace=BOX, crop_fill="compact"), line_encode)(obs, jax.random.PRNGKey(0))

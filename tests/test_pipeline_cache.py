@@ -61,7 +61,7 @@ def _colors(path: Path) -> np.ndarray:
 
 
 MOD = learner_loop.modality_config("gaussians", "lift", pipeline.task_cameras("lift"),
-                               dataclasses.replace(CPU, num_gaussians=N))
+                               dataclasses.replace(CPU, num_gaussians=N, encoder_gaussians=N))
 
 
 def test_encoded_dataset_follows_its_source_and_encoder(tmp_path):

@@ -21,7 +21,7 @@ from experiments.presets import GPU_FAST
 
 TINY_SIZES = ["num_demos=2", "demo_batch_size=2", "demo_horizon=120", "image_size=16", "multiview_states=4",
               "multiview_arc_views=2", "encoder_image_size=16", "encoder_depth_steps=2", "encoder_render_steps=2",
-              "num_gaussians=64", "num_points=64", "learner_steps=2", "eval_every=2", "batch_size=4",
+              "num_gaussians=64", "encoder_gaussians=64", "num_points=64", "learner_steps=2", "eval_every=2", "batch_size=4",
               "num_rollouts=2", "horizon=3", "video_envs=1", "checkpoint_every=2"]
 
 

@@ -16,11 +16,13 @@ Shapes are static: every sampler draws a fixed N with masks, never a data-depend
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gsrl_jax.camera import unproject_depth
 from gsrl_jax.data.robomimic_io import camera_keys
@@ -28,7 +30,7 @@ from gsrl_jax.sim.specs import TASK_SPECS, WorkspaceBox
 from gsrl_jax.types import Camera, Gaussians
 
 MODALITIES = ("image", "points", "voxels", "gaussians")
-CROP_FILLS = ("resample", "empty")
+CROP_FILLS = ("resample", "empty", "compact")
 
 
 # Each task's crop box (`TaskSpec.workspace`, where the tables it covers are measured).
@@ -55,6 +57,10 @@ class ModalityConfig:
     #     as zero rows, which the policy's set encoder masks out (zero opacity): one state always
     #     gives the same set, and no Gaussian counts twice. Needs num_points equal to the
     #     encoder's Gaussian count.
+    #   "compact": crop first, then choose: num_points of the kept Gaussians, by a fixed priority
+    #     over the encoder's slots (`first_kept`), zero rows when fewer are kept. One state gives
+    #     one set, as with "empty", but an encoder that makes more Gaussians than the policy
+    #     reads spends the policy's slots on the workspace only.
     crop_fill: str = "resample"
     # Paper Table IV "real depth": the encoder places its Gaussians at the cameras' true depth
     # instead of its predicted depth (needs depth observations). An ablation, off by default.
@@ -198,6 +204,24 @@ def voxel_grid(obs: Mapping[str, Any], key: jax.Array, config: ModalityConfig) -
 EncodeFn = Callable[[jax.Array, Camera], Gaussians]
 
 
+@functools.lru_cache(maxsize=16)
+def slot_priority(total: int) -> np.ndarray:
+    """(total,) a fixed random priority in [0, 1) per slot (seed 0): `first_kept`'s order."""
+    return np.random.default_rng(0).random(total).astype(np.float32)
+
+
+def first_kept(values: jax.Array, mask: jax.Array, num: int) -> jax.Array:
+    """(num, D): the `num` rows of `values` where `mask` holds that rank first in the fixed
+    `slot_priority`, so the choice is a uniform subset of the kept rows that depends on the
+    mask alone (no key). Fewer kept rows than `num` leave zero rows; static shapes."""
+    if num > values.shape[0]:
+        raise ValueError(f"crop_fill='compact' chooses {num} of the encoder's {values.shape[0]} "
+                         f"Gaussians: num_points must not exceed that")
+    scores = mask.astype(jnp.float32) + jnp.asarray(slot_priority(values.shape[0]))
+    _, index = jax.lax.top_k(scores, num)
+    return jnp.where(mask[index, None], values[index], 0.0)
+
+
 def gaussian_features(obs: Mapping[str, Any], key: jax.Array, config: ModalityConfig,
                       encode_fn: EncodeFn) -> jax.Array:
     """(N, 14) features of N Gaussians drawn from the frozen encoder's output.
@@ -228,6 +252,8 @@ def gaussian_features(obs: Mapping[str, Any], key: jax.Array, config: ModalityCo
             raise ValueError(f"crop_fill='empty' keeps the encoder's {features.shape[0]} Gaussians, but "
                              f"num_points is {config.num_points}: make them equal")
         return jnp.where(mask[:, None], features, 0.0)
+    if config.crop_fill == "compact":
+        return first_kept(features, mask, config.num_points)
     sampled, _ = masked_sample(key, features, mask, config.num_points)
     return sampled
 
