@@ -12,8 +12,11 @@
 #   3. sim.py: Lift's env step with the pyramidal cone (the model's elliptic one again beside it);
 #   4. sim.py: Lift's env step with 4 solver and 4 line-search iterations (the model has 10/10);
 #   5. sim.py: Can, Square and Transport env steps at 4096;
-#   6. sim.py: Lift's env step with extra XLA GPU flags (SIM_FLAGS_VARIANT), if time is left.
-# PARTS (default "stages variants pyramidal iterations tasks flags") picks parts (run in the order above), e.g.
+#   6. sim.py: Lift's env step at 1024 and 4096 with agentview and robot0_eye_in_hand rendered
+#      (RGB-D, 84x84) inside the same jit, the render alone, and the env step alone beside them;
+#   7. sim.py: Lift's env step with extra XLA GPU flags (SIM_FLAGS_VARIANT), if time is left.
+# PARTS (default "stages variants pyramidal iterations tasks camera flags") picks parts (run in
+# the order above; names: stages variants pyramidal iterations tasks camera flags), e.g.
 # PARTS="tasks flags" for a second call that runs what a first one had no time left for.
 # First compiles take 30-45 s each on the H100, which is what the caps are made of. sim.py's
 # rollouts are SIM_STEPS (5) control steps: at 4096 envs one takes about 0.5 s.
@@ -35,7 +38,7 @@ echo "setup $(( $(date +%s) - T0 )) s" | tee -a "$LOG"
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cc}
 BUDGET=${PROFILE_BUDGET_S:-510}
 STEPS=${SIM_STEPS:-5}
-PARTS=${PARTS:-"stages variants pyramidal iterations tasks flags"}
+PARTS=${PARTS:-"stages variants pyramidal iterations tasks camera flags"}
 part() {
   local name=$1 cap=$2; shift 2
   case " $PARTS " in *" $name "*) ;; *) return;; esac
@@ -55,6 +58,10 @@ part pyramidal "${PYRAMIDAL_CAP:-80}" $SIM --tasks lift --physics-batch-sizes ""
 part iterations "${ITERATIONS_CAP:-80}" $SIM --tasks lift --physics-batch-sizes "" --iterations "${SIM_ITERATIONS:-4}" \
      --out "$OUT/sim_lift_iterations.json"
 part tasks "${TASKS_CAP:-200}" $SIM --tasks can,square,transport --physics-batch-sizes "" --out "$OUT/sim_tasks.json"
+# Six compiles (per B: the step with cameras, the render, the plain step), each 5-50 s; the
+# later --batch-sizes overrides $SIM's. Camera rows come first at each B, so a cut-off run keeps them.
+part camera "${CAMERA_CAP:-240}" $SIM --tasks lift --batch-sizes 1024,4096 --physics-batch-sizes "" \
+     --cameras agentview,robot0_eye_in_hand --image-size 84 --out "$OUT/sim_lift_cameras.json"
 # XLA reads its flags once at start, so the variant is a fresh process (and misses the cache).
 # An XLA that does not know a flag stops at once, which costs this last part only.
 FLAGS=${SIM_FLAGS_VARIANT---xla_gpu_triton_gemm_any=true}  # SIM_FLAGS_VARIANT="" skips the part
@@ -63,4 +70,4 @@ if [ -n "$FLAGS" ]; then
      --out "$OUT/sim_lift_flags.json"
 fi
 echo "total $(( $(date +%s) - T0 )) s" | tee -a "$LOG"
-grep -E "^===|^== |ms/call|env B=|physics\[|sum of parts|^total|^setup" "$LOG" | tail -n 60
+grep -E "^===|^== |ms/call|env B=|env\+cameras B=|physics\[|sum of parts|^total|^setup" "$LOG" | tail -n 60

@@ -7,7 +7,11 @@ Speed (default mode), per task:
   * --physics-variants no_constraint,no_contact,no_hand: physics with the solver, then collision too,
     off; or with only the palm meshes out of collision;
   * --cones pyramidal: the same with the friction cone swapped (TASK@CONE rows; also crosscheck);
-  * robosuite single-env steps/s on the CPU (same control step), when robosuite is importable.
+  * robosuite single-env steps/s on the CPU (same control step), when robosuite is importable;
+  * --cameras agentview,robot0_eye_in_hand --image-size 84: also the env step with every
+    camera's RGB-D rendered for every env inside the same scan and jit, as evaluate.make_rollout
+    renders its observations ("env_cameras" rows), and that render alone at the same B from fixed
+    states ("render" rows), so that the step's share and the render's share can be told apart.
 
 Demo replay (--replay N), per task: the scripted expert runs closed-loop in robosuite until
 success (as a robomimic demo is recorded); its actions are replayed open-loop in the port from
@@ -22,6 +26,7 @@ from its own reset; the port replays the same actions from the same flat state. 
 control step: eef and object position divergence (m) and success agreement.
 
     python benchmarks/sim.py --quick --out /tmp/sim_quick.json              # CPU smoke test
+    python benchmarks/sim.py --quick --cameras agentview,robot0_eye_in_hand --cameras-only --out /tmp/sim_cam.json
     python benchmarks/sim.py --quick --crosscheck --out /tmp/sim_cc.json    # CPU, 10 steps
     python benchmarks/sim.py --out results/bench_sim.json                   # GPU speed
     python benchmarks/sim.py --crosscheck --out results/crosscheck_sim.json # divergence
@@ -34,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import os
 import platform
 import time
@@ -46,10 +52,13 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
+from gsrl_jax.data.observe import make_observer  # noqa: E402
+from gsrl_jax.data.robomimic_io import camera_keys  # noqa: E402
 from gsrl_jax.sim import build  # noqa: E402
 from gsrl_jax.sim.env import EnvConfig, make_env, step1, step2  # noqa: E402
 from gsrl_jax.sim.specs import TASKS  # noqa: E402
-from harness import timed_call, write_results  # noqa: E402
+from gsrl_jax.sim.render import RENDERER, RenderConfig  # noqa: E402
+from harness import mean_call_seconds, timed_call, write_results  # noqa: E402
 
 # The object whose divergence is reported, per task (robosuite observation key).
 OBJECT_KEY = {"lift": "cube_pos", "can": "Can_pos", "square": "SquareNut_pos", "transport": "payload_pos"}
@@ -58,9 +67,18 @@ EXTRA_OBJECT_KEYS = {"transport": ("lid_handle_pos", "trash_pos")}
 
 
 # ----------------------------------------------------------------------------- speed
+@functools.lru_cache(maxsize=None)
+def _batched_reset(env):
+    # One jit per env: a fresh jit(vmap(env.reset)) per measurement would compile it again each time.
+    return jax.jit(jax.vmap(env.reset))
+
+
+def _reset_states(env, batch: int, seed: int = 0):
+    return _batched_reset(env)(jax.random.split(jax.random.PRNGKey(seed), batch))
+
+
 def bench_env(env, batch: int, steps: int, seed: int = 0) -> dict:
-    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
-    states = jax.jit(jax.vmap(env.reset))(keys)
+    states = _reset_states(env, batch, seed)
     actions = jax.random.uniform(jax.random.PRNGKey(seed + 1), (steps, batch, env.action_dim), minval=-1, maxval=1)
 
     @jax.jit
@@ -83,6 +101,100 @@ def bench_env(env, batch: int, steps: int, seed: int = 0) -> dict:
         "run_s": run_s,
         "env_steps_per_s": batch * steps / run_s,
         "unstable_fraction": float(np.asarray(final.info["unstable"]).mean()),
+    }
+
+
+@functools.lru_cache(maxsize=None)  # one render scene per (env, cameras, size)
+def _camera_renderer(env, cameras: tuple, size: int):
+    """fn(batched State) -> (C, 4) float32 per camera: rgb mean and std (0-255), depth mean and
+    std (m) over the batch's images. The observer sees the state as the evaluation's does
+    (env.flat_state -> state_from_flat -> render RGB + depth, the default RenderConfig); the
+    statistics read every pixel, so XLA keeps the whole render, and they show whether the images
+    hold anything (a constant image has std 0)."""
+    observe = make_observer(env, cameras, size, size, depth=True)
+
+    def stats(states):
+        obs = jax.vmap(observe)(jax.vmap(env.flat_state)(states))
+        rows = []
+        for cam in cameras:
+            keys = camera_keys(cam)
+            rgb, depth = obs[keys["image"]].astype(jnp.float32), obs[keys["depth"]]
+            rows.append(jnp.stack([rgb.mean(), rgb.std(), depth.mean(), depth.std()]))
+        return jnp.stack(rows)
+
+    return stats
+
+
+def _image_summary(stats: np.ndarray, cameras) -> tuple[dict, bool]:
+    """Per-camera means over the timed calls of `stats` (..., C, 4), and whether every camera's
+    images vary (finite, std > 0 in rgb and depth)."""
+    stats = np.asarray(stats, np.float64).reshape(-1, len(cameras), 4)
+    images = {cam: dict(zip(("rgb_mean", "rgb_std", "depth_mean_m", "depth_std_m"), stats[:, i].mean(0).tolist()))
+              for i, cam in enumerate(cameras)}
+    vary = bool(np.isfinite(stats).all() and (stats[..., 1] > 0).all() and (stats[..., 3] > 0).all())
+    return images, vary
+
+
+def _camera_fields(cameras, size: int) -> dict:
+    return {"cameras": list(cameras), "image_size": size, "depth": True,
+            "shading": RenderConfig().shading, "renderer": RENDERER}
+
+
+def bench_env_cameras(env, batch: int, steps: int, cameras, size: int, seed: int = 0) -> dict:
+    """bench_env with every camera rendered (RGB + depth, size x size) for every env at every
+    control step, in the same scan body and jit: a policy's observation, then the env step."""
+    render_stats = _camera_renderer(env, tuple(cameras), size)
+    states = _reset_states(env, batch, seed)
+    actions = jax.random.uniform(jax.random.PRNGKey(seed + 1), (steps, batch, env.action_dim), minval=-1, maxval=1)
+
+    @jax.jit
+    def rollout(states, actions):
+        def body(s, a):
+            stats = render_stats(s)  # the observation of the state the action is taken in
+            s = jax.vmap(env.step)(s, a)
+            return s, (s.success, stats)
+        return jax.lax.scan(body, states, actions)
+
+    t0 = time.perf_counter()
+    compiled = rollout.lower(states, actions).compile()
+    compile_s = time.perf_counter() - t0
+    timed_call(compiled, states, actions)  # warm-up run
+    (final, (_, stats)), run_s = timed_call(compiled, states, actions)
+    images, vary = _image_summary(stats, cameras)
+    return {
+        "batch": batch,
+        "steps": steps,
+        **_camera_fields(cameras, size),
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "env_steps_per_s": batch * steps / run_s,
+        "ms_per_step": 1000 * run_s / steps,
+        "unstable_fraction": float(np.asarray(final.info["unstable"]).mean()),
+        "images": images,
+        "images_vary": vary,
+    }
+
+
+def bench_render(env, batch: int, calls: int, cameras, size: int, seed: int = 0) -> dict:
+    """The render of bench_env_cameras alone (state_from_flat + every camera), B fixed states
+    from reset, one jitted call per observation step, the mean over `calls` calls."""
+    render_stats = jax.jit(_camera_renderer(env, tuple(cameras), size))
+    states = _reset_states(env, batch, seed)
+    t0 = time.perf_counter()
+    compiled = render_stats.lower(states).compile()
+    compile_s = time.perf_counter() - t0
+    call_s = mean_call_seconds(compiled, states, repeats=calls)
+    images, vary = _image_summary(compiled(states), cameras)
+    return {
+        "batch": batch,
+        "calls": calls,
+        **_camera_fields(cameras, size),
+        "compile_s": compile_s,
+        "ms_per_call": 1000 * call_s,
+        "env_observations_per_s": batch / call_s,
+        "camera_frames_per_s": batch * len(cameras) / call_s,
+        "images": images,
+        "images_vary": vary,
     }
 
 
@@ -122,8 +234,7 @@ def bench_physics(env, batch: int, steps: int, variant: str | None = None) -> di
     wrist force-torque sensors would add an rne_postconstraint), fixed ctrl, n_substeps per
     env-step: the physics' share of the cost."""
     m = env.mjx_model if variant is None else _model_with(env, PHYSICS_VARIANTS[variant])
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
-    data = states.data
+    data = _reset_states(env, batch).data
     if variant is not None:  # the constraint arrays' sizes depend on the model: fresh Data, same state
         blank = mjx.make_data(m)
         data = jax.vmap(lambda d: blank.replace(qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl, act=d.act))(data)
@@ -391,7 +502,14 @@ def main(argv=None):
                    f"at the physics batch sizes (comma list of {', '.join(PHYSICS_VARIANTS)})")
     p.add_argument("--cones", default="", help="also run with these friction cones (comma list "
                    "of pyramidal, elliptic), reported as TASK@CONE")
-    p.add_argument("--quick", action="store_true", help="tiny CPU run: lift, B=1,2, 2 steps")
+    p.add_argument("--cameras", default="", help="also time the env step with these cameras (comma list, "
+                   "e.g. agentview,robot0_eye_in_hand) rendered, RGB + depth, inside the same jit, "
+                   "and their render alone ('' = none)")
+    p.add_argument("--image-size", type=int, default=None, help="camera images are SIZE x SIZE "
+                   "(default 84; 16 with --quick)")
+    p.add_argument("--cameras-only", action="store_true", help="with --cameras: only the camera rows, not the "
+                   "env step and physics without cameras (one compile fewer per batch size)")
+    p.add_argument("--quick", action="store_true", help="tiny CPU run: lift, B=2, 2 steps")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     variants = [v for v in args.physics_variants.split(",") if v]
@@ -400,6 +518,10 @@ def main(argv=None):
         p.error(f"--physics-variants: unknown {sorted(unknown)}; choose from {sorted(PHYSICS_VARIANTS)}")
     tasks = args.tasks.split(",")
     batches = [int(b) for b in args.batch_sizes.split(",")]
+    cameras = tuple(c for c in args.cameras.split(",") if c)
+    image_size = args.image_size or (16 if args.quick else 84)
+    if args.cameras_only and not cameras:
+        p.error("--cameras-only needs --cameras")
     if args.quick:
         tasks, batches, args.physics_batch_sizes = ["lift"], [2], "2"
         args.steps, args.robosuite_steps, args.crosscheck_steps, args.episodes = 2, 20, 10, 1
@@ -443,6 +565,21 @@ def main(argv=None):
             print(f"  robosuite: {entry['robosuite_cpu']}", flush=True)
         write_results(args.out, results, indent=1)
         for b in batches:
+            if cameras:  # first, so that a run cut off by its cap still has the camera rows
+                r = bench_env_cameras(env, b, args.steps, cameras, image_size)
+                entry.setdefault("env_cameras", []).append(r)
+                print(f"  env+cameras B={b} ({len(cameras)} x {image_size}px RGB-D): {r['env_steps_per_s']:.1f} "
+                      f"env-steps/s, {r['ms_per_step']:.1f} ms/step (compile {r['compile_s']:.1f} s)"
+                      f"{'' if r['images_vary'] else '  WARNING: constant images'}", flush=True)
+                write_results(args.out, results, indent=1)
+                r = bench_render(env, b, max(args.steps, 3), cameras, image_size)
+                entry.setdefault("render", []).append(r)
+                print(f"  render B={b}: {r['ms_per_call']:.1f} ms/call, {r['camera_frames_per_s']:.1f} "
+                      f"camera-frames/s (compile {r['compile_s']:.1f} s)"
+                      f"{'' if r['images_vary'] else '  WARNING: constant images'}", flush=True)
+                write_results(args.out, results, indent=1)
+                if args.cameras_only:
+                    continue
             r = bench_env(env, b, args.steps)
             entry.setdefault("env", []).append(r)
             print(f"  env B={b}: {r['env_steps_per_s']:.1f} env-steps/s (compile {r['compile_s']:.1f} s)", flush=True)
