@@ -137,6 +137,9 @@ CPU = Preset(
     encoder_render_steps=150,
     encoder_raster_capacity=1024,  # RasterConfig's default; 32 px sources hold 2048 Gaussians
     num_gaussians=512,
+    # The policy's 512 chosen from every pixel inside a box around the hand and cube held 3x the
+    # cube's Gaussians and scored 33.3% best over seeds 0-2 (45.8% here), at 4x the encoding and
+    # evaluation cost (BENCHMARKS, "512 of every pixel's Gaussians")
     encoder_gaussians=512,
     real_depth=False,
     # Over seeds 0-2: best 45.8% (final 36.1%) against 43.1% (36.1%) with "resample", which is
