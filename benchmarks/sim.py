@@ -77,23 +77,31 @@ def _reset_states(env, batch: int, seed: int = 0):
     return _batched_reset(env)(jax.random.split(jax.random.PRNGKey(seed), batch))
 
 
-def bench_env(env, batch: int, steps: int, seed: int = 0) -> dict:
+def _timed_rollout(env, batch: int, steps: int, seed: int, render_stats=None):
+    """Compile and time `steps` random control steps of `batch` envs from reset in one scan and
+    jit; with `render_stats` each step first renders the state its action is taken in (a
+    policy's observation) and returns its image statistics. -> (compile_s, run_s, final, stats)."""
     states = _reset_states(env, batch, seed)
     actions = jax.random.uniform(jax.random.PRNGKey(seed + 1), (steps, batch, env.action_dim), minval=-1, maxval=1)
 
     @jax.jit
     def rollout(states, actions):
         def body(s, a):
+            stats = None if render_stats is None else render_stats(s)
             s = jax.vmap(env.step)(s, a)
-            return s, s.success
+            return s, (s.success, stats)
         return jax.lax.scan(body, states, actions)
 
-    lowered = rollout.lower(states, actions)
     t0 = time.perf_counter()
-    compiled = lowered.compile()
+    compiled = rollout.lower(states, actions).compile()
     compile_s = time.perf_counter() - t0
-    (final, _), _ = timed_call(compiled, states, actions)  # warm-up run
-    (final, _), run_s = timed_call(compiled, states, actions)
+    timed_call(compiled, states, actions)  # warm-up run
+    (final, (_, stats)), run_s = timed_call(compiled, states, actions)
+    return compile_s, run_s, final, stats
+
+
+def bench_env(env, batch: int, steps: int, seed: int = 0) -> dict:
+    compile_s, run_s, final, _ = _timed_rollout(env, batch, steps, seed)
     return {
         "batch": batch,
         "steps": steps,
@@ -144,22 +152,7 @@ def bench_env_cameras(env, batch: int, steps: int, cameras, size: int, seed: int
     """bench_env with every camera rendered (RGB + depth, size x size) for every env at every
     control step, in the same scan body and jit: a policy's observation, then the env step."""
     render_stats = _camera_renderer(env, tuple(cameras), size)
-    states = _reset_states(env, batch, seed)
-    actions = jax.random.uniform(jax.random.PRNGKey(seed + 1), (steps, batch, env.action_dim), minval=-1, maxval=1)
-
-    @jax.jit
-    def rollout(states, actions):
-        def body(s, a):
-            stats = render_stats(s)  # the observation of the state the action is taken in
-            s = jax.vmap(env.step)(s, a)
-            return s, (s.success, stats)
-        return jax.lax.scan(body, states, actions)
-
-    t0 = time.perf_counter()
-    compiled = rollout.lower(states, actions).compile()
-    compile_s = time.perf_counter() - t0
-    timed_call(compiled, states, actions)  # warm-up run
-    (final, (_, stats)), run_s = timed_call(compiled, states, actions)
+    compile_s, run_s, final, stats = _timed_rollout(env, batch, steps, seed, render_stats)
     images, vary = _image_summary(stats, cameras)
     return {
         "batch": batch,

@@ -191,19 +191,29 @@ def test_transforms_under_vmap_and_jit(modality):
                                np.asarray(out[modality][0], np.float32), atol=1e-5)
 
 
+LINE_N = 2 * H * W  # one Gaussian per pixel of the two cameras
+
+
+def line_encode(images, cameras):
+    """A stand-in encoder: LINE_N centres on a line through BOX (x from -1 to 1 m), every 7th
+    with zero opacity, coloured by the images' pixels."""
+    x = jnp.linspace(-1.0, 1.0, LINE_N)
+    means = jnp.stack([x, jnp.zeros(LINE_N), jnp.full(LINE_N, 1.0)], -1)
+    opacity = jnp.where(jnp.arange(LINE_N) % 7 == 0, 0.0, 0.5)[:, None]
+    return Gaussians(means=means, quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (LINE_N, 1)),
+                     scales=jnp.full((LINE_N, 3), 0.01), colors=images.reshape(LINE_N, 3), opacities=opacity)
+
+
+def line_kept() -> np.ndarray:
+    """(LINE_N,) which of line_encode's Gaussians the BOX crop keeps (inside, opacity > 0)."""
+    x = np.linspace(-1.0, 1.0, LINE_N)
+    return (x >= BOX.low[0]) & (x <= BOX.high[0]) & (np.arange(LINE_N) % 7 != 0)
+
+
 @pytest.mark.parametrize("crop", [True, False])
 def test_gaussians_cropped_to_workspace(crop):
     """Only Gaussians centred in the workspace box (and with opacity > 0) are drawn when cropping."""
     obs = synthetic_obs(0.0)
-    n = 2 * H * W
-
-    def line_encode(images, cameras):  # centres on a line through BOX, x from -1 to 1 m
-        x = jnp.linspace(-1.0, 1.0, n)
-        means = jnp.stack([x, jnp.zeros(n), jnp.full(n, 1.0)], -1)
-        opacity = jnp.where(jnp.arange(n) % 7 == 0, 0.0, 0.5)[:, None]
-        return Gaussians(means=means, quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (n, 1)),
-                         scales=jnp.full((n, 3), 0.01), colors=images.reshape(n, 3), opacities=opacity)
-
     cfg = ModalityConfig(modality="gaussians", camera_names=CAMS, num_points=128, workspace=BOX,
                          crop_gaussians=crop)
     out = np.asarray(jax.jit(make_transform(cfg, line_encode))(obs, jax.random.PRNGKey(3))["gaussians"])
@@ -221,23 +231,14 @@ def test_gaussians_crop_fill_empty_keeps_the_encoders_order():
     """crop_fill='empty': the encoder's Gaussians in their order, those the crop (or zero opacity)
     removes as zero rows; the same for every key; a count mismatch is refused."""
     obs = synthetic_obs(0.0)
-    n = 2 * H * W
-
-    def line_encode(images, cameras):  # as above: centres on a line through BOX
-        x = jnp.linspace(-1.0, 1.0, n)
-        means = jnp.stack([x, jnp.zeros(n), jnp.full(n, 1.0)], -1)
-        opacity = jnp.where(jnp.arange(n) % 7 == 0, 0.0, 0.5)[:, None]
-        return Gaussians(means=means, quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (n, 1)),
-                         scales=jnp.full((n, 3), 0.01), colors=images.reshape(n, 3), opacities=opacity)
-
+    n = LINE_N
     cfg = ModalityConfig(modality="gaussians", camera_names=CAMS, num_points=n, workspace=BOX,
                          crop_fill="empty")
     fn = jax.jit(make_transform(cfg, line_encode))
     out = np.asarray(fn(obs, jax.random.PRNGKey(3))["gaussians"])
     np.testing.assert_array_equal(out, np.asarray(fn(obs, jax.random.PRNGKey(4))["gaussians"]))
     full = np.asarray(line_encode(jnp.zeros((2, H, W, 3)), None).features())
-    x = np.linspace(-1.0, 1.0, n)
-    kept = (x >= BOX.low[0]) & (x <= BOX.high[0]) & (np.arange(n) % 7 != 0)
+    kept = line_kept()
     np.testing.assert_allclose(out[kept, :3], full[kept, :3], atol=1e-6)
     assert np.all(out[~kept] == 0.0) and np.all(out[kept, -1] > 0)
     with pytest.raises(ValueError, match="num_points"):
@@ -251,17 +252,8 @@ def test_gaussians_crop_fill_compact_crops_first_then_chooses():
     """crop_fill='compact': num_points of the kept Gaussians (a uniform subset, fixed by the mask
     alone), zero rows once fewer are kept; more than the encoder makes is refused."""
     obs = synthetic_obs(0.0)
-    n = 2 * H * W
-
-    def line_encode(images, cameras):  # as above: centres on a line through BOX
-        x = jnp.linspace(-1.0, 1.0, n)
-        means = jnp.stack([x, jnp.zeros(n), jnp.full(n, 1.0)], -1)
-        opacity = jnp.where(jnp.arange(n) % 7 == 0, 0.0, 0.5)[:, None]
-        return Gaussians(means=means, quats=jnp.tile(jnp.array([1.0, 0, 0, 0]), (n, 1)),
-                         scales=jnp.full((n, 3), 0.01), colors=images.reshape(n, 3), opacities=opacity)
-
-    x = np.linspace(-1.0, 1.0, n)
-    kept = (x >= BOX.low[0]) & (x <= BOX.high[0]) & (np.arange(n) % 7 != 0)
+    n = LINE_N
+    kept = line_kept()
     full = np.asarray(line_encode(jnp.zeros((2, H, W, 3)), None).features())
     for num in (kept.sum() // 2, kept.sum() + 20):
         cfg = ModalityConfig(modality="gaussians", camera_names=CAMS, num_points=int(num), workspace=BOX,
