@@ -1,5 +1,6 @@
 """A learner's config at a preset's sizes: robomimic's crop ratio, the set encoder's fields,
-the learning-rate floor, the policy's parameter average and IRIS's planner KL and subgoal, over each
+the learning-rate floor, the policy's parameter average, the auxiliary object loss and IRIS's planner KL and
+subgoal, over each
 learner's own (or small) config."""
 
 from __future__ import annotations
@@ -60,6 +61,8 @@ def learner_config(algo: str, preset: Preset):
         config = _raise_learning_rates(config, preset.learner_lr_floor)
     config = _rewrite_fields(config, lambda name, value: preset.policy_average_decay
                              if name == "policy_average_decay" else value)
+    config = _rewrite_fields(config, lambda name, value: preset.aux_object_weight
+                             if name == "aux_object_weight" else value)
     if algo == "iris":
         config = dataclasses.replace(config, planner_vae=dataclasses.replace(
             config.planner_vae, kl_weight=preset.planner_kl_weight), subgoal=preset.iris_subgoal)

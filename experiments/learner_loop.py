@@ -21,7 +21,7 @@ from gsrl_jax.data.robomimic_io import camera_keys
 from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
 from gsrl_jax.io_utils import atomic_path, atomic_write_text
 from gsrl_jax.metrics_log import MetricsLog
-from gsrl_jax.rl import checkpoint
+from gsrl_jax.rl import checkpoint, object_targets
 from gsrl_jax.rl.registry import learner
 from gsrl_jax.sim.specs import TASK_SPECS
 from gsrl_jax.types import Batch
@@ -40,6 +40,16 @@ def select_keys(keys: tuple[str, ...]):
         return {k: jnp.asarray(obs[k], jnp.float32) for k in keys}
 
     return transform
+
+
+def with_object_target(transform):
+    """`transform` with the dataset's object state passed on as the training target
+    object_targets.OBJECT_TARGET (the learner's auxiliary loss; the policy never sees it)."""
+    def apply(obs, key):
+        return {**transform(obs, key),
+                object_targets.OBJECT_TARGET: jnp.asarray(obs[object_targets.DATASET_KEY], jnp.float32)}
+
+    return apply
 
 
 def make_batch_transform(transform, seq: bool):
@@ -105,6 +115,10 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         train_transform = select_keys(train_keys)
     else:
         train_keys, train_transform = modalities.required_obs_keys(mod_config), transform
+    if getattr(config, "aux_object_weight", 0.0) > 0:
+        if object_targets.DATASET_KEY not in train_keys:
+            train_keys = tuple(train_keys) + (object_targets.DATASET_KEY,)
+        train_transform = with_object_target(train_transform)
     sampler_config = SamplerConfig(batch_size=batch_size, seq_length=seq_len, seed=args.seed)
     if preset.sample_on_device:
         sampler_config = dataclasses.replace(sampler_config, memory_budget_bytes=DEVICE_DATASET_BUDGET)

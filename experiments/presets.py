@@ -73,6 +73,10 @@ class Preset:
     # Rollouts act with an exponential moving average of the networks' parameters of this decay
     # (rl.policy_average); 0: with the last parameters, as robomimic does.
     policy_average_decay: float
+    # Weight of the learners' auxiliary loss that reads the dataset's object state back from the
+    # observation encoder's features (rl.object_targets: a training target only, never an input
+    # to the policy); 0: the paper's learners.
+    aux_object_weight: float
     # evaluation (robomimic: 50 rollouts, the task's horizon)
     num_rollouts: int
     horizon: int | None  # None: the task's robomimic horizon
@@ -114,6 +118,7 @@ GPU = Preset(
     planner_kl_weight=5e-4,  # the paper (= gsrl_jax.rl.iris.Config)
     iris_subgoal="features",  # iris.Config's
     policy_average_decay=0.0,  # robomimic rolls out the last parameters
+    aux_object_weight=0.0,  # the paper's learners
     num_rollouts=50,  # robomimic
     horizon=None,
     video_envs=4,
@@ -171,6 +176,7 @@ CPU = Preset(
     # and 6.9% final over seeds 0-2, against 45.8% and 36.1% (BENCHMARKS, "A parameter average")
     iris_subgoal="features",
     policy_average_decay=0.0,
+    aux_object_weight=1.0,
     num_rollouts=24,  # 12 could not tell 1/12 from 3/12 across seeds; 24 in one batched unroll
     horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
     video_envs=1,
@@ -242,10 +248,11 @@ def preset_from_record(fields: dict) -> Preset:
     `set_keypoints` existed had no keypoints, the learner's set width in float32, and sampled in
     numpy; those before `policy_average_decay` acted with the last parameters, and those before
     `iris_subgoal` planned all of IRIS's features, and those before `encoder_gaussians` encoded
-    the policy's count. Unknown or missing fields raise TypeError."""
+    the policy's count, and those before `aux_object_weight` had no auxiliary object loss. Unknown or missing fields raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
-                     "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0), **fields})
+                     "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0),
+                     "aux_object_weight": 0.0, **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:

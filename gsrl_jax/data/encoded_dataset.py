@@ -12,6 +12,11 @@ from gsrl_jax.data import modalities
 from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, dataset_fingerprint
 
 
+# Low-dim keys copied as they are beside the Gaussians: robosuite's object state, which a
+# learner may train on as an auxiliary target (gsrl_jax.rl.object_targets) but never acts on.
+KEPT_KEYS = ("object",)
+
+
 def encode_dataset(dataset: Path, out: Path, mod: modalities.ModalityConfig, encode_fn, seed: int,
                    chunk: int = 16, encoder_id: str = "") -> Path:
     """A copy of `dataset` whose observations are the frozen encoder's Gaussians (N, 14).
@@ -20,11 +25,13 @@ def encode_dataset(dataset: Path, out: Path, mod: modalities.ModalityConfig, enc
     here (rather than inside every gradient step) is exact and makes training as cheap as for
     point clouds. Evaluation runs the encoder live, inside the rollout's jit. An existing `out`
     is reused only if it was made from the same dataset, encoder (`encoder_id`), Gaussian
-    count, workspace crop and depth source; otherwise it is encoded again.
+    count, workspace crop and depth source; otherwise it is encoded again. The proprioception
+    and robosuite's object state (KEPT_KEYS, where the source has it) are copied unchanged.
     """
     crop = [list(mod.workspace.low), list(mod.workspace.high)] if mod.crop_gaussians else None
     made_from = {"source": dataset_fingerprint(dataset), "encoder_id": encoder_id, "num_gaussians": mod.num_points,
-                 "seed": seed, "cropped_to": crop, "real_depth": mod.real_depth, "crop_fill": mod.crop_fill}
+                 "seed": seed, "cropped_to": crop, "real_depth": mod.real_depth, "crop_fill": mod.crop_fill,
+                 "kept_keys": list(KEPT_KEYS)}
     if out.exists():
         import h5py
 
@@ -52,10 +59,11 @@ def encode_dataset(dataset: Path, out: Path, mod: modalities.ModalityConfig, enc
                 keys = jax.random.split(jax.random.fold_in(key, i * 100_000 + start), chunk)
                 outs.append(np.asarray(features(part, keys))[: chunk - pad])
             g = np.concatenate(outs).astype(np.float32)
-            proprio = {k: demo["obs"][k] for k in mod.proprio_keys}
-            next_proprio = {k: demo["next_obs"][k] for k in mod.proprio_keys}
+            kept = tuple(mod.proprio_keys) + tuple(k for k in KEPT_KEYS if k in demo["obs"])
+            low_dim = {k: demo["obs"][k] for k in kept}
+            next_low_dim = {k: demo["next_obs"][k] for k in kept if k in demo["next_obs"]}
             dst.add_demo({**{k: demo[k] for k in ("states", "actions", "rewards", "dones")},
-                          "obs": {**proprio, "gaussians": g[:-1]},
-                          "next_obs": {**next_proprio, "gaussians": g[1:]},
+                          "obs": {**low_dim, "gaussians": g[:-1]},
+                          "next_obs": {**next_low_dim, "gaussians": g[1:]},
                           "model_file": demo.get("model_file", "")})
     return out

@@ -21,7 +21,7 @@ from flax.training.train_state import TrainState
 
 from gsrl_jax.nets.mlp import MLP
 from gsrl_jax.nets.obs_encoder import ObsEncoderConfig, ObsEncoder, example_obs, parse_obs_spec
-from gsrl_jax.rl import policy_average
+from gsrl_jax.rl import object_targets, policy_average
 
 Params = Any
 
@@ -33,14 +33,28 @@ class ObsInfo:
     modality: str
     proprio_keys: tuple[str, ...]
     shapes: tuple[tuple[str, tuple[int, ...], str], ...]  # (key, shape, dtype name)
+    # training-only targets a batch carries beside the observation (object_targets), (key, shape)
+    targets: tuple[tuple[str, tuple[int, ...]], ...] = ()
 
     @classmethod
     def from_spec(cls, obs_spec: Mapping[str, jax.ShapeDtypeStruct]) -> "ObsInfo":
-        modality, proprio = parse_obs_spec(obs_spec)
+        policy_spec, target_spec = object_targets.split(obs_spec)
+        modality, proprio = parse_obs_spec(policy_spec)
         shapes = tuple(
-            (k, tuple(int(d) for d in s.shape), jnp.dtype(s.dtype).name) for k, s in sorted(obs_spec.items())
+            (k, tuple(int(d) for d in s.shape), jnp.dtype(s.dtype).name) for k, s in sorted(policy_spec.items())
         )
-        return cls(modality, proprio, shapes)
+        targets = tuple((k, tuple(int(d) for d in s.shape)) for k, s in sorted(target_spec.items()))
+        return cls(modality, proprio, shapes, targets)
+
+    def target_dim(self, key: str) -> int:
+        """The size of training target `key`; a ValueError names the targets the spec holds."""
+        for name, shape in self.targets:
+            if name == key:
+                if len(shape) != 1:
+                    raise ValueError(f"training target {key!r} must be a vector, got shape {shape}")
+                return shape[0]
+        raise ValueError(f"the observation spec holds no training target {key!r} "
+                         f"(it holds {[name for name, _ in self.targets]})")
 
     @property
     def spec(self) -> dict[str, jax.ShapeDtypeStruct]:

@@ -40,6 +40,7 @@ from gsrl_jax.nets.mlp import MLP
 from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
 from gsrl_jax.rl import bcq, common
 from gsrl_jax.rl import moments as moments_lib
+from gsrl_jax.rl import object_targets
 from gsrl_jax.rl import policy_average
 from gsrl_jax.rl.vae import ConditionalVAE, VAEConfig
 from gsrl_jax.types import Batch
@@ -90,6 +91,10 @@ class Config:
     encoder: ObsEncoderConfig = ObsEncoderConfig()  # IRIS's one observation encoder (the subgoal space)
     # rollouts act with the parameters' moving average (policy_average); robomimic: 0, the last ones
     policy_average_decay: float = 0.0
+    # Weight of the auxiliary loss that reads the dataset's object state back from z(s)
+    # (object_targets; training only, the policy acts on its camera modality alone). 0: the
+    # paper's IRIS. Batches must then carry object_targets.OBJECT_TARGET.
+    aux_object_weight: float = 0.0
 
     def small(self) -> "Config":
         """Narrow networks for CPU runs and tests: the small observation encoder (here and in the
@@ -132,6 +137,7 @@ class State:
     planner: TrainState  # cVAE over subgoal features
     actor: TrainState  # {"encoder", "head"}; the encoder defines the subgoal space
     moments: moments_lib.Moments  # of the encoder's raw features (standardize_features)
+    object_moments: moments_lib.Moments  # of the object-state targets (aux_object_weight > 0; else size 0)
     rng: jax.Array
     config: Config = struct.field(pytree_node=False)
     obs_info: common.ObsInfo = struct.field(pytree_node=False)
@@ -196,11 +202,16 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
     planner_params = common.init_head(planner, k_plan, jnp.zeros((1, gdim)), jnp.zeros((1, fdim)), k_plan)
     x = jnp.concatenate([feats, jnp.zeros((1, 1, gdim))], -1)
     head = common.init_head(actor, k_actor, x, actor.initial_carry((1,)))
+    actor_params = {"encoder": enc_params, "head": head}
+    object_dim = 0
+    if config.aux_object_weight > 0:
+        object_dim = obs_info.target_dim(object_targets.OBJECT_TARGET)
+        actor_params["object_head"] = common.init_head(object_targets.ObjectHead(object_dim), k_actor, feats)
     return State(
         value=value, planner=common.make_train_state(planner_params, config.planner_lr, config.policy_average_decay),
-        actor=common.make_train_state({"encoder": enc_params, "head": head}, config.actor_lr,
-                                      config.policy_average_decay),
-        moments=moments_lib.init(fdim), rng=rng, config=config, obs_info=obs_info, action_dim=action_dim,
+        actor=common.make_train_state(actor_params, config.actor_lr, config.policy_average_decay),
+        moments=moments_lib.init(fdim), object_moments=moments_lib.init(object_dim), rng=rng, config=config,
+        obs_info=obs_info, action_dim=action_dim,
         feature_dim=fdim, subgoal_dim=gdim,
     )
 
@@ -225,6 +236,10 @@ def update_step(state: State, batch: Batch):
     every_obs = jax.tree.map(lambda o, n: jnp.concatenate([o, n[:, :1], n[:, h - 1:h]], axis=1),
                              batch.obs, batch.next_obs)
     actions = batch.actions.astype(jnp.float32)
+    object_moments = state.object_moments
+    if c.aux_object_weight > 0:
+        object_state = every_obs[object_targets.OBJECT_TARGET][:, :seq]
+        object_moments = moments_lib.update(object_moments, object_state, c.feature_momentum)
 
     # Actor: goal-conditioned BC-RNN over the sequence, goal z(s_H) at every step. Planner:
     # p(g(s_H) | z(s_0)), g the subgoal part of z. One loss, so that the planner's gradient can
@@ -241,9 +256,15 @@ def update_step(state: State, batch: Batch):
         g_now = jax.lax.stop_gradient(subgoal_of(state, z_now))
         target = z_goal - g_now if c.planner_residual else z_goal
         loss_plan, recon, kl = planner.apply({"params": planner_params}, target, z_now, k_plan)
-        return loss_actor + loss_plan, (loss_actor, loss_plan, recon, kl, feats, raw)
+        loss_object = jnp.zeros(())
+        if c.aux_object_weight > 0:
+            head = object_targets.ObjectHead(object_moments.mean.shape[0])
+            loss_object = object_targets.loss(head, params["object_head"], feats[:, :seq], object_state,
+                                              object_moments)
+        total = loss_actor + loss_plan + c.aux_object_weight * loss_object
+        return total, (loss_actor, loss_plan, recon, kl, loss_object, feats, raw)
 
-    (_, (loss_actor, loss_plan, recon, kl, feats, raw)), (grads, planner_grads) = jax.value_and_grad(
+    (_, (loss_actor, loss_plan, recon, kl, loss_object, feats, raw)), (grads, planner_grads) = jax.value_and_grad(
         losses, argnums=(0, 1), has_aux=True)(state.actor.params, state.planner.params)
     actor_state = state.actor.apply_gradients(grads=grads)
     planner_state = state.planner.apply_gradients(grads=planner_grads)
@@ -260,7 +281,10 @@ def update_step(state: State, batch: Batch):
     metrics = {f"value/{k}": v for k, v in value_metrics.items()}
     metrics.update({"planner/loss": loss_plan, "planner/recon": recon, "planner/kl": kl,
                     "actor/loss": loss_actor})
-    new = state.replace(value=value_state, planner=planner_state, actor=actor_state, moments=moments, rng=rng)
+    if c.aux_object_weight > 0:
+        metrics["actor/object_loss"] = loss_object
+    new = state.replace(value=value_state, planner=planner_state, actor=actor_state, moments=moments,
+                        object_moments=object_moments, rng=rng)
     return new, metrics
 
 
