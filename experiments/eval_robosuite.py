@@ -100,6 +100,7 @@ def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None
     from gsrl_jax import robosuite_eval as rse
     from gsrl_jax.data.observe import make_observer
     from gsrl_jax.data.robomimic_io import camera_keys
+    from gsrl_jax.rl import object_targets
     from gsrl_jax.sim.env import EnvConfig, make_env
 
     from experiments import learner_configs, learner_loop, pipeline
@@ -127,10 +128,14 @@ def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None
     observe = rse.make_mjx_observe(env, mod, transform, size)
     state0 = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     obs_spec = rse.obs_spec_of(jax.eval_shape(observe, state0, jax.random.PRNGKey(0)))
-    trained = {k: list(v) for k, v in results["config"].get("obs_spec", {}).items()}
+    recorded = {k: list(v) for k, v in results["config"].get("obs_spec", {}).items()}
+    # training-only targets (the auxiliary object loss) are in the learner's spec, never observed
+    trained = {k: v for k, v in recorded.items() if not object_targets.is_target(k)}
     if trained and trained != {k: list(s) for k, s, _ in obs_spec}:
         raise RunFolderError(f"{run_dir}: the run trained on observations {trained}, but this code makes "
                              f"{ {k: list(s) for k, s, _ in obs_spec} }")
+    obs_spec = tuple(sorted(obs_spec + tuple((k, tuple(v), "float32") for k, v in recorded.items()
+                                             if object_targets.is_target(k))))
     algo, state = rse.restore_learner(algo_name, learner_config, obs_spec, env.action_dim, str(ckpt_dir), step)
     frame_fn, video_envs = None, min(preset.video_envs, n)
     if video_envs:  # the run's rollout carried frames: the same program, so its compile cache serves

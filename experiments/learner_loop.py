@@ -19,6 +19,7 @@ from gsrl_jax.data import device_sampler, modalities
 from gsrl_jax.data.encoded_dataset import encode_dataset
 from gsrl_jax.data.robomimic_io import camera_keys
 from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
+from gsrl_jax.data.scene_shift import shift_batch
 from gsrl_jax.io_utils import atomic_path, atomic_write_text
 from gsrl_jax.metrics_log import MetricsLog
 from gsrl_jax.rl import checkpoint, object_targets
@@ -52,8 +53,9 @@ def with_object_target(transform):
     return apply
 
 
-def make_batch_transform(transform, seq: bool):
-    """Raw dataset batch -> policy observations (the modality transform, vmapped, in a jit)."""
+def make_batch_transform(transform, seq: bool, scene_shift: float = 0.0):
+    """Raw dataset batch -> policy observations (the modality transform, vmapped, in a jit), then
+    with `scene_shift` > 0 a random horizontal translation of each sample's scene (scene_shift)."""
     per_obs = jax.vmap(jax.vmap(transform)) if seq else jax.vmap(transform)
 
     def apply(batch: Batch, key) -> Batch:
@@ -61,7 +63,10 @@ def make_batch_transform(transform, seq: bool):
         k1, k2 = jax.random.split(key)
         keys1 = jax.random.split(k1, int(np.prod(lead))).reshape(lead + (-1,))
         keys2 = jax.random.split(k2, int(np.prod(lead))).reshape(lead + (-1,))
-        return batch.replace(obs=per_obs(batch.obs, keys1), next_obs=per_obs(batch.next_obs, keys2))
+        batch = batch.replace(obs=per_obs(batch.obs, keys1), next_obs=per_obs(batch.next_obs, keys2))
+        if scene_shift > 0:  # its own key, so that runs without it draw what they always drew
+            batch = shift_batch(batch, jax.random.fold_in(key, 2), scene_shift)
+        return batch
 
     return apply
 
@@ -123,7 +128,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     if preset.sample_on_device:
         sampler_config = dataclasses.replace(sampler_config, memory_budget_bytes=DEVICE_DATASET_BUDGET)
     sampler = OfflineSampler(dataset, train_keys, sampler_config)
-    batch_transform = make_batch_transform(train_transform, seq_len > 1)
+    batch_transform = make_batch_transform(train_transform, seq_len > 1, preset.scene_shift)
     prepare = jax.jit(batch_transform)
     next_batch = (device_batches(sampler, batch_transform) if preset.sample_on_device else
                   lambda key: prepare(sampler.sample(), key))

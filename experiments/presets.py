@@ -77,6 +77,10 @@ class Preset:
     # observation encoder's features (rl.object_targets: a training target only, never an input
     # to the policy); 0: the paper's learners.
     aux_object_weight: float
+    # Training batches of point and Gaussian sets are translated by a random horizontal offset of
+    # up to this many metres per sample, the hands with them (gsrl_jax.data.scene_shift: the sets'
+    # analogue of robomimic's random crops); 0: none, as in the paper.
+    scene_shift: float
     # evaluation (robomimic: 50 rollouts, the task's horizon)
     num_rollouts: int
     horizon: int | None  # None: the task's robomimic horizon
@@ -119,6 +123,7 @@ GPU = Preset(
     iris_subgoal="features",  # iris.Config's
     policy_average_decay=0.0,  # robomimic rolls out the last parameters
     aux_object_weight=0.0,  # the paper's learners
+    scene_shift=0.0,  # the paper's training batches
     num_rollouts=50,  # robomimic
     horizon=None,
     video_envs=4,
@@ -176,7 +181,8 @@ CPU = Preset(
     # and 6.9% final over seeds 0-2, against 45.8% and 36.1% (BENCHMARKS, "A parameter average")
     iris_subgoal="features",
     policy_average_decay=0.0,
-    aux_object_weight=1.0,
+    aux_object_weight=0.0,
+    scene_shift=0.0,
     num_rollouts=24,  # 12 could not tell 1/12 from 3/12 across seeds; 24 in one batched unroll
     horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
     video_envs=1,
@@ -248,11 +254,12 @@ def preset_from_record(fields: dict) -> Preset:
     `set_keypoints` existed had no keypoints, the learner's set width in float32, and sampled in
     numpy; those before `policy_average_decay` acted with the last parameters, and those before
     `iris_subgoal` planned all of IRIS's features, and those before `encoder_gaussians` encoded
-    the policy's count, and those before `aux_object_weight` had no auxiliary object loss. Unknown or missing fields raise TypeError."""
+    the policy's count, and those before `aux_object_weight` / `scene_shift` had no auxiliary object loss / scene
+    translation. Unknown or missing fields raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
                      "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0),
-                     "aux_object_weight": 0.0, **fields})
+                     "aux_object_weight": 0.0, "scene_shift": 0.0, **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:

@@ -188,7 +188,9 @@ class LearnerPolicySpec:
 
     algo: str  # bcq | iql | iris (gsrl_jax.rl.<algo>)
     learner_config: Any
-    obs_spec: tuple[tuple[str, tuple[int, ...], str], ...]  # (key, shape, dtype) of the policy's input
+    # (key, shape, dtype) the learner was built with: the policy's input and any training-only
+    # targets (rl.object_targets), which no backend observes
+    obs_spec: tuple[tuple[str, tuple[int, ...], str], ...]
     action_dim: int
     checkpoint_dir: str
     step: int

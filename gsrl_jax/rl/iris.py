@@ -137,7 +137,8 @@ class State:
     planner: TrainState  # cVAE over subgoal features
     actor: TrainState  # {"encoder", "head"}; the encoder defines the subgoal space
     moments: moments_lib.Moments  # of the encoder's raw features (standardize_features)
-    object_moments: moments_lib.Moments  # of the object-state targets (aux_object_weight > 0; else size 0)
+    # of the object-state targets where aux_object_weight > 0, else None (orbax saves no empty arrays)
+    object_moments: moments_lib.Moments | None
     rng: jax.Array
     config: Config = struct.field(pytree_node=False)
     obs_info: common.ObsInfo = struct.field(pytree_node=False)
@@ -210,8 +211,8 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
     return State(
         value=value, planner=common.make_train_state(planner_params, config.planner_lr, config.policy_average_decay),
         actor=common.make_train_state(actor_params, config.actor_lr, config.policy_average_decay),
-        moments=moments_lib.init(fdim), object_moments=moments_lib.init(object_dim), rng=rng, config=config,
-        obs_info=obs_info, action_dim=action_dim,
+        moments=moments_lib.init(fdim), object_moments=moments_lib.init(object_dim) if object_dim else None,
+        rng=rng, config=config, obs_info=obs_info, action_dim=action_dim,
         feature_dim=fdim, subgoal_dim=gdim,
     )
 
