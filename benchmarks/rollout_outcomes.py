@@ -54,7 +54,11 @@ def classify(dist: np.ndarray, opening: np.ndarray, rise: np.ndarray, success: n
     return out
 
 
-def paths(run_dir: Path, checkpoint: str):
+def paths(run_dir: Path, checkpoint: str, readout=None):
+    """The run's final-policy rollouts: (results, step, prepared run, cube at reset, then per
+    rollout and step the cube, hand, gripper and success, seconds). `readout(state, obs)`, where
+    given, is also recorded at every step (from the batched policy observation), and returned
+    after the seconds."""
     from gsrl_jax import robosuite_eval as rse
     from gsrl_jax.rl.registry import learner
 
@@ -82,11 +86,12 @@ def paths(run_dir: Path, checkpoint: str):
             env_state, pcarry = carry
             keys = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, t), 2))(step_keys)
             obs = jax.vmap(observe)(env_state, keys[:, 0])
+            extra = () if readout is None else (readout(state, obs),)
             action, pcarry = jax.vmap(algo.policy_step, in_axes=(None, 0, 0, 0))(state, obs, pcarry, keys[:, 1])
             env_state = jax.vmap(env.step)(env_state, jnp.clip(action, -1.0, 1.0))
             o = env_state.obs
             rec = (o["cube_pos"], o["robot0_eef_pos"], o["robot0_gripper_qpos"],
-                   env_state.success & ~env_state.info["unstable"])
+                   env_state.success & ~env_state.info["unstable"]) + extra
             return (env_state, pcarry), rec
 
         cube0 = env_state.obs["cube_pos"]
@@ -94,10 +99,10 @@ def paths(run_dir: Path, checkpoint: str):
         return cube0, rec
 
     t0 = time.time()
-    cube0, (cube, eef, grip, success) = jax.device_get(unroll(p.state, p.key))
+    cube0, recorded = jax.device_get(unroll(p.state, p.key))
     seconds = time.time() - t0
-    cube, eef, grip, success = (np.swapaxes(a, 0, 1) for a in (cube, eef, grip, success))  # (N, T, ...)
-    return results, step, p, cube0, cube, eef, grip, success, seconds
+    cube, eef, grip, success, *extra = (np.swapaxes(a, 0, 1) for a in recorded)  # (N, T, ...)
+    return (results, step, p, cube0, cube, eef, grip, success, seconds, *extra)
 
 
 def main():

@@ -1,0 +1,106 @@
+"""Where a Lift policy's features put the cube: on the demos' states and in its own rollouts.
+
+For a run trained with the auxiliary object loss (`aux_object_weight` > 0; gsrl_jax.rl.object_targets)
+the learner holds a linear head that reads robosuite's object state back from IRIS's features.
+This script applies that head
+  - to every step of the run's encoded dataset (the states it trained on), and
+  - to every step of the run's final policy rolled out at its evaluation key
+    (rollout_outcomes.paths, so the rollouts are the run's own),
+and reports how far the read-out cube (its offset from the hand, and its world position) lies
+from the true one. A policy whose features place the cube well on the demos and badly in its
+rollouts has learned the demos' placements, not the cube.
+
+    python benchmarks/rollout_object_readout.py RUN_DIR [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import gsrl_jax  # noqa: F401  (XLA flags before jax starts)
+
+import h5py
+import jax.numpy as jnp
+import numpy as np
+
+from harness import write_results
+from rollout_outcomes import paths
+
+# robosuite's Lift `object` observation: cube_pos (3), cube_quat (4), gripper_to_cube_pos (3)
+CUBE_POS, CUBE_FROM_HAND = slice(0, 3), slice(7, 10)
+PROPRIO = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+
+
+def make_readout():
+    from gsrl_jax.rl import iris, moments, object_targets
+
+    def readout(state, obs):
+        if state.object_moments is None:
+            raise SystemExit("this run has no object head: it was trained with aux_object_weight = 0")
+        head = object_targets.ObjectHead(state.object_moments.mean.shape[0])
+        z = head.apply({"params": state.actor.params["object_head"]}, iris.features(state, obs))
+        return moments.unstandardize(state.object_moments, z)
+
+    return readout
+
+
+def median_cm(x) -> float | None:
+    return float(np.median(x) * 100) if np.size(x) else None
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("--checkpoint", default="final")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    readout = make_readout()
+    hand_reader = lambda state, obs: jnp.concatenate([readout(state, obs), obs["robot0_eef_pos"]], -1)  # noqa: E731
+    results, step, p, cube0, cube, eef, grip, success, seconds, pred = paths(args.run_dir, args.checkpoint,
+                                                                          hand_reader)
+    # the readout sees the observation before each step; the recorded cube is after it
+    cube_before = np.concatenate([cube0[:, None], cube[:, :-1]], axis=1)
+    hand_before = pred[..., -3:]
+    pred = pred[..., :-3]
+    offset_err = np.linalg.norm(pred[..., CUBE_FROM_HAND] - (cube_before - hand_before), axis=-1)
+    pos_err = np.linalg.norm(pred[..., CUBE_POS] - cube_before, axis=-1)
+    near = np.linalg.norm(cube_before - hand_before, axis=-1) < 0.05
+    ok = success.any(axis=1)
+
+    with h5py.File(args.run_dir / "encoded_dataset.hdf5", "r") as f:
+        data_err = []
+        for name in f["data"]:
+            g = f[f"data/{name}/obs"]
+            obs = {k: jnp.asarray(g[k][:]) for k in PROPRIO + ("gaussians",)}
+            got = np.asarray(readout(p.state, obs))
+            data_err.append(np.linalg.norm(got[:, CUBE_FROM_HAND] - g["object"][:, CUBE_FROM_HAND], axis=-1))
+    data_err = np.concatenate(data_err)
+
+    report = {
+        "success": int(ok.sum()), "rollouts": int(p.n), "step": step,
+        "cube_from_hand_error_cm": {
+            "dataset_steps": median_cm(data_err),
+            "rollouts_all_steps": median_cm(offset_err),
+            "rollouts_hand_within_5cm": median_cm(offset_err[near]),
+            "successful_rollouts": median_cm(offset_err[ok]),
+            "failed_rollouts": median_cm(offset_err[~ok]),
+        },
+        "cube_position_error_cm_first_10_steps": {
+            "successful_rollouts": median_cm(pos_err[ok, :10]),
+            "failed_rollouts": median_cm(pos_err[~ok, :10]),
+        },
+        "cube_start_spread_cm": float(np.linalg.norm(cube0[:, :2] - cube0[:, :2].mean(0), axis=-1).mean() * 100),
+    }
+    print(json.dumps(report, indent=1))
+    if args.out:
+        write_results(args.out, {"run_dir": str(args.run_dir), **report, "seconds": seconds,
+                                 "machine": platform.processor() or platform.machine(),
+                                 "date": time.strftime("%Y-%m-%d")})
+
+
+if __name__ == "__main__":
+    main()
