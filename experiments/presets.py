@@ -181,8 +181,11 @@ CPU = Preset(
     # and 6.9% final over seeds 0-2, against 45.8% and 36.1% (BENCHMARKS, "A parameter average")
     iris_subgoal="features",
     policy_average_decay=0.0,
+    # The auxiliary object loss at weight 1 scored 40.3% best over seeds 0-2 with 40 demos and 320
+    # compact slots, and 7/24 then 6/24 on seed 0 with this preset's 10 (BENCHMARKS, "An auxiliary
+    # object loss"): no gain, so the paper's learners.
     aux_object_weight=0.0,
-    scene_shift=0.0,
+    scene_shift=0.0,  # measured on seed 0 only (BENCHMARKS, "Random scene translation")
     num_rollouts=24,  # 12 could not tell 1/12 from 3/12 across seeds; 24 in one batched unroll
     horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
     video_envs=1,
