@@ -130,12 +130,11 @@ def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None
     obs_spec = rse.obs_spec_of(jax.eval_shape(observe, state0, jax.random.PRNGKey(0)))
     recorded = {k: list(v) for k, v in results["config"].get("obs_spec", {}).items()}
     # training-only targets (the auxiliary object loss) are in the learner's spec, never observed
-    trained = {k: v for k, v in recorded.items() if not object_targets.is_target(k)}
+    trained, targets = object_targets.split(recorded)
     if trained and trained != {k: list(s) for k, s, _ in obs_spec}:
         raise RunFolderError(f"{run_dir}: the run trained on observations {trained}, but this code makes "
                              f"{ {k: list(s) for k, s, _ in obs_spec} }")
-    obs_spec = tuple(sorted(obs_spec + tuple((k, tuple(v), "float32") for k, v in recorded.items()
-                                             if object_targets.is_target(k))))
+    obs_spec = tuple(sorted(obs_spec + tuple((k, tuple(v), "float32") for k, v in targets.items())))
     algo, state = rse.restore_learner(algo_name, learner_config, obs_spec, env.action_dim, str(ckpt_dir), step)
     frame_fn, video_envs = None, min(preset.video_envs, n)
     if video_envs:  # the run's rollout carried frames: the same program, so its compile cache serves

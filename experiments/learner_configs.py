@@ -1,7 +1,6 @@
 """A learner's config at a preset's sizes: robomimic's crop ratio, the set encoder's fields,
-the learning-rate floor, the policy's parameter average, the auxiliary object loss and IRIS's planner KL and
-subgoal, over each
-learner's own (or small) config."""
+the learning-rate floor, the policy's parameter average, the auxiliary object loss and IRIS's
+planner KL and subgoal, over each learner's own (or small) config."""
 
 from __future__ import annotations
 
@@ -59,10 +58,9 @@ def learner_config(algo: str, preset: Preset):
     config = _set_encoder_for(config, preset)
     if preset.learner_lr_floor > 0:
         config = _raise_learning_rates(config, preset.learner_lr_floor)
-    config = _rewrite_fields(config, lambda name, value: preset.policy_average_decay
-                             if name == "policy_average_decay" else value)
-    config = _rewrite_fields(config, lambda name, value: preset.aux_object_weight
-                             if name == "aux_object_weight" else value)
+    from_preset = {"policy_average_decay": preset.policy_average_decay,
+                   "aux_object_weight": preset.aux_object_weight}
+    config = _rewrite_fields(config, lambda name, value: from_preset.get(name, value))
     if algo == "iris":
         config = dataclasses.replace(config, planner_vae=dataclasses.replace(
             config.planner_vae, kl_weight=preset.planner_kl_weight), subgoal=preset.iris_subgoal)

@@ -73,9 +73,9 @@ class Preset:
     # Rollouts act with an exponential moving average of the networks' parameters of this decay
     # (rl.policy_average); 0: with the last parameters, as robomimic does.
     policy_average_decay: float
-    # Weight of the learners' auxiliary loss that reads the dataset's object state back from the
+    # Weight of IRIS's auxiliary loss that reads the dataset's object state back from the
     # observation encoder's features (rl.object_targets: a training target only, never an input
-    # to the policy); 0: the paper's learners.
+    # to the policy); 0: the paper's learners. BCQ and IQL have no such loss and ignore it.
     aux_object_weight: float
     # Training batches of point and Gaussian sets are translated by a random horizontal offset of
     # up to this many metres per sample, the hands with them (gsrl_jax.data.scene_shift: the sets'
@@ -257,8 +257,8 @@ def preset_from_record(fields: dict) -> Preset:
     `set_keypoints` existed had no keypoints, the learner's set width in float32, and sampled in
     numpy; those before `policy_average_decay` acted with the last parameters, and those before
     `iris_subgoal` planned all of IRIS's features, and those before `encoder_gaussians` encoded
-    the policy's count, and those before `aux_object_weight` / `scene_shift` had no auxiliary object loss / scene
-    translation. Unknown or missing fields raise TypeError."""
+    the policy's count, and those before `aux_object_weight` / `scene_shift` had no auxiliary
+    object loss / scene translation. Unknown or missing fields raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
                      "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0),
