@@ -143,12 +143,15 @@ def ensure_dataset(args, preset: Preset, size: int) -> Path:
     from gsrl_jax.sim.render import RENDER_VERSION
 
     tag = "" if preset.demo_horizon is None else f"_h{preset.demo_horizon}"
+    if preset.demo_perturbation:
+        tag += f"_dart{preset.demo_perturbation:g}"
     # the renderer's version is in the name: images from an older renderer are never reused
     name = f"{args.task}_{preset.num_demos}demos_{size}px{tag}_r{RENDER_VERSION}_seed{args.seed}.hdf5"
     path = args.out / "cache" / "datasets" / name
     stats = generate(GenerateConfig(task=args.task, num_demos=preset.num_demos, image_size=size,
                                     batch_size=preset.demo_batch_size, seed=args.seed,
-                                    horizon=preset.demo_horizon), path)
+                                    horizon=preset.demo_horizon,
+                                    perturbation=preset.demo_perturbation), path)
     print(f"[run] dataset {path} ({json.dumps({k: v for k, v in stats.items() if k != 'path'})})", flush=True)
     return path
 

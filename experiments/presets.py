@@ -19,6 +19,9 @@ class Preset:
     # evaluation horizon show behaviour a rollout never reaches, and a batch where one expert
     # fails runs to this limit, not to 400 steps.
     demo_horizon: int | None
+    # DART's noise injection in the expert episodes (gsrl_jax.data.generate.Rollout): the largest
+    # per-episode noise scale on the executed arm deltas; 0 records the experts' own paths
+    demo_perturbation: float
     image_size: int  # policy camera resolution (robomimic image datasets: 84)
     # encoder (paper Sec. IV): multi-view data and the two training stages
     multiview_states: int  # demo states rendered from all views
@@ -93,6 +96,7 @@ GPU = Preset(
     num_demos=200,  # paper Sec. V: 200 PH demos per task
     demo_batch_size=64,
     demo_horizon=None,
+    demo_perturbation=0.0,  # robomimic's PH demos are unperturbed human teleoperation
     image_size=84,  # robomimic image observations
     multiview_states=400,
     multiview_arc_views=6,
@@ -139,6 +143,7 @@ CPU = Preset(
     num_demos=10,
     demo_batch_size=12,  # the experts succeed >= 95%: one batch usually suffices
     demo_horizon=120,  # the evaluation horizon below
+    demo_perturbation=0.0,
     image_size=32,
     multiview_states=24,
     multiview_arc_views=2,
@@ -258,11 +263,12 @@ def preset_from_record(fields: dict) -> Preset:
     numpy; those before `policy_average_decay` acted with the last parameters, and those before
     `iris_subgoal` planned all of IRIS's features, and those before `encoder_gaussians` encoded
     the policy's count, and those before `aux_object_weight` / `scene_shift` had no auxiliary
-    object loss / scene translation. Unknown or missing fields raise TypeError."""
+    object loss / scene translation, and those before `demo_perturbation` had unperturbed demos. Unknown or missing fields raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
                      "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0),
-                     "aux_object_weight": 0.0, "scene_shift": 0.0, **fields})
+                     "aux_object_weight": 0.0, "scene_shift": 0.0,
+                     "demo_perturbation": 0.0, **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:

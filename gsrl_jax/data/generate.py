@@ -70,8 +70,14 @@ class GenerateConfig:
     # Transport 700). A scripted Lift demo succeeds in ~40-100 steps, so a short horizon only
     # cuts the batches where some expert fails (they otherwise run to the full horizon).
     horizon: int | None = None
+    # DART's noise injection (Rollout): the largest per-episode scale of the noise added to the
+    # executed arm deltas, in action units; 0 records the experts' own paths, as robomimic's
+    # human demos are.
+    perturbation: float = 0.0
 
     def __post_init__(self):
+        if not self.perturbation >= 0.0:
+            raise ValueError(f"perturbation must be >= 0, got {self.perturbation}")
         if self.horizon is not None and self.horizon <= self.hold_steps[1]:
             raise ValueError(f"horizon must exceed the longest hold ({self.hold_steps[1]} steps), "
                              f"got {self.horizon}")
@@ -87,11 +93,21 @@ class Rollout:
     horizon); entries past the stop stay zero. Sharing one traced function between generation,
     evaluation and replay avoids compiling the physics twice.
 
+    With `perturbation` > 0 the expert's episodes are perturbed the way DART (Laskey et al., 2017,
+    "DART: Noise Injection for Robust Imitation Learning") does it: each env draws a noise scale
+    uniform in [0, perturbation], the env executes the expert's arm deltas plus Gaussian noise of
+    that scale, and the expert's own action is what is recorded. The states then stray from the
+    expert's path and the labels say how the expert steers back, which is what a cloned policy
+    needs once its own errors move it off the demos. Replayed actions are never perturbed.
+
     Returns (states (B, H+1, S), actions (B, H, A), rewards (B, H), success (B, H), unstable (B,)).
     """
 
-    def __init__(self, env, expert, horizon: int, stop_after: int | None = 0):
+    def __init__(self, env, expert, horizon: int, stop_after: int | None = 0, perturbation: float = 0.0):
+        if not perturbation >= 0.0:
+            raise ValueError(f"perturbation must be >= 0 (a noise scale in action units), got {perturbation}")
         self.env, self.expert, self.horizon, self.stop_after = env, expert, horizon, stop_after
+        self.perturbation = float(perturbation)
         self._reset = jax.jit(jax.vmap(lambda k: env.flat_state(env.reset(k))))
         self._run = jax.jit(self._run_impl)
 
@@ -101,6 +117,9 @@ class Rollout:
         s = jax.vmap(env.state_from_flat)(flat0)  # == env.reset(k) for flat0 = reset_flats(k)
         k_style, k_loop = _split_per_env(keys)
         es = jax.vmap(expert.init)(k_style, s.obs)
+        # drawn from keys of their own, so an unperturbed rollout draws exactly what it always did
+        scale = self.perturbation * jax.vmap(
+            lambda k: jax.random.uniform(jax.random.fold_in(k, 1)))(k_style)
         bufs = {
             "flats": jnp.zeros((B, horizon + 1, flat0.shape[-1]), flat0.dtype).at[:, 0].set(flat0),
             "actions": jnp.zeros((B, horizon, env.action_dim), jnp.float32),
@@ -110,11 +129,16 @@ class Rollout:
         first = jnp.full((B,), horizon, jnp.int32)  # first success step per env
         unstable = jnp.zeros((B,), bool)
 
-        def one_step(s, es, key, stored, use_stored):
+        def one_step(s, es, key, stored, use_stored, scale):
             key, k_act = jax.random.split(key)
             action, es = expert.act(es, s.obs, k_act)
             action = jnp.where(use_stored, stored.astype(action.dtype), action)
-            return env.step(s, action), es, key, action
+            executed = action
+            if self.perturbation > 0.0:
+                noise = scale * jax.random.normal(jax.random.fold_in(k_act, 1), action.shape)
+                noise = jnp.where(use_stored, 0.0, noise.at[6::7].set(0.0))  # grippers stay crisp
+                executed = jnp.clip(action + noise, -1.0, 1.0)
+            return env.step(s, executed), es, key, action
 
         def cond(carry):
             t, first = carry[0], carry[5]
@@ -124,7 +148,7 @@ class Rollout:
 
         def body(carry):
             t, s, es, k, bufs, first, unstable = carry
-            s, es, k, action = jax.vmap(one_step)(s, es, k, replay_actions[:, t], replay)
+            s, es, k, action = jax.vmap(one_step)(s, es, k, replay_actions[:, t], replay, scale)
             bufs = {
                 "flats": bufs["flats"].at[:, t + 1].set(jax.vmap(env.flat_state)(s)),
                 "actions": bufs["actions"].at[:, t].set(action.astype(jnp.float32)),
@@ -220,6 +244,8 @@ def _config_record(config: GenerateConfig) -> dict:
     rec["renderer"] = RENDERER  # parts rendered by another renderer version do not resume
     if rec["horizon"] is None:
         rec.pop("horizon")  # parts written before the field existed stay resumable
+    if rec["perturbation"] == 0.0:
+        rec.pop("perturbation")
     return json.loads(json.dumps(rec))
 
 
@@ -233,6 +259,9 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
     if rollout is not None and rollout.horizon != (config.horizon or rollout.env.horizon):
         raise ValueError(f"the given rollout runs {rollout.horizon} steps, the config asks for "
                          f"{config.horizon or rollout.env.horizon}")
+    if rollout is not None and rollout.perturbation != config.perturbation:
+        raise ValueError(f"the given rollout perturbs by {rollout.perturbation}, the config asks for "
+                         f"{config.perturbation}")
     if out.exists():
         with RobomimicDataset(out) as existing:
             made_by = existing.data_attrs.get("renderer")
@@ -260,7 +289,8 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
     env = env or make_env(config.task)
     expert = make_expert(config.task)
     cams = tuple(config.camera_names or env.camera_names)
-    rollout = rollout or Rollout(env, expert, config.horizon or env.horizon, stop_after=config.hold_steps[1])
+    rollout = rollout or Rollout(env, expert, config.horizon or env.horizon, stop_after=config.hold_steps[1],
+                                 perturbation=config.perturbation)
     observe = batched_observer(env, cams, config.image_size, config.image_size, config.depth)
     base_key = jax.random.PRNGKey(config.seed)
 
@@ -337,12 +367,12 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
 
 
 def expert_success_rate(task: str, num_episodes: int, batch_size: int = 16, seed: int = 0,
-                        env=None, rollout: Rollout | None = None) -> dict:
+                        env=None, rollout: Rollout | None = None, perturbation: float = 0.0) -> dict:
     """Closed-loop success of the task's expert in the MJX port (success at any step)."""
     from gsrl_jax.sim.env import make_env
 
     env = env or (rollout.env if rollout else make_env(task))
-    rollout = rollout or Rollout(env, make_expert(task), env.horizon, stop_after=0)
+    rollout = rollout or Rollout(env, make_expert(task), env.horizon, stop_after=0, perturbation=perturbation)
     successes, lengths, t0 = [], [], time.time()
     for i in range(-(-num_episodes // batch_size)):
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 10_000 + i), batch_size)
@@ -370,6 +400,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--horizon", type=int, default=None,
                    help="max control steps per expert episode (default: the task's horizon)")
+    p.add_argument("--perturbation", type=float, default=0.0,
+                   help="DART noise: the largest per-episode noise scale on the executed arm deltas")
     p.add_argument("--multiview", action="store_true",
                    help="also write <out stem>_multiview.hdf5 for the Gaussian encoder")
     p.add_argument("--multiview-states", type=int, default=500)
@@ -383,7 +415,7 @@ def main(argv: list[str] | None = None) -> int:
                             image_size=args.image_size,
                             camera_names=tuple(args.cameras) if args.cameras else None,
                             depth=not args.no_depth, compression="gzip" if args.compress else None,
-                            seed=args.seed, horizon=args.horizon)
+                            seed=args.seed, horizon=args.horizon, perturbation=args.perturbation)
     stats = generate(config, args.out)
     print(json.dumps(stats, indent=2))
     if args.multiview:
