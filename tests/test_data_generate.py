@@ -122,6 +122,81 @@ def test_expert_success_rate_in_mjx(lift_rollout):
     assert res["success_rate"] == 1.0
 
 
+@pytest.fixture(scope="module")
+def perturbed(lift_env, lift_rollout):
+    """The same two episodes' keys, with and without DART's noise in the executed actions."""
+    from gsrl_jax.data.generate import _split_per_env
+
+    rollout = Rollout(lift_env, make_expert("lift"), CONFIG.horizon, stop_after=CONFIG.hold_steps[1],
+                      perturbation=0.3)
+    keys = jax.random.split(jax.random.PRNGKey(11), 2)
+    return keys, _split_per_env(keys), jax.device_get(rollout.run_expert(keys)), \
+        jax.device_get(lift_rollout.run_expert(keys)), rollout
+
+
+def test_perturbed_episodes_record_the_experts_actions_at_the_states_they_reach(perturbed, lift_env):
+    keys, (_, k_run), (flats, actions, _, success, _), (flats0, actions0, *_), _ = perturbed
+    nq = lift_env.mj_model.nq
+    # the first state and the expert's first action are the unperturbed episode's; the state it
+    # leads to is not, since the env executed that action plus noise
+    np.testing.assert_array_equal(flats[:, 0], flats0[:, 0])
+    np.testing.assert_array_equal(actions[:, 0], actions0[:, 0])
+    assert np.abs(flats[:, 1, 1:1 + nq] - flats0[:, 1, 1:1 + nq]).max() > 1e-5
+    # every recorded action is what the expert answers to the state the perturbed episode was
+    # in: re-run the expert alone along the recorded states, with the rollout's keys. The env's
+    # observations after a step come from the substep's kinematics before its integration, and
+    # a state rebuilt from the flat record from after it, so the two agree only to ~1e-3; the
+    # executed actions differ from the labels by the episode's noise scale, checked to be >= 0.1.
+    from gsrl_jax.data.generate import _split_per_env
+
+    expert = make_expert("lift")
+    k_style, k_loop = _split_per_env(k_run)
+    scale = 0.3 * np.asarray(jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, 1)))(k_style))
+    assert (scale >= 0.1).all(), scale  # these keys perturb both episodes clearly
+    steps = 40
+
+    @jax.jit
+    def relabel(flat_path, k_style, k_loop):
+        obs0 = lift_env.state_from_flat(flat_path[0]).obs
+
+        def body(carry, flat):
+            es, key = carry
+            key, k_act = jax.random.split(key)
+            action, es = expert.act(es, lift_env.state_from_flat(flat).obs, k_act)
+            return (es, key), action
+
+        _, acts = jax.lax.scan(body, (expert.init(k_style, obs0), k_loop), flat_path)
+        return acts
+
+    for b in range(2):
+        got = np.asarray(relabel(jnp.asarray(flats[b, :steps]), k_style[b], k_loop[b]))
+        err = np.abs(got - actions[b, :steps])[:, :6]
+        assert err.mean() < 0.1 * scale[b], (err.mean(), scale[b])
+    assert success.any(axis=1).all()  # at 0.3 the expert still recovers and lifts
+
+
+def test_replays_are_never_perturbed(perturbed, lift_env):
+    _, _, (flats_p, actions_p, *_), (flats0, actions0, _, success0, _), rollout = perturbed
+    nq = lift_env.mj_model.nq
+    ran = flats0[0, :, 0] > 0  # the loop's steps (time > 0), before it stopped
+    ran[0] = True
+    flats, _, _, success, _ = jax.device_get(rollout.replay(flats0[:, 0], actions0))
+    np.testing.assert_allclose(flats[:, ran, 1:1 + nq], flats0[:, ran, 1:1 + nq], atol=1e-5)
+    np.testing.assert_array_equal(success, success0)
+    # a perturbed episode's labels are not what its env executed: replayed, they leave its path
+    flats, *_ = jax.device_get(rollout.replay(flats_p[:, 0], actions_p))
+    assert np.abs(flats[:, 30, 1:1 + nq] - flats_p[:, 30, 1:1 + nq]).max() > 1e-3
+
+
+def test_perturbation_is_validated(lift_rollout, tmp_path):
+    with pytest.raises(ValueError, match="perturbation must be >= 0"):
+        GenerateConfig(perturbation=-0.1)
+    with pytest.raises(ValueError, match="perturbs by"):
+        generate(dataclasses.replace(CONFIG, perturbation=0.2), tmp_path / "x.hdf5", progress=False,
+                 rollout=lift_rollout)
+    assert not list(tmp_path.iterdir())
+
+
 def test_rendered_depth_unprojects_onto_the_cube_and_table(lift_dataset, lift_env):
     path, _ = lift_dataset
     m = lift_env.mj_model
