@@ -143,6 +143,8 @@ CPU = Preset(
     num_demos=10,
     demo_batch_size=12,  # the experts succeed >= 95%: one batch usually suffices
     demo_horizon=120,  # the evaluation horizon below
+    # DART noise of 0.3 scored 31.9% best and 19.4% final over seeds 0-2, against 45.8% and
+    # 36.1% here, with 18-40% longer demos (BENCHMARKS, "The demos' states perturbed")
     demo_perturbation=0.0,
     image_size=32,
     multiview_states=24,
