@@ -265,7 +265,8 @@ def preset_from_record(fields: dict) -> Preset:
     numpy; those before `policy_average_decay` acted with the last parameters, and those before
     `iris_subgoal` planned all of IRIS's features, and those before `encoder_gaussians` encoded
     the policy's count, and those before `aux_object_weight` / `scene_shift` had no auxiliary
-    object loss / scene translation, and those before `demo_perturbation` had unperturbed demos. Unknown or missing fields raise TypeError."""
+    object loss / scene translation, and those before `demo_perturbation` had unperturbed demos.
+    Unknown or missing fields raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
                      "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0),

@@ -14,10 +14,12 @@ from gsrl_jax.data.generate import (
     GenerateConfig,
     Rollout,
     _load_part,
+    _split_per_env,
     _save_part,
     expert_success_rate,
     generate,
     keep_length,
+    perturbation_scales,
 )
 from gsrl_jax.data.modalities import WORKSPACES, fused_points
 from gsrl_jax.data.robomimic_io import RobomimicDataset
@@ -125,17 +127,15 @@ def test_expert_success_rate_in_mjx(lift_rollout):
 @pytest.fixture(scope="module")
 def perturbed(lift_env, lift_rollout):
     """The same two episodes' keys, with and without DART's noise in the executed actions."""
-    from gsrl_jax.data.generate import _split_per_env
-
     rollout = Rollout(lift_env, make_expert("lift"), CONFIG.horizon, stop_after=CONFIG.hold_steps[1],
                       perturbation=0.3)
     keys = jax.random.split(jax.random.PRNGKey(11), 2)
-    return keys, _split_per_env(keys), jax.device_get(rollout.run_expert(keys)), \
+    return _split_per_env(keys), jax.device_get(rollout.run_expert(keys)), \
         jax.device_get(lift_rollout.run_expert(keys)), rollout
 
 
 def test_perturbed_episodes_record_the_experts_actions_at_the_states_they_reach(perturbed, lift_env):
-    keys, (_, k_run), (flats, actions, _, success, _), (flats0, actions0, *_), _ = perturbed
+    (_, k_run), (flats, actions, _, success, _), (flats0, actions0, *_), _ = perturbed
     nq = lift_env.mj_model.nq
     # the first state and the expert's first action are the unperturbed episode's; the state it
     # leads to is not, since the env executed that action plus noise
@@ -147,11 +147,9 @@ def test_perturbed_episodes_record_the_experts_actions_at_the_states_they_reach(
     # observations after a step come from the substep's kinematics before its integration, and
     # a state rebuilt from the flat record from after it, so the two agree only to ~1e-3; the
     # executed actions differ from the labels by the episode's noise scale, checked to be >= 0.1.
-    from gsrl_jax.data.generate import _split_per_env
-
     expert = make_expert("lift")
     k_style, k_loop = _split_per_env(k_run)
-    scale = 0.3 * np.asarray(jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, 1)))(k_style))
+    scale = np.asarray(perturbation_scales(k_style, 0.3))
     assert (scale >= 0.1).all(), scale  # these keys perturb both episodes clearly
     steps = 40
 
@@ -176,7 +174,7 @@ def test_perturbed_episodes_record_the_experts_actions_at_the_states_they_reach(
 
 
 def test_replays_are_never_perturbed(perturbed, lift_env):
-    _, _, (flats_p, actions_p, *_), (flats0, actions0, _, success0, _), rollout = perturbed
+    _, (flats_p, actions_p, *_), (flats0, actions0, _, success0, _), rollout = perturbed
     nq = lift_env.mj_model.nq
     ran = flats0[0, :, 0] > 0  # the loop's steps (time > 0), before it stopped
     ran[0] = True

@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from gsrl_jax.data.experts import make_expert
+from gsrl_jax.data.experts.base import add_noise
 from gsrl_jax.data.observe import batched_observer, observe_states
 from gsrl_jax.data.robomimic_io import (
     DatasetError,
@@ -51,6 +52,12 @@ from gsrl_jax.sim.specs import TASKS
 def _split_per_env(keys):
     """(B, 2) keys -> two (B, 2) key arrays: each env's key split in two."""
     return jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 2))(keys), 1, 0)
+
+
+def perturbation_scales(style_keys: jax.Array, perturbation: float) -> jax.Array:
+    """Each env's DART noise scale, uniform in [0, perturbation], from its expert-style key (B, 2)
+    -> (B,). Drawn from keys of their own, so the experts' draws are those of an unperturbed run."""
+    return perturbation * jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, 1)))(style_keys)
 
 
 @dataclass(frozen=True)
@@ -117,9 +124,7 @@ class Rollout:
         s = jax.vmap(env.state_from_flat)(flat0)  # == env.reset(k) for flat0 = reset_flats(k)
         k_style, k_loop = _split_per_env(keys)
         es = jax.vmap(expert.init)(k_style, s.obs)
-        # drawn from keys of their own, so an unperturbed rollout draws exactly what it always did
-        scale = self.perturbation * jax.vmap(
-            lambda k: jax.random.uniform(jax.random.fold_in(k, 1)))(k_style)
+        scale = perturbation_scales(k_style, self.perturbation) if self.perturbation > 0.0 else jnp.zeros((B,))
         bufs = {
             "flats": jnp.zeros((B, horizon + 1, flat0.shape[-1]), flat0.dtype).at[:, 0].set(flat0),
             "actions": jnp.zeros((B, horizon, env.action_dim), jnp.float32),
@@ -134,10 +139,8 @@ class Rollout:
             action, es = expert.act(es, s.obs, k_act)
             action = jnp.where(use_stored, stored.astype(action.dtype), action)
             executed = action
-            if self.perturbation > 0.0:
-                noise = scale * jax.random.normal(jax.random.fold_in(k_act, 1), action.shape)
-                noise = jnp.where(use_stored, 0.0, noise.at[6::7].set(0.0))  # grippers stay crisp
-                executed = jnp.clip(action + noise, -1.0, 1.0)
+            if self.perturbation > 0.0:  # the experts' own jitter, on the executed action only
+                executed = jnp.where(use_stored, action, add_noise(jax.random.fold_in(k_act, 1), action, scale))
             return env.step(s, executed), es, key, action
 
         def cond(carry):
@@ -367,12 +370,12 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
 
 
 def expert_success_rate(task: str, num_episodes: int, batch_size: int = 16, seed: int = 0,
-                        env=None, rollout: Rollout | None = None, perturbation: float = 0.0) -> dict:
+                        env=None, rollout: Rollout | None = None) -> dict:
     """Closed-loop success of the task's expert in the MJX port (success at any step)."""
     from gsrl_jax.sim.env import make_env
 
     env = env or (rollout.env if rollout else make_env(task))
-    rollout = rollout or Rollout(env, make_expert(task), env.horizon, stop_after=0, perturbation=perturbation)
+    rollout = rollout or Rollout(env, make_expert(task), env.horizon, stop_after=0)
     successes, lengths, t0 = [], [], time.time()
     for i in range(-(-num_episodes // batch_size)):
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 10_000 + i), batch_size)
