@@ -1,5 +1,5 @@
 """A learner's config at a preset's sizes: robomimic's crop ratio, the set encoder's fields,
-the learning-rate floor, the policy's parameter average, the auxiliary object loss and IRIS's
+the learning-rate floor and decay, the policy's parameter average, the auxiliary object loss and IRIS's
 planner KL and subgoal, over each learner's own (or small) config."""
 
 from __future__ import annotations
@@ -59,7 +59,8 @@ def learner_config(algo: str, preset: Preset):
     if preset.learner_lr_floor > 0:
         config = _raise_learning_rates(config, preset.learner_lr_floor)
     from_preset = {"policy_average_decay": preset.policy_average_decay,
-                   "aux_object_weight": preset.aux_object_weight}
+                   "aux_object_weight": preset.aux_object_weight,
+                   "lr_decay_steps": preset.learner_steps if preset.learner_lr_decay else 0}
     config = _rewrite_fields(config, lambda name, value: from_preset.get(name, value))
     if algo == "iris":
         config = dataclasses.replace(config, planner_vae=dataclasses.replace(

@@ -66,6 +66,9 @@ class Preset:
     # Every learner learning rate is raised to at least this (0: the algorithms' own rates).
     # robomimic's 1e-4 rates assume 10^5 steps; a few thousand steps need larger ones.
     learner_lr_floor: float
+    # Every learner learning rate decays along a half cosine to 0 over `learner_steps`
+    # (rl.common.adam); False: constant rates, as robomimic's configs for these learners have.
+    learner_lr_decay: bool
     # KL weight of IRIS's subgoal cVAE (the paper: 5e-4). With its unconditioned GMM prior a
     # weak KL lets the posteriors drift from the prior, so prior samples decode to subgoals
     # far from any data; that takes many steps and much data to close.
@@ -123,6 +126,7 @@ GPU = Preset(
     sample_on_device=True,
     small_networks=False,
     learner_lr_floor=0.0,  # robomimic's rates
+    learner_lr_decay=False,  # robomimic's constant rates
     planner_kl_weight=5e-4,  # the paper (= gsrl_jax.rl.iris.Config)
     iris_subgoal="features",  # iris.Config's
     policy_average_decay=0.0,  # robomimic rolls out the last parameters
@@ -183,6 +187,7 @@ CPU = Preset(
     sample_on_device=False,  # where host and device are one CPU, numpy batches cost no copy
     small_networks=True,
     learner_lr_floor=1e-3,  # IRIS on Lift state, 9 demos, 1500 steps: actor MSE 0.044 at 1e-4, 0.014 at 1e-3
+    learner_lr_decay=False,
     planner_kl_weight=1.0,  # robomimic GLConfig default; 5e-4 here: planned subgoals 15-18 cm off
     # The last parameters: acting with a 0.995 average of the same training runs scored 19.4% best
     # and 6.9% final over seeds 0-2, against 45.8% and 36.1% (BENCHMARKS, "A parameter average")
@@ -265,13 +270,14 @@ def preset_from_record(fields: dict) -> Preset:
     numpy; those before `policy_average_decay` acted with the last parameters, and those before
     `iris_subgoal` planned all of IRIS's features, and those before `encoder_gaussians` encoded
     the policy's count, and those before `aux_object_weight` / `scene_shift` had no auxiliary
-    object loss / scene translation, and those before `demo_perturbation` had unperturbed demos.
+    object loss / scene translation, and those before `demo_perturbation` had unperturbed demos, and those before `learner_lr_decay`
+    kept their rates constant.
     Unknown or missing fields raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
                      "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0),
                      "aux_object_weight": 0.0, "scene_shift": 0.0,
-                     "demo_perturbation": 0.0, **fields})
+                     "demo_perturbation": 0.0, "learner_lr_decay": False, **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:

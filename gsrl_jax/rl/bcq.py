@@ -44,6 +44,9 @@ class Config:
     share_encoder: bool = False  # robomimic: every network has its own observation encoder
     # rollouts act with the parameters' moving average (policy_average); robomimic: 0, the last ones
     policy_average_decay: float = 0.0
+    # Every learning rate follows a cosine from its value down to 0 over this many updates
+    # (common.adam); 0: constant, as in robomimic's configs for these learners
+    lr_decay_steps: int = 0
 
     def small(self) -> "Config":
         """Narrow networks for CPU runs and tests: the small observation encoder, 64-wide critics
@@ -87,9 +90,11 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
     if not config.share_encoder:
         vae_params["encoder"] = common.init_encoder(encoder, k_venc, obs_info, None)
     return State(
-        critic=common.make_train_state(critic_params, config.critic_lr, config.policy_average_decay),
+        critic=common.make_train_state(critic_params, config.critic_lr, config.policy_average_decay,
+                                        config.lr_decay_steps),
         critic_target=critic_params,
-        vae=common.make_train_state(vae_params, config.vae_lr, config.policy_average_decay),
+        vae=common.make_train_state(vae_params, config.vae_lr, config.policy_average_decay,
+                                        config.lr_decay_steps),
         rng=rng, config=config, obs_info=obs_info, action_dim=action_dim,
     )
 

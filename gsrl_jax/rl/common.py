@@ -73,17 +73,27 @@ class ObsInfo:
 
 
 @functools.lru_cache(maxsize=None)
-def adam(learning_rate: float) -> optax.GradientTransformation:
-    # Cached: one optimizer object per rate keeps States from separate `init`s (or a restore)
-    # structurally equal, so a jitted `update` is not recompiled for them.
-    # robomimic: torch.optim.Adam with L2 regularisation 0 and no LR decay in these configs.
-    return optax.adam(learning_rate)
+def adam(learning_rate: float, decay_steps: int = 0) -> optax.GradientTransformation:
+    """Adam at `learning_rate`, or, with `decay_steps` > 0, at a rate that follows a half cosine
+    from `learning_rate` to 0 over that many updates and stays at 0 after them (optax's
+    cosine_decay_schedule; Loshchilov & Hutter's SGDR without restarts).
+
+    Cached: one optimizer object per setting keeps States from separate `init`s (or a restore)
+    structurally equal, so a jitted `update` is not recompiled for them. robomimic: torch Adam
+    with L2 regularisation 0 and no decay in these learners' configs. A run of a few thousand
+    steps at the cpu preset's raised rates ends on a moving policy; the decay lets it settle."""
+    if decay_steps < 0:
+        raise ValueError(f"decay_steps must be >= 0, got {decay_steps}")
+    if decay_steps == 0:
+        return optax.adam(learning_rate)
+    return optax.adam(optax.cosine_decay_schedule(learning_rate, decay_steps, alpha=0.0))
 
 
-def make_train_state(params: Params, learning_rate: float, average_decay: float = 0.0) -> TrainState:
-    """Adam over `params`; with `average_decay` > 0 the state also keeps the parameters' moving
-    average, which rollouts act with (policy_average.policy_view)."""
-    return policy_average.create(params, adam(learning_rate), average_decay)
+def make_train_state(params: Params, learning_rate: float, average_decay: float = 0.0,
+                     decay_steps: int = 0) -> TrainState:
+    """Adam over `params` (see `adam` for `decay_steps`); with `average_decay` > 0 the state also
+    keeps the parameters' moving average, which rollouts act with (policy_average.policy_view)."""
+    return policy_average.create(params, adam(learning_rate, decay_steps), average_decay)
 
 
 def soft_update(target: Params, online: Params, tau: float) -> Params:

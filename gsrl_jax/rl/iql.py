@@ -52,6 +52,9 @@ class Config:
     share_encoder: bool = False  # robomimic: every network has its own observation encoder
     # rollouts act with the parameters' moving average (policy_average); robomimic: 0, the last ones
     policy_average_decay: float = 0.0
+    # Every learning rate follows a cosine from its value down to 0 over this many updates
+    # (common.adam); 0: constant, as in robomimic's configs for these learners
+    lr_decay_steps: int = 0
 
     def small(self) -> "Config":
         """Narrow networks for CPU runs and tests: the small observation encoder and 64-wide
@@ -127,9 +130,12 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
         vf["encoder"] = common.init_encoder(encoder, keys[4], obs_info, None)
         pi["encoder"] = common.init_encoder(encoder, keys[5], obs_info, None)
     return State(
-        critic=common.make_train_state(critic, config.critic_lr, config.policy_average_decay), critic_target=critic,
-        vf=common.make_train_state(vf, config.vf_lr, config.policy_average_decay),
-        actor=common.make_train_state(pi, config.actor_lr, config.policy_average_decay),
+        critic=common.make_train_state(critic, config.critic_lr, config.policy_average_decay,
+                                        config.lr_decay_steps), critic_target=critic,
+        vf=common.make_train_state(vf, config.vf_lr, config.policy_average_decay,
+                                        config.lr_decay_steps),
+        actor=common.make_train_state(pi, config.actor_lr, config.policy_average_decay,
+                                        config.lr_decay_steps),
         rng=keys[6], config=config, obs_info=obs_info, action_dim=action_dim,
     )
 

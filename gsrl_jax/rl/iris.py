@@ -91,6 +91,9 @@ class Config:
     encoder: ObsEncoderConfig = ObsEncoderConfig()  # IRIS's one observation encoder (the subgoal space)
     # rollouts act with the parameters' moving average (policy_average); robomimic: 0, the last ones
     policy_average_decay: float = 0.0
+    # Every learning rate follows a cosine from its value down to 0 over this many updates
+    # (common.adam); 0: constant, as in robomimic's configs for these learners
+    lr_decay_steps: int = 0
     # Weight of the auxiliary loss that reads the dataset's object state back from z(s)
     # (object_targets; training only, the policy acts on its camera modality alone). 0: the
     # paper's IRIS. Batches must then carry object_targets.OBJECT_TARGET.
@@ -209,8 +212,10 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
         object_dim = obs_info.target_dim(object_targets.OBJECT_TARGET)
         actor_params["object_head"] = common.init_head(object_targets.ObjectHead(object_dim), k_actor, feats)
     return State(
-        value=value, planner=common.make_train_state(planner_params, config.planner_lr, config.policy_average_decay),
-        actor=common.make_train_state(actor_params, config.actor_lr, config.policy_average_decay),
+        value=value, planner=common.make_train_state(planner_params, config.planner_lr, config.policy_average_decay,
+                                        config.lr_decay_steps),
+        actor=common.make_train_state(actor_params, config.actor_lr, config.policy_average_decay,
+                                        config.lr_decay_steps),
         moments=moments_lib.init(fdim), object_moments=moments_lib.init(object_dim) if object_dim else None,
         rng=rng, config=config, obs_info=obs_info, action_dim=action_dim,
         feature_dim=fdim, subgoal_dim=gdim,
