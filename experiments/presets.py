@@ -187,6 +187,8 @@ CPU = Preset(
     sample_on_device=False,  # where host and device are one CPU, numpy batches cost no copy
     small_networks=True,
     learner_lr_floor=1e-3,  # IRIS on Lift state, 9 demos, 1500 steps: actor MSE 0.044 at 1e-4, 0.014 at 1e-3
+    # A cosine decay to 0 over the 1500 steps scored 38.9% best and 33.3% final over seeds 0-2,
+    # against 45.8% and 36.1% here (BENCHMARKS, "A cosine learning-rate decay")
     learner_lr_decay=False,
     planner_kl_weight=1.0,  # robomimic GLConfig default; 5e-4 here: planned subgoals 15-18 cm off
     # The last parameters: acting with a 0.995 average of the same training runs scored 19.4% best
