@@ -50,7 +50,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gsrl_jax.encoder import GaussianEncoderConfig, EncoderParams, encode, init_params  # noqa: E402
-from gsrl_jax.encoder.ablations import ABLATIONS  # noqa: E402
+from gsrl_jax.encoder.ablations import ABLATIONS, VARIANTS, ablation_configs  # noqa: E402
 from gsrl_jax.encoder.training_views import MultiViewData, load_multiview  # noqa: E402
 from gsrl_jax.encoder.synthetic import make_multiview  # noqa: E402
 from gsrl_jax.encoder.train import (  # noqa: E402
@@ -399,9 +399,7 @@ def bench_train(args) -> dict:
                "image_size": [h, w], "num_gaussians": n, "depth_range": [lo, hi],
                "protocol_views": {"dense": camera_set, "runtime_pair": [agent, hand]}, "ablations": {}}
     for name in args.ablations:
-        enc_over, train_over = ABLATIONS[name]
-        cfg = dataclasses.replace(base_cfg, **enc_over)
-        tr = dataclasses.replace(train, **train_over)
+        cfg, tr = ablation_configs(name, base_cfg, train)
         params = with_depth_from(init_params(jax.random.PRNGKey(1), cfg), depth_params)
         curve: list = []
         t0 = time.time()
@@ -702,7 +700,8 @@ def main():
                    help="oracle: rasterizer low-pass dilation (0.3: gsplat / Inria, the encoder's)")
     p.add_argument("--antialiased", nargs="+", choices=["off", "on"], default=["off"],
                    help="oracle: RasterConfig.antialiased (opacity scaled so the dilation adds no energy)")
-    p.add_argument("--ablations", nargs="+", default=list(ABLATIONS), choices=list(ABLATIONS))
+    p.add_argument("--ablations", nargs="+", default=list(ABLATIONS), choices=list(VARIANTS),
+                   help="paper Table IV's variants (the default), or ours: antialiased")
     p.add_argument("--seed", type=int, default=0, help="expert demos, multi-view cameras and training")
     p.add_argument("--dense-arc-views", type=int, default=24,
                    help="train/slice: arc cameras of the dense set the nearest_two protocol renders (0: none)")

@@ -147,3 +147,19 @@ def test_time_budget_leaves_room_for_the_next_step_and_evaluation():
         TimeBudget(0)
     with pytest.raises(ValueError):
         StepBudget(0)
+
+
+def test_antialiased_variant_changes_only_the_training_raster():
+    """The "antialiased" variant is the paper's encoder trained through anti-aliased splats: its
+    encoder config is the base one, and its train config differs only in raster.antialiased
+    (the tile capacity and the dilation are kept)."""
+    from gsrl_jax.encoder.ablations import ABLATIONS, VARIANTS, ablation_configs
+
+    config = GaussianEncoderConfig(height=16, width=16, num_gaussians=64)
+    train = TrainConfig(raster=RasterConfig(capacity=333, eps2d=0.25))
+    cfg, tr = ablation_configs("antialiased", config, train)
+    assert cfg == config
+    assert tr.raster == dataclasses.replace(train.raster, antialiased=True) and not train.raster.antialiased
+    assert dataclasses.replace(tr, raster=train.raster) == train
+    assert "antialiased" in VARIANTS and "antialiased" not in ABLATIONS  # Table IV stays the paper's
+    SlicePlan(ablations=("prediction_depth", "antialiased"))  # a slice chain may train it

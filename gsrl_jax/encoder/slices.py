@@ -36,7 +36,7 @@ from typing import Callable
 import jax
 import numpy as np
 
-from gsrl_jax.encoder.ablations import ABLATIONS, ablation_configs
+from gsrl_jax.encoder.ablations import ABLATIONS, VARIANTS, ablation_configs
 from gsrl_jax.encoder.model import DEPTH_MODULES, GAUSSIAN_MODULES, EncoderParams, init_params, variables_shape
 from gsrl_jax.encoder.protocols import evaluate_protocol, nearest_two_items, runtime_pair_items, spread
 from gsrl_jax.encoder.train import StageStopped, train_stage1, train_stage2
@@ -66,9 +66,9 @@ class SlicePlan:
     def __post_init__(self):
         object.__setattr__(self, "ablations", tuple(self.ablations))
         object.__setattr__(self, "milestones", tuple(sorted(int(m) for m in self.milestones)))
-        unknown = [a for a in self.ablations if a not in ABLATIONS]
+        unknown = [a for a in self.ablations if a not in VARIANTS]
         if unknown or not self.ablations or len(set(self.ablations)) != len(self.ablations):
-            raise ValueError(f"ablations {self.ablations}: need distinct names from {sorted(ABLATIONS)}")
+            raise ValueError(f"ablations {self.ablations}: need distinct names from {sorted(VARIANTS)}")
         if any(m < 1 for m in self.milestones):
             raise ValueError(f"milestones {self.milestones}: stage-2 steps must be >= 1")
         for name in ("eval_items", "final_eval_items", "eval_batch"):
