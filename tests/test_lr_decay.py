@@ -14,6 +14,8 @@ from experiments import learner_configs
 from experiments.presets import CPU
 from gsrl_jax.rl import common
 
+from config_fields import nested_values
+
 
 def _cosine_rate(base: float, step: int, total: int) -> float:
     """The rate the decay should apply at update `step` (0-based), in float64."""
@@ -52,14 +54,7 @@ def test_adam_without_decay_is_constant_and_negative_steps_are_refused():
 
 def _decay_steps(config) -> list[int]:
     """Every lr_decay_steps in a (nested) learner config."""
-    found = []
-    for field in dataclasses.fields(config):
-        value = getattr(config, field.name)
-        if field.name == "lr_decay_steps":
-            found.append(value)
-        elif dataclasses.is_dataclass(value):
-            found += _decay_steps(value)
-    return found
+    return nested_values(config, lambda name, value: name == "lr_decay_steps")
 
 
 @pytest.mark.parametrize("algo", ["bcq", "iql", "iris"])

@@ -18,6 +18,8 @@ from experiments import learner_configs, learner_loop, pipeline, run_keys
 from gsrl_jax.data import encoded_dataset
 from experiments.presets import CPU
 
+from config_fields import nested_values
+
 from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, camera_keys  # noqa: E402
 from gsrl_jax.types import Gaussians  # noqa: E402
 
@@ -196,14 +198,7 @@ def _set_encoders(config) -> list:
     """Every observation encoder config in a (nested) learner config."""
     from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
 
-    found = []
-    for field in dataclasses.fields(config):
-        value = getattr(config, field.name)
-        if isinstance(value, ObsEncoderConfig):
-            found.append(value)
-        elif dataclasses.is_dataclass(value):
-            found += _set_encoders(value)
-    return found
+    return nested_values(config, lambda name, value: isinstance(value, ObsEncoderConfig))
 
 
 @pytest.mark.parametrize("algo", ["bcq", "iql", "iris"])
@@ -223,16 +218,7 @@ def test_presets_set_every_set_encoder_width_and_keypoints(algo):
 
 def _crop_sizes(config) -> list[int]:
     """Every observation encoder's crop_size in a (nested) learner config."""
-    from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
-
-    found = []
-    for field in dataclasses.fields(config):
-        value = getattr(config, field.name)
-        if isinstance(value, ObsEncoderConfig):
-            found.append(value.crop_size)
-        elif dataclasses.is_dataclass(value):
-            found += _crop_sizes(value)
-    return found
+    return [encoder.crop_size for encoder in _set_encoders(config)]
 
 
 def _apply_obs_encoder(spec: dict, config, train_modes=(False,)) -> None:
