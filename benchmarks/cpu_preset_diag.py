@@ -106,6 +106,9 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--filter", default="train")
     p.add_argument("--set", dest="sets", action="append", default=[])
+    p.add_argument("--egocentric", action="store_true",
+                   help="object runs: drop the hand's world position and the cube's, keep the cube's "
+                        "quaternion and its offset from the hand")
     p.add_argument("--probe", action="store_true", help="IRIS: offline checks of planner and actor")
     p.add_argument("--save-checkpoints", type=Path, default=None,
                    help="save the learner state here every --eval-every steps (policy_feature_probe.py --ckpt-dir)")
@@ -130,7 +133,15 @@ def main():
     filter_key = None if args.filter == "none" else args.filter
     sampler = OfflineSampler(args.dataset, keys, SamplerConfig(batch_size=args.batch, seq_length=seq,
                                                                seed=args.seed, filter_key=filter_key))
-    example = jax.tree.map(lambda x: x[0, 0] if seq > 1 else x[0], sampler.sample(2).obs)
+
+    def view(obs):
+        if not args.egocentric:
+            return obs
+        obs = {k: v for k, v in obs.items() if k != "robot0_eef_pos"}
+        obs["object"] = obs["object"][..., 3:10]
+        return obs
+
+    example = jax.tree.map(lambda x: x[0, 0] if seq > 1 else x[0], view(sampler.sample(2).obs))
     spec = {k: jax.ShapeDtypeStruct(v.shape, np.float32) for k, v in example.items()}
     key = jax.random.PRNGKey(args.seed)
     state = algo.init(key, spec, 7, config)
@@ -138,7 +149,7 @@ def main():
 
     def observe(env_state, k):
         del k
-        return {kk: env_state.obs[kk].astype(np.float32) for kk in keys}
+        return view({kk: env_state.obs[kk].astype(np.float32) for kk in keys})
 
     rollout = evaluate.make_rollout(env, observe, algo.policy_step, algo.initial_policy_state,
                                     evaluate.EvalConfig(num_rollouts=max(args.rollouts, 1), horizon=args.horizon))
@@ -147,8 +158,8 @@ def main():
     every = args.eval_every or args.steps
     for step in range(1, args.steps + 1):
         batch = sampler.sample()
-        batch = batch.replace(obs={k: np.asarray(v, np.float32) for k, v in batch.obs.items()},
-                              next_obs={k: np.asarray(v, np.float32) for k, v in batch.next_obs.items()})
+        batch = batch.replace(obs=view({k: np.asarray(v, np.float32) for k, v in batch.obs.items()}),
+                              next_obs=view({k: np.asarray(v, np.float32) for k, v in batch.next_obs.items()}))
         state, metrics = algo.update(state, batch)
         if step % 250 == 0:
             print(step, {k: round(float(v), 4) for k, v in metrics.items()}, f"{time.time() - t0:.0f}s", flush=True)

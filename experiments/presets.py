@@ -52,6 +52,9 @@ class Preset:
     # "bfloat16": the set encoder's activations in bfloat16 over float32 parameters
     # (ObsEncoderConfig.set_compute_dtype); "float32" everywhere else
     set_compute_dtype: str
+    # Where the set encoder places each point or Gaussian (ObsEncoderConfig.set_frame):
+    # "world_and_hands", or "hands" alone, the hands' world positions then left out as well
+    set_frame: str
     num_points: int  # point-cloud modality size (same as the Gaussians)
     voxel_resolution: int  # voxel modality grid side (paper Sec. V-A: 64)
     # learner (robomimic image protocol: 600 epochs x 500 steps, batch 100; voxels 32)
@@ -116,6 +119,7 @@ GPU = Preset(
     set_keypoints=32,  # robomimic's image keypoints (SpatialSoftmax num_kp)
     set_width=0,  # ObsEncoderConfig's 128 (the paper gives no SetTransformer width)
     set_compute_dtype="float32",  # the paper's (PyTorch's default) precision
+    set_frame="world_and_hands",  # ObsEncoderConfig's
     num_points=8192,
     voxel_resolution=64,  # paper Sec. V-A: 64^3
     learner_steps=300_000,  # robomimic: 600 epochs x 500 gradient steps
@@ -172,6 +176,7 @@ CPU = Preset(
     set_keypoints=0,
     set_width=0,  # ObsEncoderConfig.small()'s 16
     set_compute_dtype="float32",  # this CPU has no bfloat16 arithmetic
+    set_frame="world_and_hands",
     num_points=512,
     # 64^3 made IRIS take 43 s per step on 2 cores (its actor, planner and value nets each
     # encode batch x sequence grids), 11 h for the preset's 1000 steps; 16^3 has 64x fewer
@@ -273,12 +278,12 @@ def preset_from_record(fields: dict) -> Preset:
     `iris_subgoal` planned all of IRIS's features, and those before `encoder_gaussians` encoded
     the policy's count, and those before `aux_object_weight` / `scene_shift` had no auxiliary
     object loss / scene translation, and those before `demo_perturbation` had unperturbed demos, and those before `learner_lr_decay`
-    kept their rates constant.
+    kept their rates constant, and those before `set_frame` saw world positions as well.
     Unknown or missing fields raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
                      "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0),
-                     "aux_object_weight": 0.0, "scene_shift": 0.0,
+                     "aux_object_weight": 0.0, "scene_shift": 0.0, "set_frame": "world_and_hands",
                      "demo_perturbation": 0.0, "learner_lr_decay": False, **fields})
 
 

@@ -122,4 +122,7 @@ def summarize(rollouts: Rollouts) -> dict:
         "num_rollouts": int(success.size),
         "mean_episode_length": float(np.asarray(rollouts.episode_length).mean()),
         "num_unstable": int(np.asarray(rollouts.unstable).sum()),
+        # per rollout, so that success within any shorter horizon can be read off afterwards
+        "episode_lengths": np.asarray(rollouts.episode_length).astype(int).tolist(),
+        "successes": success.astype(int).tolist(),
     }

@@ -45,9 +45,9 @@ def test_an_update_encodes_every_observation_once(monkeypatch):
     calls = []
     real = obs_encoder.set_inputs
 
-    def counting(x, obs, keys):
+    def counting(x, obs, keys, *rest):
         calls.append(x.shape)
-        return real(x, obs, keys)
+        return real(x, obs, keys, *rest)
 
     monkeypatch.setattr(obs_encoder, "set_inputs", counting)
     state = iris.init(jax.random.PRNGKey(0), SPEC, 3, config())

@@ -51,6 +51,13 @@ class ObsEncoderConfig:
     set_keypoints: int = 32
     # "bfloat16": the set encoder's activations in bfloat16 (SetTransformer.compute_dtype)
     set_compute_dtype: str = "float32"
+    # Where a set modality's observation places things. "world_and_hands" (ours, see set_inputs):
+    # each element's world position and its offset from each hand, beside the hands' world
+    # positions. "hands": offsets from the hands only, and the features leave out the hands'
+    # world positions, so the policy is unchanged when the whole scene and the robot move
+    # together, and a behaviour seen at one cube placement applies wherever the same offset from
+    # the hand recurs.
+    set_frame: str = "world_and_hands"
     # voxels
     voxel_widths: Sequence[int] = (32, 64, 128, 256)
     voxel_blocks: Sequence[int] = (1, 1, 1, 1)
@@ -61,6 +68,18 @@ class ObsEncoderConfig:
             self, feature_dim=16, num_kp=8, resnet_widths=(8, 8, 16, 16), resnet_blocks=(1, 1, 1, 1),
             set_dim=16, set_heads=2, set_inducing=4, set_blocks=1, set_keypoints=8, voxel_widths=(4, 8, 8, 16),
         )
+
+
+SET_FRAMES = ("world_and_hands", "hands")
+
+
+def feature_proprio_keys(modality: str, proprio_keys: Sequence[str], config: ObsEncoderConfig) -> tuple[str, ...]:
+    """The proprio keys an ObsEncoder puts, in this order, before its modality features."""
+    if config.set_frame not in SET_FRAMES:
+        raise ValueError(f"ObsEncoderConfig.set_frame must be one of {SET_FRAMES}, got {config.set_frame!r}")
+    if modality in SET_FEATURES and config.set_frame == "hands":
+        return tuple(k for k in proprio_keys if not k.endswith("eef_pos"))
+    return tuple(proprio_keys)
 
 
 def parse_obs_spec(obs_spec: Mapping[str, jax.ShapeDtypeStruct]) -> tuple[str, tuple[str, ...]]:
@@ -127,14 +146,16 @@ class ObsEncoder(nn.Module):
         elif self.modality in SET_FEATURES:
             # Gaussians with zero opacity are empty slots (a set padded to its static size)
             mask = x[..., -1] > 0.0 if self.modality == "gaussians" else None
+            world = c.set_frame == "world_and_hands"
             x = SetTransformer(c.feature_dim, c.set_dim, c.set_heads, c.set_inducing, c.set_blocks,
                                num_keypoints=c.set_keypoints, compute_dtype=c.set_compute_dtype,
-                               position_features=num_position_columns(self.proprio_keys),
-                               name=self.modality)(set_inputs(x, obs, self.proprio_keys), mask)
+                               position_features=num_position_columns(self.proprio_keys, world),
+                               name=self.modality)(set_inputs(x, obs, self.proprio_keys, world), mask)
         elif self.modality == "voxels":
             x = VoxelResNet(c.feature_dim, c.voxel_widths, c.voxel_blocks, name="voxels")(x)
         else:
             x = x.astype(jnp.float32)
         x = x.reshape(batch_shape + x.shape[1:])
-        parts = [obs[k].astype(jnp.float32) for k in self.proprio_keys] + [x]
+        keys = feature_proprio_keys(self.modality, self.proprio_keys, c)
+        parts = [obs[k].astype(jnp.float32) for k in keys] + [x]
         return jnp.concatenate(parts, axis=-1)

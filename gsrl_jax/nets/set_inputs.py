@@ -7,6 +7,9 @@ updates to grow weights large enough to resolve centimetres. So each element's p
 also given relative to every arm's end effector, all positions are divided by
 `POSITION_SCALE`, and Gaussian scales (millimetres to metres) enter as their logarithm.
 Rotation, colour and opacity are already O(1) and pass through.
+
+`world=False` leaves the world coordinates out, so that the set encoder sees the scene only from
+the hands (see ObsEncoderConfig.set_frame).
 """
 
 from __future__ import annotations
@@ -20,16 +23,18 @@ POSITION_SCALE = 0.1  # metres: the reach of one subgoal (a hand moves ~6 cm in 
 GAUSSIAN_SCALE_SLICE = slice(7, 10)  # Gaussians.features(): means 3, quats 4, scales 3, colours 3, opacity 1
 
 
-def num_position_columns(proprio_keys: Sequence[str]) -> int:
-    """How many leading columns of `set_inputs`' output are coordinates: xyz in the world and in
-    each hand's frame."""
-    return 3 * (1 + sum(key.endswith("eef_pos") for key in proprio_keys))
+def num_position_columns(proprio_keys: Sequence[str], world: bool = True) -> int:
+    """How many leading columns of `set_inputs`' output are coordinates: xyz in the world (unless
+    `world` is False) and in each hand's frame."""
+    return 3 * (int(world) + sum(key.endswith("eef_pos") for key in proprio_keys))
 
 
-def set_inputs(x: jax.Array, obs: Mapping[str, jax.Array], proprio_keys: Sequence[str]) -> jax.Array:
-    """(B, N, F) elements, B the observations' flattened batch dims -> (B, N, F + 3 * arms)."""
+def set_inputs(x: jax.Array, obs: Mapping[str, jax.Array], proprio_keys: Sequence[str],
+               world: bool = True) -> jax.Array:
+    """(B, N, F) elements, B the observations' flattened batch dims -> (B, N, F - 3 + 3 * (world +
+    arms))."""
     xyz = x[..., :3]
-    parts = [xyz / POSITION_SCALE]
+    parts = [xyz / POSITION_SCALE] if world else []
     for key in proprio_keys:
         if key.endswith("eef_pos"):
             eef = obs[key].astype(x.dtype).reshape((-1, 1, 3))

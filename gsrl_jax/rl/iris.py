@@ -37,7 +37,7 @@ from flax import struct
 from flax.training.train_state import TrainState
 
 from gsrl_jax.nets.mlp import MLP
-from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
+from gsrl_jax.nets.obs_encoder import ObsEncoderConfig, feature_proprio_keys
 from gsrl_jax.rl import bcq, common
 from gsrl_jax.rl import moments as moments_lib
 from gsrl_jax.rl import object_targets
@@ -169,11 +169,12 @@ def _nets(c: Config, obs_info: common.ObsInfo, action_dim: int, subgoal_dim: int
 
 def subgoal_dim(config: Config, obs_info: common.ObsInfo, feature_dim: int) -> int:
     """How many leading dims of z(s) a subgoal keeps: all, or the proprio keys' (which the
-    observation encoder puts first, in `obs_info.proprio_keys` order)."""
+    observation encoder puts first, `feature_proprio_keys`)."""
     if config.subgoal == "features":
         return feature_dim
     shapes = {k: shape for k, shape, _ in obs_info.shapes}
-    return sum(math.prod(shapes[k]) for k in obs_info.proprio_keys)
+    keys = feature_proprio_keys(obs_info.modality, obs_info.proprio_keys, config.encoder)
+    return sum(math.prod(shapes[k]) for k in keys)
 
 
 def subgoal_of(state: "State", feats: jax.Array) -> jax.Array:
