@@ -144,10 +144,11 @@ GPU = Preset(
 
 CPU = Preset(
     name="cpu",
-    # 40 demos raise IRIS on the true Lift state from 17/24 (10 demos, 1000 steps) to 21-23/24,
-    # but not IRIS on Gaussians (seeds 0 and 1: 6/24 at best, against 10-demo seeds at 7-14/24
-    # at their best), and they cost the expert rollouts and the dataset encoding about
-    # 4x (BENCHMARKS, "More demos"): the 20-minute budget keeps 10.
+    # IRIS on the true Lift state scores 53% over seeds 0-2 with 10 demos and 86% with 40 (step
+    # 750), but on Gaussians 40 demos did not beat 10: 6/24 at best over 1500 steps, and 9-11/24
+    # after 2700 steps at 320 compact slots (seeds 0 and 1), against 11-12/24 here. They cost the
+    # expert rollouts and the dataset encoding about 4x (BENCHMARKS, "More demos" and "The
+    # true-state ceiling over three seeds"): the 20-minute budget keeps 10.
     num_demos=10,
     demo_batch_size=12,  # the experts succeed >= 95%: one batch usually suffices
     demo_horizon=120,  # the evaluation horizon below
