@@ -117,12 +117,13 @@ def make_rollout(
 def summarize(rollouts: Rollouts) -> dict:
     """JSON-ready numbers of one evaluation."""
     success = np.asarray(rollouts.success)
+    lengths = np.asarray(rollouts.episode_length)
     return {
         "success_rate": float(success.mean()),
         "num_rollouts": int(success.size),
-        "mean_episode_length": float(np.asarray(rollouts.episode_length).mean()),
+        "mean_episode_length": float(lengths.mean()),
         "num_unstable": int(np.asarray(rollouts.unstable).sum()),
         # per rollout, so that success within any shorter horizon can be read off afterwards
-        "episode_lengths": np.asarray(rollouts.episode_length).astype(int).tolist(),
+        "episode_lengths": lengths.astype(int).tolist(),
         "successes": success.astype(int).tolist(),
     }

@@ -13,7 +13,7 @@ from experiments import learner_configs
 from experiments.presets import CPU
 from gsrl_jax.nets.obs_encoder import ObsEncoder, ObsEncoderConfig, feature_proprio_keys
 from gsrl_jax.rl import common, iris
-from tests.config_fields import nested_values
+from config_fields import nested_values
 
 KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 
