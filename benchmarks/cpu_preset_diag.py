@@ -91,6 +91,19 @@ def probe(state, sampler, algo, key):
     print("PROBE", json.dumps(out), flush=True)
 
 
+def misplace_cube(obj, bias_m: float, beyond_m: float = 0.0):
+    """Lift's object state (cube_pos 3, cube_quat 4, gripper_to_cube 3) with the cube moved
+    `bias_m` horizontally, in both positions, in a direction hashed from its true x, y; only
+    while the hand is farther than `beyond_m` from the cube."""
+    import jax.numpy as jnp
+
+    x, y = obj[0], obj[1]
+    angle = 2 * jnp.pi * jnp.mod(jnp.sin(x * 1271.0 + y * 3117.0) * 43758.5453, 1.0)
+    far = jnp.linalg.norm(obj[7:10]) > beyond_m
+    shift = jnp.where(far, bias_m, 0.0) * jnp.array([jnp.cos(angle), jnp.sin(angle), 0.0])
+    return obj.at[0:3].add(shift).at[7:10].add(shift)
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--dataset", type=Path, required=True)
@@ -109,6 +122,12 @@ def main():
     p.add_argument("--egocentric", action="store_true",
                    help="object runs: drop the hand's world position and the cube's, keep the cube's "
                         "quaternion and its offset from the hand")
+    p.add_argument("--cube-bias-cm", type=float, action="append", default=[],
+                   help="object runs: also score each evaluation with the observed cube misplaced by this "
+                        "many cm, horizontally, in a direction hashed from where the cube lies (so fixed "
+                        "while it rests, as a perception error per placement is); repeatable")
+    p.add_argument("--cube-bias-beyond-cm", type=float, default=0.0,
+                   help="misplace the cube only while the hand is farther than this from it (0: always)")
     p.add_argument("--probe", action="store_true", help="IRIS: offline checks of planner and actor")
     p.add_argument("--save-checkpoints", type=Path, default=None,
                    help="save the learner state here every --eval-every steps (policy_feature_probe.py --ckpt-dir)")
@@ -147,12 +166,19 @@ def main():
     state = algo.init(key, spec, 7, config)
     env = make_env("lift", EnvConfig(horizon=args.horizon))
 
-    def observe(env_state, k):
-        del k
-        return view({kk: env_state.obs[kk].astype(np.float32) for kk in keys})
+    def observer(bias_m: float):
+        def observe(env_state, k):
+            del k
+            obs = {kk: env_state.obs[kk].astype(np.float32) for kk in keys}
+            if bias_m:
+                obs["object"] = misplace_cube(obs["object"], bias_m, args.cube_bias_beyond_cm / 100)
+            return view(obs)
+        return observe
 
-    rollout = evaluate.make_rollout(env, observe, algo.policy_step, algo.initial_policy_state,
-                                    evaluate.EvalConfig(num_rollouts=max(args.rollouts, 1), horizon=args.horizon))
+    eval_config = evaluate.EvalConfig(num_rollouts=max(args.rollouts, 1), horizon=args.horizon)
+    rollout = evaluate.make_rollout(env, observer(0.0), algo.policy_step, algo.initial_policy_state, eval_config)
+    biased = {b: evaluate.make_rollout(env, observer(b / 100), algo.policy_step, algo.initial_policy_state,
+                                       eval_config) for b in args.cube_bias_cm}
     t0 = time.time()
     log = []
     every = args.eval_every or args.steps
@@ -173,6 +199,9 @@ def main():
             t1 = time.time()
             res = evaluate.summarize(rollout(state, jax.random.fold_in(key, step)))
             res.update(step=step, eval_s=time.time() - t1)
+            for b, biased_rollout in biased.items():  # the same keys, so the same initial states
+                out = evaluate.summarize(biased_rollout(state, jax.random.fold_in(key, step)))
+                res[f"cube_bias_{b:g}cm"] = {"success_rate": out["success_rate"], "successes": out["successes"]}
             log.append(res)
             print("EVAL", json.dumps(res), flush=True)
     print("RESULT", json.dumps({"args": vars(args) | {"dataset": str(args.dataset)}, "evals": log,

@@ -61,6 +61,7 @@ def learner_config(algo: str, preset: Preset):
         config = _raise_learning_rates(config, preset.learner_lr_floor)
     from_preset = {"policy_average_decay": preset.policy_average_decay,
                    "aux_object_weight": preset.aux_object_weight,
+                   "freeze_encoder": preset.freeze_pretrained_encoder,
                    "lr_decay_steps": preset.learner_steps if preset.learner_lr_decay else 0}
     config = _rewrite_fields(config, lambda name, value: from_preset.get(name, value))
     if algo == "iris":

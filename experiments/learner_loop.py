@@ -164,6 +164,10 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         timer.previous = record.get("timings_s", {})
         print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
     records = {s: r for s, r in records.items() if s <= start}
+    pretraining = None
+    if resume is None and preset.object_pretrain_steps > 0:
+        state, pretraining = _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler_config,
+                                       seq_len, preset, obs_spec, jax.random.fold_in(init_key, 1), timer)
 
     observer = make_observer(env, cams, size, size, depth=bool(set(modalities.required_obs_keys(mod_config))
                                                                 & {camera_keys(c)["depth"] for c in cams}))
@@ -250,7 +254,29 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
 
     video = str(video_path) if video_envs and video_path.exists() else None
     return evaluations, {"obs_spec": {k: list(v.shape) for k, v in obs_spec.items()}, "batch_size": batch_size,
-                         "seq_length": seq_len, "learner_config": repr(config), "video": video}
+                         "seq_length": seq_len, "learner_config": repr(config), "video": video,
+                         **({"object_pretraining": pretraining} if pretraining else {})}
+
+
+def _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler_config, seq_len, preset,
+              obs_spec, key, timer):
+    """The learner's state with its observation encoder pretrained on the object state."""
+    from experiments.object_pretraining_stage import pretrain_encoder
+
+    if not hasattr(algo, "load_encoder"):
+        raise ValueError(f"object_pretrain_steps > 0: the learner {algo.__name__} cannot start from a "
+                         "pretrained encoder (IRIS can)")
+    keys = tuple(train_keys)
+    transform = train_transform
+    if object_targets.DATASET_KEY not in keys:
+        keys += (object_targets.DATASET_KEY,)
+    if not getattr(config, "aux_object_weight", 0.0) > 0:  # the target is not yet passed on
+        transform = with_object_target(train_transform)
+    with timer.stage("object_pretrain"):
+        params, record = pretrain_encoder(
+            dataset, keys, sampler_config, make_batch_transform(transform, False),  # object positions do not shift
+            obs_spec, config.encoder, config.actor_lr, preset.object_pretrain_steps, key)
+    return algo.load_encoder(state, params), record
 
 
 def progress_records(progress: dict) -> dict[int, dict]:

@@ -86,6 +86,13 @@ class Preset:
     # observation encoder's features (rl.object_targets: a training target only, never an input
     # to the policy); 0: the paper's learners. BCQ and IQL have no such loss and ignore it.
     aux_object_weight: float
+    # Steps of training the learner's observation encoder, before the learner starts, to read the
+    # dataset's object state (rl.object_pretraining: a training label only, never an input to the
+    # policy); 0: the paper's learners, whose encoder starts at random. IRIS only.
+    object_pretrain_steps: int
+    # The learner keeps that pretrained encoder as it is (iris.Config.freeze_encoder), which also
+    # spares every update the gradient through the set encoder; False: its losses go on training it.
+    freeze_pretrained_encoder: bool
     # Training batches of point and Gaussian sets are translated by a random horizontal offset of
     # up to this many metres per sample, the hands with them (gsrl_jax.data.scene_shift: the sets'
     # analogue of robomimic's random crops); 0: none, as in the paper.
@@ -135,6 +142,8 @@ GPU = Preset(
     iris_subgoal="features",  # iris.Config's
     policy_average_decay=0.0,  # robomimic rolls out the last parameters
     aux_object_weight=0.0,  # the paper's learners
+    object_pretrain_steps=0,  # the paper's learners
+    freeze_pretrained_encoder=False,
     scene_shift=0.0,  # the paper's training batches
     num_rollouts=50,  # robomimic
     horizon=None,
@@ -205,6 +214,8 @@ CPU = Preset(
     # compact slots, and 7/24 then 6/24 on seed 0 with this preset's 10 (BENCHMARKS, "An auxiliary
     # object loss"): no gain, so the paper's learners.
     aux_object_weight=0.0,
+    object_pretrain_steps=0,
+    freeze_pretrained_encoder=False,
     scene_shift=0.0,  # measured on seed 0 only (BENCHMARKS, "Random scene translation")
     num_rollouts=24,  # 12 could not tell 1/12 from 3/12 across seeds; 24 in one batched unroll
     horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
@@ -279,13 +290,15 @@ def preset_from_record(fields: dict) -> Preset:
     `iris_subgoal` planned all of IRIS's features, and those before `encoder_gaussians` encoded
     the policy's count, and those before `aux_object_weight` / `scene_shift` had no auxiliary
     object loss / scene translation, and those before `demo_perturbation` had unperturbed demos, and those before `learner_lr_decay`
-    kept their rates constant, and those before `set_frame` saw world positions as well.
+    kept their rates constant, and those before `set_frame` saw world positions as well, and those
+    before `object_pretrain_steps` started their encoders at random.
     Unknown or missing fields raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
                      "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0),
                      "aux_object_weight": 0.0, "scene_shift": 0.0, "set_frame": "world_and_hands",
-                     "demo_perturbation": 0.0, "learner_lr_decay": False, **fields})
+                     "demo_perturbation": 0.0, "learner_lr_decay": False, "object_pretrain_steps": 0,
+                     "freeze_pretrained_encoder": False, **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:
@@ -358,6 +371,9 @@ def check(preset: Preset) -> None:
     if 0 < preset.encoder_gaussians < preset.num_gaussians:
         raise ValueError(f"encoder_gaussians={preset.encoder_gaussians} < num_gaussians={preset.num_gaussians}: "
                          f"the policy cannot read more Gaussians than the encoder makes")
+    if preset.freeze_pretrained_encoder and preset.object_pretrain_steps == 0:
+        raise ValueError("freeze_pretrained_encoder=True needs object_pretrain_steps >= 1: a frozen "
+                         "encoder that was never trained gives the learner random features")
     if preset.video_envs > preset.num_rollouts:
         raise ValueError(f"video_envs={preset.video_envs}: must be <= num_rollouts={preset.num_rollouts}")
     if preset.encoder_image_size % 16:

@@ -98,6 +98,10 @@ class Config:
     # (object_targets; training only, the policy acts on its camera modality alone). 0: the
     # paper's IRIS. Batches must then carry object_targets.OBJECT_TARGET.
     aux_object_weight: float = 0.0
+    # The observation encoder keeps the parameters it starts from (`load_encoder`, e.g. those of
+    # object_pretraining): no loss trains it, and an update computes no gradient through it.
+    # False: the paper's IRIS, whose losses train the encoder.
+    freeze_encoder: bool = False
 
     def small(self) -> "Config":
         """Narrow networks for CPU runs and tests: the small observation encoder (here and in the
@@ -223,6 +227,21 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
     )
 
 
+def load_encoder(state: State, encoder_params) -> State:
+    """`state` with its observation encoder's parameters replaced (same structure), e.g. by an
+    encoder pretrained on the objects' state (object_pretraining). The feature moments restart,
+    since they describe the old encoder's features."""
+    old = state.actor.params["encoder"]
+    if jax.tree.structure(old) != jax.tree.structure(encoder_params) or any(
+            a.shape != b.shape for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(encoder_params))):
+        raise ValueError("load_encoder: the parameters do not fit IRIS's observation encoder "
+                         "(a different ObsEncoderConfig or observation spec?)")
+    actor = state.actor.replace(params={**state.actor.params, "encoder": encoder_params})
+    if actor.averaged_params is not None:
+        actor = actor.replace(averaged_params={**actor.averaged_params, "encoder": encoder_params})
+    return state.replace(actor=actor, moments=moments_lib.init(state.feature_dim))
+
+
 def _at(tree, t):
     return jax.tree.map(lambda x: x[:, t], tree)
 
@@ -253,6 +272,8 @@ def update_step(state: State, batch: Batch):
     # reach the encoder.
     def losses(params, planner_params):
         raw = common.encode(encoder, params["encoder"], every_obs, True, k_actor, None)  # (B, T + 2, F)
+        if c.freeze_encoder:
+            raw = jax.lax.stop_gradient(raw)
         feats = _standardize(state, raw)
         z_goal = jax.lax.stop_gradient(subgoal_of(state, feats[:, seq + 1]))
         goal = jnp.broadcast_to(z_goal[:, None, :], (feats.shape[0], seq, gdim))

@@ -1,0 +1,52 @@
+"""The stage before the learner, where `Preset.object_pretrain_steps` > 0: the learner's
+observation encoder learns to read the dataset's object state (gsrl_jax.rl.object_pretraining),
+and the learner starts from it."""
+
+from __future__ import annotations
+
+import time
+
+import jax
+
+from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
+from gsrl_jax.rl import object_pretraining, object_targets
+
+# The pretraining draws from its own sampler, so the learner's batches after it are the batches
+# a run without pretraining draws.
+SAMPLER_SEED_OFFSET = 7919
+
+
+def pretrain_encoder(dataset, keys: tuple[str, ...], sampler_config: SamplerConfig, batch_transform,
+                     obs_spec, encoder_config, learning_rate: float, steps: int, key: jax.Array,
+                     log_every: int = 50):
+    """-> (the encoder's parameters, a record of the stage). Each step reads as many
+    observations as a learner's batch of `sampler_config` holds (batch x sequence), but drawn
+    one by one, so that a batch holds that many independent states rather than a few runs of
+    consecutive ones. `batch_transform` maps a raw batch of single steps to observations
+    carrying object_targets.OBJECT_TARGET; `keys` must include the dataset's object key."""
+    if object_targets.DATASET_KEY not in keys:
+        raise ValueError(f"object pretraining reads obs/{object_targets.DATASET_KEY}; the sampler's keys are {keys}")
+    config = SamplerConfig(batch_size=sampler_config.batch_size * sampler_config.seq_length, seq_length=1,
+                           seed=sampler_config.seed + SAMPLER_SEED_OFFSET)
+    sampler = OfflineSampler(dataset, keys, config)
+    prepare = jax.jit(batch_transform)
+    k_init, k_data = jax.random.split(key)
+    target_dim = obs_spec_target_dim(obs_spec, sampler, prepare, k_data)
+    state = object_pretraining.init(k_init, obs_spec, encoder_config, target_dim, learning_rate)
+    curve, t0 = [], time.time()
+    for step in range(1, steps + 1):
+        k_batch, k_step = jax.random.split(jax.random.fold_in(k_data, step))
+        obs, targets = object_targets.split(prepare(sampler.sample(), k_batch).obs)
+        state, metrics = object_pretraining.update(state, obs, targets[object_targets.OBJECT_TARGET], k_step)
+        if step % log_every == 0 or step == steps:
+            curve.append({"step": step, "loss": float(metrics["loss"])})
+            print(f"[run] object pretraining step {step}/{steps}: loss {curve[-1]['loss']:.4f}", flush=True)
+    record = {"steps": steps, "curve": curve, "seconds": time.time() - t0, "target_dim": target_dim}
+    return object_pretraining.encoder_params(state), record
+
+
+def obs_spec_target_dim(obs_spec, sampler, prepare, key) -> int:
+    """The object target's size: from the spec where it holds the target, else from one batch."""
+    if object_targets.OBJECT_TARGET in obs_spec:
+        return int(obs_spec[object_targets.OBJECT_TARGET].shape[-1])
+    return int(prepare(sampler.sample(2), key).obs[object_targets.OBJECT_TARGET].shape[-1])
