@@ -10,7 +10,13 @@ and reports how far the read-out cube (its offset from the hand, and its world p
 from the true one. A policy whose features place the cube well on the demos and badly in its
 rollouts has learned the demos' placements, not the cube.
 
-    python benchmarks/rollout_object_readout.py RUN_DIR [--out FILE]
+With `--fit-linear` the head is instead a least-squares fit (ridge, on standardized features)
+of the object state on IRIS's features over every step of the encoded dataset, so any IRIS run
+can be read: one without the auxiliary loss, or one whose encoder was pretrained on the object
+state and then frozen (Preset.object_pretrain_steps), whose features a linear head reads by
+construction.
+
+    python benchmarks/rollout_object_readout.py RUN_DIR [--fit-linear] [--out FILE]
 """
 
 from __future__ import annotations
@@ -35,6 +41,35 @@ CUBE_POS, CUBE_FROM_HAND = slice(0, 3), slice(7, 10)
 PROPRIO = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 
 
+def dataset_steps(run_dir: Path):
+    """Every step of the run's encoded dataset: (policy observations, the object state)."""
+    obs, objects = {k: [] for k in PROPRIO + ("gaussians",)}, []
+    with h5py.File(run_dir / "encoded_dataset.hdf5", "r") as f:
+        for name in f["data"]:
+            g = f[f"data/{name}/obs"]
+            for k in obs:
+                obs[k].append(g[k][:])
+            objects.append(g["object"][:])
+    return {k: np.concatenate(v) for k, v in obs.items()}, np.concatenate(objects)
+
+
+RIDGE = 1e-3  # on standardized features: keeps near-constant features from blowing the fit up
+
+
+def fit_linear_readout(run_dir: Path, state, chunk: int = 256):
+    """readout(state, obs) -> object state, a ridge fit of the object state on IRIS's features
+    of `state` over the run's encoded dataset."""
+    from gsrl_jax.rl import iris
+
+    obs, objects = dataset_steps(run_dir)
+    feats = np.concatenate([np.asarray(iris.features(state, {k: jnp.asarray(v[i:i + chunk]) for k, v in obs.items()}))
+                            for i in range(0, len(objects), chunk)]).astype(np.float64)
+    x = np.concatenate([feats, np.ones((len(feats), 1))], axis=1)
+    weights = np.linalg.solve(x.T @ x + RIDGE * len(x) * np.eye(x.shape[1]), x.T @ objects.astype(np.float64))
+    w, b = jnp.asarray(weights[:-1], jnp.float32), jnp.asarray(weights[-1], jnp.float32)
+    return lambda state, obs: iris.features(state, obs) @ w + b
+
+
 def make_readout():
     from gsrl_jax.rl import iris, moments, object_targets
 
@@ -56,12 +91,20 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("--checkpoint", default="final")
+    ap.add_argument("--fit-linear", action="store_true",
+                    help="read with a least-squares head fit on the dataset, not the run's auxiliary head")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    readout = make_readout()
-    hand_reader = lambda state, obs: jnp.concatenate([readout(state, obs), obs["robot0_eef_pos"]], -1)  # noqa: E731
+    readouts = []  # the readout made from the restored state, for the dataset's steps below
+
+    def reader_for(state):
+        readout = fit_linear_readout(args.run_dir, state) if args.fit_linear else make_readout()
+        readouts.append(readout)
+        return lambda state, obs: jnp.concatenate([readout(state, obs), obs["robot0_eef_pos"]], -1)
+
     results, step, p, cube0, cube, eef, grip, success, seconds, pred = paths(args.run_dir, args.checkpoint,
-                                                                          hand_reader)
+                                                                          readout_for=reader_for)
+    readout = readouts[0]
     # the readout sees the observation before each step; the recorded cube is after it
     cube_before = np.concatenate([cube0[:, None], cube[:, :-1]], axis=1)
     hand_before = pred[..., -3:]
@@ -71,16 +114,13 @@ def main():
     near = np.linalg.norm(cube_before - hand_before, axis=-1) < 0.05
     ok = success.any(axis=1)
 
-    with h5py.File(args.run_dir / "encoded_dataset.hdf5", "r") as f:
-        data_err = []
-        for name in f["data"]:
-            g = f[f"data/{name}/obs"]
-            obs = {k: jnp.asarray(g[k][:]) for k in PROPRIO + ("gaussians",)}
-            got = np.asarray(readout(p.state, obs))
-            data_err.append(np.linalg.norm(got[:, CUBE_FROM_HAND] - g["object"][:, CUBE_FROM_HAND], axis=-1))
-    data_err = np.concatenate(data_err)
+    obs, objects = dataset_steps(args.run_dir)
+    got = np.concatenate([np.asarray(readout(p.state, {k: jnp.asarray(v[i:i + 256]) for k, v in obs.items()}))
+                          for i in range(0, len(objects), 256)])
+    data_err = np.linalg.norm(got[:, CUBE_FROM_HAND] - objects[:, CUBE_FROM_HAND], axis=-1)
 
     report = {
+        "head": "least-squares fit on the dataset" if args.fit_linear else "the run's auxiliary head",
         "success": int(ok.sum()), "rollouts": int(p.n), "step": step,
         "cube_from_hand_error_cm": {
             "dataset_steps": median_cm(data_err),

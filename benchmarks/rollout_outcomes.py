@@ -54,11 +54,11 @@ def classify(dist: np.ndarray, opening: np.ndarray, rise: np.ndarray, success: n
     return out
 
 
-def paths(run_dir: Path, checkpoint: str, readout=None):
+def paths(run_dir: Path, checkpoint: str, readout=None, readout_for=None):
     """The run's final-policy rollouts: (results, step, prepared run, cube at reset, then per
     rollout and step the cube, hand, gripper and success, seconds). `readout(state, obs)`, where
     given, is also recorded at every step (from the batched policy observation), and returned
-    after the seconds."""
+    after the seconds; `readout_for(state)` makes that readout from the restored learner state."""
     from gsrl_jax import robosuite_eval as rse
     from gsrl_jax.rl.registry import learner
 
@@ -68,6 +68,8 @@ def paths(run_dir: Path, checkpoint: str, readout=None):
     ckpt_dir = run_dir / "learner" / "ckpt"
     step = eval_robosuite.choose_step(results, eval_robosuite.checkpoint_steps(ckpt_dir), checkpoint, ckpt_dir)
     p = eval_robosuite.prepare(run_dir, results, step, workers=0)
+    if readout_for is not None:
+        readout = readout_for(p.state)
     env = p.env
     algo = learner(p.algo)
     observe = rse.make_mjx_observe(env, p.spec.modality, rse.policy_transform(

@@ -167,7 +167,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     pretraining = None
     if resume is None and preset.object_pretrain_steps > 0:
         state, pretraining = _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler_config,
-                                       seq_len, preset, obs_spec, jax.random.fold_in(init_key, 1), timer)
+                                       seq_len, preset, obs_spec, jax.random.fold_in(init_key, 1), timer, args.task)
 
     observer = make_observer(env, cams, size, size, depth=bool(set(modalities.required_obs_keys(mod_config))
                                                                 & {camera_keys(c)["depth"] for c in cams}))
@@ -259,9 +259,10 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
 
 
 def _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler_config, seq_len, preset,
-              obs_spec, key, timer):
+              obs_spec, key, timer, task: str):
     """The learner's state with its observation encoder pretrained on the object state."""
     from experiments.object_pretraining_stage import pretrain_encoder
+    from gsrl_jax.data.object_shift import layout_for
 
     if not hasattr(algo, "load_encoder"):
         raise ValueError(f"object_pretrain_steps > 0: the learner {algo.__name__} cannot start from a "
@@ -275,7 +276,9 @@ def _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler
     with timer.stage("object_pretrain"):
         params, record = pretrain_encoder(
             dataset, keys, sampler_config, make_batch_transform(transform, False),  # object positions do not shift
-            obs_spec, config.encoder, config.actor_lr, preset.object_pretrain_steps, key)
+            obs_spec, config.encoder, config.actor_lr, preset.object_pretrain_steps, key,
+            set_key=state.obs_info.modality if state.obs_info.modality in ("points", "gaussians") else None,
+            shift=(layout_for(task), preset.object_pretrain_shift) if preset.object_pretrain_shift > 0 else None)
     return algo.load_encoder(state, params), record
 
 

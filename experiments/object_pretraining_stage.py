@@ -8,6 +8,7 @@ import time
 
 import jax
 
+from gsrl_jax.data.object_shift import ObjectLayout, shift_object
 from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
 from gsrl_jax.rl import object_pretraining, object_targets
 
@@ -18,18 +19,35 @@ SAMPLER_SEED_OFFSET = 7919
 
 def pretrain_encoder(dataset, keys: tuple[str, ...], sampler_config: SamplerConfig, batch_transform,
                      obs_spec, encoder_config, learning_rate: float, steps: int, key: jax.Array,
+                     set_key: str | None = None, shift: tuple[ObjectLayout, float] | None = None,
                      log_every: int = 50):
     """-> (the encoder's parameters, a record of the stage). Each step reads as many
     observations as a learner's batch of `sampler_config` holds (batch x sequence), but drawn
     one by one, so that a batch holds that many independent states rather than a few runs of
     consecutive ones. `batch_transform` maps a raw batch of single steps to observations
-    carrying object_targets.OBJECT_TARGET; `keys` must include the dataset's object key."""
+    carrying object_targets.OBJECT_TARGET; `keys` must include the dataset's object key.
+    `shift` = (layout, max_shift) moves each sample's object in its set `set_key` and in its
+    label (gsrl_jax.data.object_shift), so that the encoder sees placements the demos lack."""
     if object_targets.DATASET_KEY not in keys:
         raise ValueError(f"object pretraining reads obs/{object_targets.DATASET_KEY}; the sampler's keys are {keys}")
     config = SamplerConfig(batch_size=sampler_config.batch_size * sampler_config.seq_length, seq_length=1,
                            seed=sampler_config.seed + SAMPLER_SEED_OFFSET)
     sampler = OfflineSampler(dataset, keys, config)
-    prepare = jax.jit(batch_transform)
+    if shift is not None and set_key is None:
+        raise ValueError("object shifts need the observation's set key (points or gaussians)")
+
+    @jax.jit
+    def prepare(raw, key):
+        k_transform, k_shift = jax.random.split(key)
+        batch = batch_transform(raw, k_transform)
+        if shift is None:
+            return batch
+        layout, max_shift = shift
+        obs = batch.obs
+        keys = jax.random.split(k_shift, obs[set_key].shape[0])
+        moved, target = jax.vmap(lambda k, s, t: shift_object(k, s, t, layout, max_shift))(
+            keys, obs[set_key], obs[object_targets.OBJECT_TARGET])
+        return batch.replace(obs={**obs, set_key: moved, object_targets.OBJECT_TARGET: target})
     k_init, k_data = jax.random.split(key)
     target_dim = obs_spec_target_dim(obs_spec, sampler, prepare, k_data)
     state = object_pretraining.init(k_init, obs_spec, encoder_config, target_dim, learning_rate)

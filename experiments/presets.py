@@ -93,6 +93,10 @@ class Preset:
     # The learner keeps that pretrained encoder as it is (iris.Config.freeze_encoder), which also
     # spares every update the gradient through the set encoder; False: its losses go on training it.
     freeze_pretrained_encoder: bool
+    # During that pretraining each sample's object moves, in its set and in its label, by up to
+    # this many metres horizontally (gsrl_jax.data.object_shift: new placements from recorded
+    # ones); 0: the recorded placements only.
+    object_pretrain_shift: float
     # Training batches of point and Gaussian sets are translated by a random horizontal offset of
     # up to this many metres per sample, the hands with them (gsrl_jax.data.scene_shift: the sets'
     # analogue of robomimic's random crops); 0: none, as in the paper.
@@ -144,6 +148,7 @@ GPU = Preset(
     aux_object_weight=0.0,  # the paper's learners
     object_pretrain_steps=0,  # the paper's learners
     freeze_pretrained_encoder=False,
+    object_pretrain_shift=0.0,
     scene_shift=0.0,  # the paper's training batches
     num_rollouts=50,  # robomimic
     horizon=None,
@@ -214,8 +219,13 @@ CPU = Preset(
     # compact slots, and 7/24 then 6/24 on seed 0 with this preset's 10 (BENCHMARKS, "An auxiliary
     # object loss"): no gain, so the paper's learners.
     aux_object_weight=0.0,
+    # A set encoder pretrained 750 steps on the object state, then frozen, scored 41.7-45.8% best
+    # on seed 0 (10 and 40 demos; trained on by IRIS: 25.0%): its features read the cube 1.3 cm
+    # off on the demos but 5.5 cm off in the rollouts (BENCHMARKS, "A set encoder pretrained to
+    # read the cube"), so the paper's learners.
     object_pretrain_steps=0,
     freeze_pretrained_encoder=False,
+    object_pretrain_shift=0.0,
     scene_shift=0.0,  # measured on seed 0 only (BENCHMARKS, "Random scene translation")
     num_rollouts=24,  # 12 could not tell 1/12 from 3/12 across seeds; 24 in one batched unroll
     horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
@@ -298,7 +308,7 @@ def preset_from_record(fields: dict) -> Preset:
                      "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0),
                      "aux_object_weight": 0.0, "scene_shift": 0.0, "set_frame": "world_and_hands",
                      "demo_perturbation": 0.0, "learner_lr_decay": False, "object_pretrain_steps": 0,
-                     "freeze_pretrained_encoder": False, **fields})
+                     "freeze_pretrained_encoder": False, "object_pretrain_shift": 0.0, **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:
@@ -374,6 +384,8 @@ def check(preset: Preset) -> None:
     if preset.freeze_pretrained_encoder and preset.object_pretrain_steps == 0:
         raise ValueError("freeze_pretrained_encoder=True needs object_pretrain_steps >= 1: a frozen "
                          "encoder that was never trained gives the learner random features")
+    if not math.isfinite(preset.object_pretrain_shift) or preset.object_pretrain_shift < 0:
+        raise ValueError(f"object_pretrain_shift={preset.object_pretrain_shift}: must be a finite number >= 0")
     if preset.video_envs > preset.num_rollouts:
         raise ValueError(f"video_envs={preset.video_envs}: must be <= num_rollouts={preset.num_rollouts}")
     if preset.encoder_image_size % 16:

@@ -93,3 +93,30 @@ def test_preset_switches_reach_iris_and_a_frozen_untrained_encoder_is_refused():
            if k not in ("object_pretrain_steps", "freeze_pretrained_encoder")}
     restored = presets.preset_from_record(old)
     assert restored.object_pretrain_steps == 0 and not restored.freeze_pretrained_encoder
+
+
+def test_object_shift_moves_the_object_and_its_label_alike():
+    from gsrl_jax.data.object_shift import layout_for, shift_object
+
+    layout = layout_for("lift")
+    cube = np.array([0.02, -0.01, 0.83])
+    hand = np.array([0.0, 0.0, 1.0])
+    target = jnp.asarray(np.concatenate([cube, [0, 0, 0, 1], cube - hand]), jnp.float32)
+    xyz = np.array([cube + [0.01, 0.0, 0.01],  # on the cube
+                    cube + [0.0, 0.02, -0.005],  # on the cube, below its centre
+                    cube + [0.03, 0.0, -0.025],  # the table beside it
+                    cube + [0.0, 0.0, 0.2],  # the hand, above it
+                    cube + [0.005, 0.0, 0.0]])  # an empty slot at the cube
+    gaussians = np.zeros((5, 14), np.float32)
+    gaussians[:, :3] = xyz
+    gaussians[:4, -1] = 0.9
+    moved, shifted = shift_object(jax.random.PRNGKey(3), jnp.asarray(gaussians), target, layout, 0.03)
+    offset = np.asarray(shifted[0:3] - target[0:3])
+    assert 1e-4 < np.abs(offset[:2]).max() <= 0.03 and offset[2] == 0.0
+    np.testing.assert_allclose(np.asarray(shifted[7:10] - target[7:10]), offset, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(shifted[3:7]), np.asarray(target[3:7]))
+    np.testing.assert_allclose(np.asarray(moved[:2, :3]) - xyz[:2], np.stack([offset] * 2), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(moved[2:]), gaussians[2:])
+    np.testing.assert_array_equal(np.asarray(moved[:, 3:]), gaussians[:, 3:])
+    with pytest.raises(ValueError, match="not 'can'"):
+        layout_for("can")
