@@ -48,6 +48,7 @@ def pretrain_encoder(dataset, keys: tuple[str, ...], sampler_config: SamplerConf
         moved, target = jax.vmap(lambda k, s, t: shift_object(k, s, t, layout, max_shift))(
             keys, obs[set_key], obs[object_targets.OBJECT_TARGET])
         return batch.replace(obs={**obs, set_key: moved, object_targets.OBJECT_TARGET: target})
+
     k_init, k_data = jax.random.split(key)
     target_dim = obs_spec_target_dim(obs_spec, sampler, prepare, k_data)
     state = object_pretraining.init(k_init, obs_spec, encoder_config, target_dim, learning_rate)

@@ -120,3 +120,52 @@ def test_object_shift_moves_the_object_and_its_label_alike():
     np.testing.assert_array_equal(np.asarray(moved[:, 3:]), gaussians[:, 3:])
     with pytest.raises(ValueError, match="not 'can'"):
         layout_for("can")
+
+
+def _points_dataset(path, demos=4, steps=20, n=16):
+    """Lift-like demos whose sets are grey points on a table plus four red points on a cube;
+    `obs/object` is robosuite's Lift layout (cube position, quaternion, offset from the hand)."""
+    from gsrl_jax.data.robomimic_io import DatasetWriter
+
+    rng = np.random.default_rng(0)
+    with DatasetWriter(path, {"env_name": "Lift", "type": 1, "env_kwargs": {}}) as writer:
+        for _ in range(demos):
+            cube = np.array([*rng.uniform(-0.03, 0.03, 2), 0.82])
+            eef = np.stack([np.array([0.0, 0.0, 1.0]) + (cube - [0, 0, 1.0]) * t / steps for t in range(steps)])
+            table = np.concatenate([rng.uniform(-0.2, 0.2, (steps, n - 4, 2)), np.full((steps, n - 4, 1), 0.8)], -1)
+            red = cube + rng.uniform(-0.015, 0.015, (steps, 4, 3))
+            xyz = np.concatenate([table, red], 1)
+            rgb = np.concatenate([np.full((steps, n - 4, 3), 0.5), np.tile([1.0, 0.0, 0.0], (steps, 4, 1))], 1)
+            obs = {"robot0_eef_pos": eef.astype(np.float32),
+                   "robot0_eef_quat": np.tile([1.0, 0, 0, 0], (steps, 1)).astype(np.float32),
+                   "robot0_gripper_qpos": np.zeros((steps, 2), np.float32),
+                   "points": np.concatenate([xyz, rgb], -1).astype(np.float32),
+                   "object": np.concatenate([np.tile(cube, (steps, 1)), np.tile([0, 0, 0, 1.0], (steps, 1)),
+                                             cube - eef], -1).astype(np.float32)}
+            writer.add_demo({"states": np.zeros((steps, 5)), "actions": rng.uniform(-1, 1, (steps, 7)),
+                             "rewards": np.zeros(steps), "dones": np.eye(steps)[-1], "obs": obs, "next_obs": obs})
+    return path
+
+
+def test_the_stage_pretrains_from_a_robomimic_file_with_object_shifts(tmp_path):
+    from experiments.learner_loop import make_batch_transform, select_keys, with_object_target
+    from experiments.object_pretraining_stage import pretrain_encoder
+    from gsrl_jax.data.object_shift import layout_for
+    from gsrl_jax.data.sampler import SamplerConfig
+
+    path = _points_dataset(tmp_path / "points.hdf5")
+    policy_keys = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "points")
+    transform = make_batch_transform(with_object_target(select_keys(policy_keys)), False)
+    spec = {k: v for k, v in SPEC.items() if k != object_targets.OBJECT_TARGET}
+    spec["points"] = jax.ShapeDtypeStruct((16, 6), jnp.float32)
+    with pytest.raises(ValueError, match="obs/object"):
+        pretrain_encoder(path, policy_keys, SamplerConfig(batch_size=8, seq_length=3), transform, spec,
+                         ENCODER, 3e-3, 2, jax.random.PRNGKey(0))
+    params, record = pretrain_encoder(path, policy_keys + ("object",), SamplerConfig(batch_size=8, seq_length=3),
+                                      transform, spec, ENCODER, 3e-3, 200, jax.random.PRNGKey(0),
+                                      set_key="points", shift=(layout_for("lift"), 0.03), log_every=20)
+    assert record["target_dim"] == 10 and len(record["curve"]) == 10
+    first, last = record["curve"][0]["loss"], np.mean([c["loss"] for c in record["curve"][-3:]])
+    assert last < 0.7 * first, record["curve"]
+    learner = iris.init(jax.random.PRNGKey(1), spec, 7, config(encoder=ENCODER))
+    iris.load_encoder(learner, params)  # fits the learner's encoder
