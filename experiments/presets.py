@@ -219,10 +219,10 @@ CPU = Preset(
     # compact slots, and 7/24 then 6/24 on seed 0 with this preset's 10 (BENCHMARKS, "An auxiliary
     # object loss"): no gain, so the paper's learners.
     aux_object_weight=0.0,
-    # A set encoder pretrained 750 steps on the object state, then frozen, scored 41.7-45.8% best
-    # on seed 0 (10 and 40 demos; trained on by IRIS: 25.0%): its features read the cube 1.3 cm
-    # off on the demos but 5.5 cm off in the rollouts (BENCHMARKS, "A set encoder pretrained to
-    # read the cube"), so the paper's learners.
+    # A set encoder pretrained 750 steps on the object state, then frozen, scored 45.8 / 66.7 /
+    # 70.8% best on seeds 0-2 with 40 demos (with +-3 cm object shifts, seeds 0 / 1: 58.3 /
+    # 50.0%), and 41.7% on seed 0 with these 10; 40 demos do not fit the 20 minutes (BENCHMARKS,
+    # "A set encoder pretrained to read the cube"), so the paper's learners.
     object_pretrain_steps=0,
     freeze_pretrained_encoder=False,
     object_pretrain_shift=0.0,
