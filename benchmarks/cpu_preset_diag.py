@@ -97,11 +97,15 @@ def misplace_cube(obj, bias_m: float, beyond_m: float = 0.0):
     while the hand is farther than `beyond_m` from the cube."""
     import jax.numpy as jnp
 
-    x, y = obj[0], obj[1]
+    from gsrl_jax.data.object_shift import layout_for
+
+    layout = layout_for("lift")
+    (p0, p1), (o0, o1) = layout.position, layout.offsets[0]
+    x, y = obj[p0], obj[p0 + 1]
     angle = 2 * jnp.pi * jnp.mod(jnp.sin(x * 1271.0 + y * 3117.0) * 43758.5453, 1.0)
-    far = jnp.linalg.norm(obj[7:10]) > beyond_m
+    far = jnp.linalg.norm(obj[o0:o1]) > beyond_m
     shift = jnp.where(far, bias_m, 0.0) * jnp.array([jnp.cos(angle), jnp.sin(angle), 0.0])
-    return obj.at[0:3].add(shift).at[7:10].add(shift)
+    return obj.at[p0:p1].add(shift).at[o0:o1].add(shift)
 
 
 def main():

@@ -33,11 +33,13 @@ import h5py
 import jax.numpy as jnp
 import numpy as np
 
+from gsrl_jax.data.object_shift import LAYOUTS
 from harness import write_results
 from rollout_outcomes import paths
 
+LIFT = LAYOUTS["lift"]
 # robosuite's Lift `object` observation: cube_pos (3), cube_quat (4), gripper_to_cube_pos (3)
-CUBE_POS, CUBE_FROM_HAND = slice(0, 3), slice(7, 10)
+CUBE_POS, CUBE_FROM_HAND = slice(*LIFT.position), slice(*LIFT.offsets[0])
 PROPRIO = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 
 
@@ -56,14 +58,18 @@ def dataset_steps(run_dir: Path):
 RIDGE = 1e-3  # on standardized features: keeps near-constant features from blowing the fit up
 
 
-def fit_linear_readout(run_dir: Path, state, chunk: int = 256):
-    """readout(state, obs) -> object state, a ridge fit of the object state on IRIS's features
-    of `state` over the run's encoded dataset."""
+def in_chunks(fn, obs: dict, n: int, chunk: int = 256) -> np.ndarray:
+    """fn over the first n rows of obs, `chunk` rows at a time (bounded memory), concatenated."""
+    return np.concatenate([np.asarray(fn({k: jnp.asarray(v[i:i + chunk]) for k, v in obs.items()}))
+                           for i in range(0, n, chunk)])
+
+
+def fit_linear_readout(state, obs: dict, objects: np.ndarray):
+    """readout(state, obs) -> object state, a ridge fit of `objects` on IRIS's features of
+    `state` over the dataset's observations `obs`."""
     from gsrl_jax.rl import iris
 
-    obs, objects = dataset_steps(run_dir)
-    feats = np.concatenate([np.asarray(iris.features(state, {k: jnp.asarray(v[i:i + chunk]) for k, v in obs.items()}))
-                            for i in range(0, len(objects), chunk)]).astype(np.float64)
+    feats = in_chunks(lambda o: iris.features(state, o), obs, len(objects)).astype(np.float64)
     x = np.concatenate([feats, np.ones((len(feats), 1))], axis=1)
     weights = np.linalg.solve(x.T @ x + RIDGE * len(x) * np.eye(x.shape[1]), x.T @ objects.astype(np.float64))
     w, b = jnp.asarray(weights[:-1], jnp.float32), jnp.asarray(weights[-1], jnp.float32)
@@ -95,10 +101,11 @@ def main():
                     help="read with a least-squares head fit on the dataset, not the run's auxiliary head")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
+    obs, objects = dataset_steps(args.run_dir)
     readouts = []  # the readout made from the restored state, for the dataset's steps below
 
     def reader_for(state):
-        readout = fit_linear_readout(args.run_dir, state) if args.fit_linear else make_readout()
+        readout = fit_linear_readout(state, obs, objects) if args.fit_linear else make_readout()
         readouts.append(readout)
         return lambda state, obs: jnp.concatenate([readout(state, obs), obs["robot0_eef_pos"]], -1)
 
@@ -114,9 +121,7 @@ def main():
     near = np.linalg.norm(cube_before - hand_before, axis=-1) < 0.05
     ok = success.any(axis=1)
 
-    obs, objects = dataset_steps(args.run_dir)
-    got = np.concatenate([np.asarray(readout(p.state, {k: jnp.asarray(v[i:i + 256]) for k, v in obs.items()}))
-                          for i in range(0, len(objects), 256)])
+    got = in_chunks(lambda o: readout(p.state, o), obs, len(objects))
     data_err = np.linalg.norm(got[:, CUBE_FROM_HAND] - objects[:, CUBE_FROM_HAND], axis=-1)
 
     report = {
