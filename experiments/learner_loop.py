@@ -111,6 +111,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     mod_config = modality_config(args.modality, args.task, cams, preset)
     transform = modalities.make_transform(mod_config, encode_fn)
     batch_size = preset.voxel_batch_size if args.modality == "voxels" else preset.batch_size
+    raw_dataset = dataset
     if args.modality == "gaussians":
         train_keys = tuple(mod_config.proprio_keys) + ("gaussians",)
         with timer.stage("encode_dataset"):
@@ -166,8 +167,21 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     records = {s: r for s, r in records.items() if s <= start}
     pretraining = None
     if resume is None and preset.object_pretrain_steps > 0:
+        replaced = None
+        if preset.object_pretrain_replacements > 0:
+            replaced = replaced_views(raw_dataset, workdir, preset, args.seed, mod_config, encode_fn, timer,
+                                      encoder_id)
         state, pretraining = _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler_config,
-                                       seq_len, preset, obs_spec, jax.random.fold_in(init_key, 1), timer, args.task)
+                                       seq_len, preset, obs_spec, jax.random.fold_in(init_key, 1), timer, args.task,
+                                       replaced)
+
+    if precomputes_features(preset, args.modality):
+        with timer.stage("frozen_features"):
+            sampler, batch_transform = frozen_feature_sampler(dataset, workdir, state, sampler, train_keys,
+                                                              sampler_config, seq_len, preset)
+        prepare = jax.jit(batch_transform)
+        next_batch = (device_batches(sampler, batch_transform) if preset.sample_on_device else
+                      lambda key: prepare(sampler.sample(), key))
 
     observer = make_observer(env, cams, size, size, depth=bool(set(modalities.required_obs_keys(mod_config))
                                                                 & {camera_keys(c)["depth"] for c in cams}))
@@ -258,8 +272,54 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
                          **({"object_pretraining": pretraining} if pretraining else {})}
 
 
+def precomputes_features(preset: Preset, modality: str) -> bool:
+    """Does the learner train on its frozen encoder's features computed once
+    (experiments/frozen_features.py)? For a frozen pretrained encoder over pre-encoded Gaussians,
+    whose batches no transform changes (no scene shift)."""
+    return (preset.freeze_pretrained_encoder and preset.object_pretrain_steps > 0 and modality == "gaussians"
+            and preset.scene_shift == 0)
+
+
+def frozen_feature_sampler(dataset: Path, workdir: Path, state, sampler: OfflineSampler, train_keys,
+                           sampler_config: SamplerConfig, seq_len: int, preset: Preset):
+    """-> (a sampler over the dataset's frozen features that continues `sampler`'s random
+    stream, so that it draws the same steps, and its batch transform)."""
+    from experiments.frozen_features import write_frozen_features
+    from gsrl_jax.rl import iris
+
+    kept = tuple(k for k in train_keys if k == object_targets.DATASET_KEY)
+    inputs = tuple(k for k in train_keys if k not in kept)
+    path = write_frozen_features(dataset, workdir / "frozen_features.hdf5", state, inputs, kept)
+    keys = (iris.FROZEN_FEATURES_KEY,) + kept
+    features = OfflineSampler(path, keys, sampler_config)
+    features.set_rng_state(sampler.rng_state())
+    transform = select_keys((iris.FROZEN_FEATURES_KEY,))
+    if kept:
+        transform = with_object_target(transform)
+    return features, make_batch_transform(transform, seq_len > 1)
+
+
+def replaced_views(raw_dataset: Path, workdir: Path, preset: Preset, seed: int, mod_config, encode_fn,
+                   timer: Timer, encoder_id: str) -> Path:
+    """The dataset's states re-rendered with their objects placed anew
+    (gsrl_jax.data.object_replacement), in the learner's observation keys: for Gaussians
+    encoded by the same frozen encoder as the dataset."""
+    from gsrl_jax.data.object_replacement import ReplacementConfig, build_replacements
+
+    with timer.stage("object_replacements"):
+        record = build_replacements(raw_dataset, workdir / "object_replacements.hdf5", ReplacementConfig(
+            per_state=preset.object_pretrain_replacements, seed=seed))
+        print(f"[run] object replacements: {json.dumps(record)}", flush=True)
+    path = Path(record["path"])
+    if encode_fn is not None:
+        with timer.stage("encode_replacements"):
+            path = encode_dataset(path, workdir / "encoded_replacements.hdf5", mod_config, encode_fn, seed + 1,
+                                  encoder_id=encoder_id)
+    return path
+
+
 def _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler_config, seq_len, preset,
-              obs_spec, key, timer, task: str):
+              obs_spec, key, timer, task: str, replaced: Path | None = None):
     """The learner's state with its observation encoder pretrained on the object state."""
     from experiments.object_pretraining_stage import pretrain_encoder
     from gsrl_jax.data.object_shift import layout_for
@@ -278,7 +338,8 @@ def _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler
             dataset, keys, sampler_config, make_batch_transform(transform, False),  # object positions do not shift
             obs_spec, config.encoder, config.actor_lr, preset.object_pretrain_steps, key,
             set_key=state.obs_info.modality if state.obs_info.modality in ("points", "gaussians") else None,
-            shift=(layout_for(task), preset.object_pretrain_shift) if preset.object_pretrain_shift > 0 else None)
+            shift=(layout_for(task), preset.object_pretrain_shift) if preset.object_pretrain_shift > 0 else None,
+            replaced=None if replaced is None else (replaced, preset.object_pretrain_replaced_share))
     return algo.load_encoder(state, params), record
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 
 import jax
+import numpy as np
 
 from gsrl_jax.data.object_shift import ObjectLayout, shift_object
 from gsrl_jax.data.sampler import OfflineSampler, SamplerConfig
@@ -15,24 +16,27 @@ from gsrl_jax.rl import object_pretraining, object_targets
 # The pretraining draws from its own sampler, so the learner's batches after it are the batches
 # a run without pretraining draws.
 SAMPLER_SEED_OFFSET = 7919
+# The re-placed views' sampler (gsrl_jax.data.object_replacement) draws from its own stream too.
+REPLACED_SEED_OFFSET = 7920
 
 
 def pretrain_encoder(dataset, keys: tuple[str, ...], sampler_config: SamplerConfig, batch_transform,
                      obs_spec, encoder_config, learning_rate: float, steps: int, key: jax.Array,
                      set_key: str | None = None, shift: tuple[ObjectLayout, float] | None = None,
-                     log_every: int = 50):
+                     replaced: tuple[object, float] | None = None, log_every: int = 50):
     """-> (the encoder's parameters, a record of the stage). Each step reads as many
     observations as a learner's batch of `sampler_config` holds (batch x sequence), but drawn
     one by one, so that a batch holds that many independent states rather than a few runs of
     consecutive ones. `batch_transform` maps a raw batch of single steps to observations
     carrying object_targets.OBJECT_TARGET; `keys` must include the dataset's object key.
     `shift` = (layout, max_shift) moves each sample's object in its set `set_key` and in its
-    label (gsrl_jax.data.object_shift), so that the encoder sees placements the demos lack."""
+    label (gsrl_jax.data.object_shift), so that the encoder sees placements the demos lack.
+    `replaced` = (dataset, share) draws that share of every batch from a dataset of re-placed
+    views (gsrl_jax.data.object_replacement) with the same keys, the rest from `dataset`."""
     if object_targets.DATASET_KEY not in keys:
         raise ValueError(f"object pretraining reads obs/{object_targets.DATASET_KEY}; the sampler's keys are {keys}")
-    config = SamplerConfig(batch_size=sampler_config.batch_size * sampler_config.seq_length, seq_length=1,
-                           seed=sampler_config.seed + SAMPLER_SEED_OFFSET)
-    sampler = OfflineSampler(dataset, keys, config)
+    sampler, draw = pretraining_batches(dataset, keys, sampler_config.batch_size * sampler_config.seq_length,
+                                        sampler_config.seed, replaced)
     if shift is not None and set_key is None:
         raise ValueError("object shifts need the observation's set key (points or gaussians)")
 
@@ -55,13 +59,37 @@ def pretrain_encoder(dataset, keys: tuple[str, ...], sampler_config: SamplerConf
     curve, t0 = [], time.time()
     for step in range(1, steps + 1):
         k_batch, k_step = jax.random.split(jax.random.fold_in(k_data, step))
-        obs, targets = object_targets.split(prepare(sampler.sample(), k_batch).obs)
+        obs, targets = object_targets.split(prepare(draw(), k_batch).obs)
         state, metrics = object_pretraining.update(state, obs, targets[object_targets.OBJECT_TARGET], k_step)
         if step % log_every == 0 or step == steps:
             curve.append({"step": step, "loss": float(metrics["loss"])})
             print(f"[run] object pretraining step {step}/{steps}: loss {curve[-1]['loss']:.4f}", flush=True)
-    record = {"steps": steps, "curve": curve, "seconds": time.time() - t0, "target_dim": target_dim}
+    record = {"steps": steps, "curve": curve, "seconds": time.time() - t0, "target_dim": target_dim,
+              "replaced_per_batch": draw.replaced}
     return object_pretraining.encoder_params(state), record
+
+
+def pretraining_batches(dataset, keys: tuple[str, ...], total: int, seed: int,
+                        replaced: tuple[object, float] | None = None):
+    """-> (the recorded views' sampler, draw() -> a raw batch of `total` single steps). With
+    `replaced` = (dataset, share), round(total * share) of them come from that dataset of
+    re-placed views, after the recorded ones; draw.replaced says how many."""
+    n_replaced = 0 if replaced is None else int(round(total * replaced[1]))
+    if replaced is not None and not 0 < n_replaced < total:
+        raise ValueError(f"a replaced share of {replaced[1]} leaves no draws from one source in a batch of {total}")
+    sampler = OfflineSampler(dataset, keys, SamplerConfig(batch_size=total - n_replaced, seq_length=1,
+                                                          seed=seed + SAMPLER_SEED_OFFSET))
+    other = None if replaced is None else OfflineSampler(
+        replaced[0], keys, SamplerConfig(batch_size=n_replaced, seq_length=1, seed=seed + REPLACED_SEED_OFFSET))
+
+    def draw():
+        batch = sampler.sample()
+        if other is None:
+            return batch
+        return jax.tree.map(lambda a, b: np.concatenate([a, b]), batch, other.sample())
+
+    draw.replaced = n_replaced
+    return sampler, draw
 
 
 def obs_spec_target_dim(obs_spec, sampler, prepare, key) -> int:

@@ -97,6 +97,13 @@ class Preset:
     # this many metres horizontally (gsrl_jax.data.object_shift: new placements from recorded
     # ones); 0: the recorded placements only.
     object_pretrain_shift: float
+    # That pretraining also reads views the simulator renders again from the dataset's states
+    # with their untouched objects placed anew by the task's reset sampler, this many per
+    # eligible state (gsrl_jax.data.object_replacement: exact images and labels of placements
+    # the demos lack); 0: the recorded views only.
+    object_pretrain_replacements: int
+    # The share of each pretraining batch drawn from those re-placed views.
+    object_pretrain_replaced_share: float
     # Training batches of point and Gaussian sets are translated by a random horizontal offset of
     # up to this many metres per sample, the hands with them (gsrl_jax.data.scene_shift: the sets'
     # analogue of robomimic's random crops); 0: none, as in the paper.
@@ -149,6 +156,8 @@ GPU = Preset(
     object_pretrain_steps=0,  # the paper's learners
     freeze_pretrained_encoder=False,
     object_pretrain_shift=0.0,
+    object_pretrain_replacements=0,
+    object_pretrain_replaced_share=0.5,  # as many re-placed views as recorded ones
     scene_shift=0.0,  # the paper's training batches
     num_rollouts=50,  # robomimic
     horizon=None,
@@ -226,6 +235,8 @@ CPU = Preset(
     object_pretrain_steps=0,
     freeze_pretrained_encoder=False,
     object_pretrain_shift=0.0,
+    object_pretrain_replacements=0,
+    object_pretrain_replaced_share=0.5,
     scene_shift=0.0,  # measured on seed 0 only (BENCHMARKS, "Random scene translation")
     num_rollouts=24,  # 12 could not tell 1/12 from 3/12 across seeds; 24 in one batched unroll
     horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
@@ -301,14 +312,16 @@ def preset_from_record(fields: dict) -> Preset:
     the policy's count, and those before `aux_object_weight` / `scene_shift` had no auxiliary
     object loss / scene translation, and those before `demo_perturbation` had unperturbed demos, and those before `learner_lr_decay`
     kept their rates constant, and those before `set_frame` saw world positions as well, and those
-    before `object_pretrain_steps` started their encoders at random.
+    before `object_pretrain_steps` started their encoders at random, and those before
+    `object_pretrain_replacements` pretrained on recorded views only.
     Unknown or missing fields raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
                      "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0),
                      "aux_object_weight": 0.0, "scene_shift": 0.0, "set_frame": "world_and_hands",
                      "demo_perturbation": 0.0, "learner_lr_decay": False, "object_pretrain_steps": 0,
-                     "freeze_pretrained_encoder": False, "object_pretrain_shift": 0.0, **fields})
+                     "freeze_pretrained_encoder": False, "object_pretrain_shift": 0.0, "object_pretrain_replacements": 0,
+                     "object_pretrain_replaced_share": 0.5, **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:
@@ -386,6 +399,13 @@ def check(preset: Preset) -> None:
                          "encoder that was never trained gives the learner random features")
     if not math.isfinite(preset.object_pretrain_shift) or preset.object_pretrain_shift < 0:
         raise ValueError(f"object_pretrain_shift={preset.object_pretrain_shift}: must be a finite number >= 0")
+    if preset.object_pretrain_replacements < 0:
+        raise ValueError(f"object_pretrain_replacements={preset.object_pretrain_replacements}: must be >= 0")
+    if preset.object_pretrain_replacements and preset.object_pretrain_steps == 0:
+        raise ValueError("object_pretrain_replacements > 0 needs object_pretrain_steps >= 1: only the object "
+                         "pretraining reads the re-placed views")
+    if not 0 < preset.object_pretrain_replaced_share < 1:
+        raise ValueError(f"object_pretrain_replaced_share={preset.object_pretrain_replaced_share}: must lie in (0, 1)")
     if preset.video_envs > preset.num_rollouts:
         raise ValueError(f"video_envs={preset.video_envs}: must be <= num_rollouts={preset.num_rollouts}")
     if preset.encoder_image_size % 16:

@@ -136,6 +136,9 @@ class RNNActor(nn.Module):
 
 
 FEATURES_KEY = "low_dim"  # the value BCQ's observation: subgoal features, passed through unencoded
+# A frozen encoder's output never changes, so a training batch may carry it precomputed under
+# this key, in place of the observations it comes from: an update then runs no set encoder.
+FROZEN_FEATURES_KEY = "frozen_features"
 
 
 @struct.dataclass
@@ -253,6 +256,9 @@ def update_step(state: State, batch: Batch):
     h = c.subgoal_horizon
     if batch.actions.ndim != 3 or batch.actions.shape[1] < h:
         raise ValueError(f"IRIS needs sequence batches (B, T >= {h}, A), got actions {batch.actions.shape}")
+    if FROZEN_FEATURES_KEY in batch.obs and not c.freeze_encoder:
+        raise ValueError(f"the batch carries precomputed {FROZEN_FEATURES_KEY!r}, which only a frozen "
+                         "encoder (Config.freeze_encoder) may stand in for")
     rng, k_plan, k_actor = jax.random.split(state.rng, 3)
     gdim = state.subgoal_dim
     encoder, planner, actor = _nets(c, state.obs_info, state.action_dim, gdim)
@@ -271,7 +277,10 @@ def update_step(state: State, batch: Batch):
     # p(g(s_H) | z(s_0)), g the subgoal part of z. One loss, so that the planner's gradient can
     # reach the encoder.
     def losses(params, planner_params):
-        raw = common.encode(encoder, params["encoder"], every_obs, True, k_actor, None)  # (B, T + 2, F)
+        if FROZEN_FEATURES_KEY in every_obs:  # a frozen encoder's output, computed beforehand
+            raw = every_obs[FROZEN_FEATURES_KEY].astype(jnp.float32)
+        else:
+            raw = common.encode(encoder, params["encoder"], every_obs, True, k_actor, None)  # (B, T + 2, F)
         if c.freeze_encoder:
             raw = jax.lax.stop_gradient(raw)
         feats = _standardize(state, raw)
@@ -325,11 +334,16 @@ def _standardize(state: State, raw: jax.Array) -> jax.Array:
     return moments_lib.standardize(state.moments, raw)
 
 
+def raw_features(state: State, obs) -> jax.Array:
+    """The encoder's output before standardization, in evaluation mode, (..., F): with a frozen
+    encoder (Config.freeze_encoder) what a batch may carry precomputed as FROZEN_FEATURES_KEY."""
+    encoder, _, _ = _nets(state.config, state.obs_info, state.action_dim, state.subgoal_dim)
+    return common.encode(encoder, state.actor.params["encoder"], obs, False, jax.random.PRNGKey(0), None)
+
+
 def features(state: State, obs) -> jax.Array:
     """Evaluation-mode features z(s) of IRIS's encoder (the subgoal space), (..., F)."""
-    encoder, _, _ = _nets(state.config, state.obs_info, state.action_dim, state.subgoal_dim)
-    raw = common.encode(encoder, state.actor.params["encoder"], obs, False, jax.random.PRNGKey(0), None)
-    return _standardize(state, raw)
+    return _standardize(state, raw_features(state, obs))
 
 
 def sample_subgoals(state: State, z_now: jax.Array, key: jax.Array) -> jax.Array:
