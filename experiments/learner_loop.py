@@ -166,7 +166,11 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
     records = {s: r for s, r in records.items() if s <= start}
     pretraining = None
-    if resume is None and preset.object_pretrain_steps > 0:
+    if preset.object_pretrain_steps > 0 and not hasattr(algo, "load_encoder"):
+        # a preset's pretraining serves IRIS; the other learners train their encoders as the paper's
+        pretraining = {"skipped": f"{args.algo} has no pretrained-encoder start (IRIS has)"}
+        print(f"[run] object pretraining skipped: {pretraining['skipped']}", flush=True)
+    elif resume is None and preset.object_pretrain_steps > 0:
         replaced = None
         if preset.object_pretrain_replacements > 0:
             replaced = replaced_views(raw_dataset, workdir, preset, args.seed, mod_config, encode_fn, timer,
@@ -175,7 +179,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
                                        seq_len, preset, obs_spec, jax.random.fold_in(init_key, 1), timer, args.task,
                                        replaced)
 
-    if precomputes_features(preset, args.modality):
+    if precomputes_features(preset, args.modality, config):
         with timer.stage("frozen_features"):
             sampler, batch_transform = frozen_feature_sampler(dataset, workdir, state, sampler, train_keys,
                                                               sampler_config, seq_len, preset)
@@ -272,12 +276,12 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
                          **({"object_pretraining": pretraining} if pretraining else {})}
 
 
-def precomputes_features(preset: Preset, modality: str) -> bool:
+def precomputes_features(preset: Preset, modality: str, config) -> bool:
     """Does the learner train on its frozen encoder's features computed once
-    (experiments/frozen_features.py)? For a frozen pretrained encoder over pre-encoded Gaussians,
-    whose batches no transform changes (no scene shift)."""
-    return (preset.freeze_pretrained_encoder and preset.object_pretrain_steps > 0 and modality == "gaussians"
-            and preset.scene_shift == 0)
+    (experiments/frozen_features.py)? For IRIS with a frozen pretrained encoder over
+    pre-encoded Gaussians, whose batches no transform changes (no scene shift)."""
+    return (getattr(config, "freeze_encoder", False) and preset.object_pretrain_steps > 0
+            and modality == "gaussians" and preset.scene_shift == 0)
 
 
 def frozen_feature_sampler(dataset: Path, workdir: Path, state, sampler: OfflineSampler, train_keys,
@@ -324,9 +328,6 @@ def _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler
     from experiments.object_pretraining_stage import pretrain_encoder
     from gsrl_jax.data.object_shift import layout_for
 
-    if not hasattr(algo, "load_encoder"):
-        raise ValueError(f"object_pretrain_steps > 0: the learner {algo.__name__} cannot start from a "
-                         "pretrained encoder (IRIS can)")
     keys = tuple(train_keys)
     transform = train_transform
     if object_targets.DATASET_KEY not in keys:

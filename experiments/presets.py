@@ -172,8 +172,10 @@ CPU = Preset(
     # after 2700 steps at 320 compact slots (seeds 0 and 1), against 11-12/24 here. They cost the
     # expert rollouts and the dataset encoding about 4x (BENCHMARKS, "More demos" and "The
     # true-state ceiling over three seeds"): the 20-minute budget keeps 10.
-    num_demos=10,
-    demo_batch_size=12,  # the experts succeed >= 95%: one batch usually suffices
+    # 40: IRIS on the true state scores 86% best over seeds 0-2 with them, 53% with 10
+    # (BENCHMARKS, "The ceiling"); the object pretraining below needs their placements too
+    num_demos=40,
+    demo_batch_size=44,  # the experts succeed >= 95%: one batch usually suffices
     demo_horizon=120,  # the evaluation horizon below
     # DART noise of 0.3 scored 31.9% best and 19.4% final over seeds 0-2, against 45.8% and
     # 36.1% here, with 18-40% longer demos (BENCHMARKS, "The demos' states perturbed")
@@ -209,8 +211,12 @@ CPU = Preset(
     # IRIS on Lift state with the shared standardized encoder: 17/24 at 1000 steps, 19/24 at
     # 2000; a set encoder on Gaussians localizes the cube to 5.9 / 2.8 cm after 250 / 500 steps
     # of 384 sets (BENCHMARKS, "The cpu preset learns Lift"), so the steps the budget allows help.
-    learner_steps=1500,
-    eval_every=750,
+    # With the frozen pretrained encoder an update runs on precomputed features (~40 steps/s);
+    # over seeds 0-2 the same training scored 59.7 / 62.5 / 65.3% at steps 1500 / 2250 / 3000
+    # (BENCHMARKS, "Re-placed objects"); this preset itself: 18 / 11 / 14 of 24 (59.7%), seed 0
+    # in 20.7 min from empty caches, idle. One evaluation, at the end: each costs ~2-4 minutes.
+    learner_steps=3000,
+    eval_every=3000,
     batch_size=32,
     voxel_batch_size=8,
     sample_on_device=False,  # where host and device are one CPU, numpy batches cost no copy
@@ -228,14 +234,16 @@ CPU = Preset(
     # compact slots, and 7/24 then 6/24 on seed 0 with this preset's 10 (BENCHMARKS, "An auxiliary
     # object loss"): no gain, so the paper's learners.
     aux_object_weight=0.0,
-    # A set encoder pretrained 750 steps on the object state, then frozen, scored 45.8 / 66.7 /
-    # 70.8% best on seeds 0-2 with 40 demos (with +-3 cm object shifts, seeds 0 / 1: 58.3 /
-    # 50.0%), and 41.7% on seed 0 with these 10; 40 demos do not fit the 20 minutes (BENCHMARKS,
-    # "A set encoder pretrained to read the cube"), so the paper's learners.
-    object_pretrain_steps=0,
-    freeze_pretrained_encoder=False,
-    object_pretrain_shift=0.0,
-    object_pretrain_replacements=0,
+    # IRIS's set encoder first learns to read the object state for 750 steps, half of each batch
+    # from views re-rendered with the cube placed anew, then stays frozen: 1500 steps after it
+    # scored 59.7% over seeds 0-2 (recorded views only: 61.1%; the paper's learner on these 40
+    # demos: 45.8% and 25% on seeds 0 / 1). The object state is a training label only; the policy
+    # acts on Gaussians from predicted depth (BENCHMARKS, "A set encoder pretrained to read the
+    # cube", "Re-placed objects"). IRIS only: BCQ and IQL skip it.
+    object_pretrain_steps=750,
+    freeze_pretrained_encoder=True,
+    object_pretrain_shift=0.0,  # +-3 cm shifts of the recorded Gaussians: no gain over two seeds
+    object_pretrain_replacements=1,
     object_pretrain_replaced_share=0.5,
     scene_shift=0.0,  # measured on seed 0 only (BENCHMARKS, "Random scene translation")
     num_rollouts=24,  # 12 could not tell 1/12 from 3/12 across seeds; 24 in one batched unroll
@@ -297,6 +305,7 @@ TINY = dataclasses.replace(
     multiview_arc_views=2,  # stage 2 needs 3 global views: a target and two sources
     encoder_image_size=16, encoder_depth_steps=2, encoder_render_steps=2, num_gaussians=64, encoder_gaussians=64,
     num_points=64, voxel_resolution=8, learner_steps=4, eval_every=2, batch_size=4, voxel_batch_size=2,
+    object_pretrain_steps=2,
     num_rollouts=2, horizon=3, video_envs=1, checkpoint_every=2,
 )
 

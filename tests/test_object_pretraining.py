@@ -84,15 +84,23 @@ def test_load_encoder_refuses_parameters_of_another_encoder(pretrained):
 
 
 def test_preset_switches_reach_iris_and_a_frozen_untrained_encoder_is_refused():
-    preset = presets.apply_overrides(presets.CPU, ["object_pretrain_steps=10", "freeze_pretrained_encoder=true"])
+    paper = presets.GPU  # the paper's learners: no pretraining
+    preset = presets.apply_overrides(paper, ["object_pretrain_steps=10", "freeze_pretrained_encoder=true"])
     assert learner_config("iris", preset).freeze_encoder
-    assert not learner_config("iris", presets.CPU).freeze_encoder
+    assert not learner_config("iris", paper).freeze_encoder
+    assert learner_config("iris", presets.CPU).freeze_encoder
     with pytest.raises(ValueError, match="needs object_pretrain_steps >= 1"):
-        presets.apply_overrides(presets.CPU, ["freeze_pretrained_encoder=true"])
-    old = {k: v for k, v in dataclasses.asdict(presets.CPU).items()
-           if k not in ("object_pretrain_steps", "freeze_pretrained_encoder")}
+        presets.apply_overrides(paper, ["freeze_pretrained_encoder=true"])
+    with pytest.raises(ValueError, match="only the object pretraining reads"):
+        presets.apply_overrides(paper, ["object_pretrain_replacements=1"])
+    with pytest.raises(ValueError, match="must lie in"):
+        presets.apply_overrides(presets.CPU, ["object_pretrain_replaced_share=1.0"])
+    new_fields = ("object_pretrain_steps", "freeze_pretrained_encoder", "object_pretrain_replacements",
+                  "object_pretrain_replaced_share")
+    old = {k: v for k, v in dataclasses.asdict(presets.CPU).items() if k not in new_fields}
     restored = presets.preset_from_record(old)
     assert restored.object_pretrain_steps == 0 and not restored.freeze_pretrained_encoder
+    assert restored.object_pretrain_replacements == 0
 
 
 def test_object_shift_moves_the_object_and_its_label_alike():
