@@ -16,7 +16,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, dataset_fingerprint
+from gsrl_jax.data.encoded_dataset import apply_in_chunks, demo_steps
+from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, dataset_fingerprint, derived_record
 from gsrl_jax.rl import iris
 
 from experiments.run_keys import params_fingerprint
@@ -39,29 +40,16 @@ def write_frozen_features(dataset: Path, out: Path, state: iris.State, obs_keys:
                          "(random crops): its features cannot be computed once")
     made_from = {"source": dataset_fingerprint(dataset), "encoder": params_fingerprint(state.actor.params["encoder"]),
                  "obs_keys": list(obs_keys), "kept_keys": list(kept_keys)}
-    if out.exists():
-        import h5py
-
-        with h5py.File(out, "r") as f:
-            previous = f["data"].attrs.get("frozen_features")
-        if previous is not None and json.loads(previous) == made_from:
-            return out
+    if derived_record(out, "frozen_features") == made_from:
+        return out
     transform = obs_transform or (lambda obs: jax.tree.map(lambda x: x.astype(np.float32), obs))
     features = jax.jit(lambda obs: iris.raw_features(state, jax.vmap(transform)(obs)))
     with RobomimicDataset(dataset) as src, DatasetWriter(out, src.env_args, attrs={
             "source": str(dataset), "frozen_features": json.dumps(made_from)}) as dst:
         for name in src.demo_names():
             demo = src.read_demo(name)
-            steps = {k: np.concatenate([demo["obs"][k], demo["next_obs"][k][-1:]]) for k in obs_keys}
-            n = len(demo["actions"]) + 1
-            outs = []
-            for start in range(0, n, chunk):
-                part = {k: v[start:start + chunk] for k, v in steps.items()}
-                pad = chunk - len(next(iter(part.values())))
-                if pad:
-                    part = {k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) for k, v in part.items()}
-                outs.append(np.asarray(features(part))[: chunk - pad])
-            feats = np.concatenate(outs).astype(np.float32)
+            feats = apply_in_chunks(lambda part, start: features(part), demo_steps(demo, obs_keys),
+                                    chunk).astype(np.float32)
             kept = {k: demo["obs"][k] for k in kept_keys}
             next_kept = {k: demo["next_obs"][k] for k in kept_keys}
             dst.add_demo({**{k: demo[k] for k in ("states", "actions", "rewards", "dones") if k in demo},

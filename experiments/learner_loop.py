@@ -89,6 +89,15 @@ def device_batches(sampler: OfflineSampler, batch_transform):
     return lambda key: draw(data, key)
 
 
+def batch_source(sampler: OfflineSampler, batch_transform, on_device: bool, prepare=None):
+    """key -> a transformed training batch: drawn on the device (device_batches), or drawn in
+    numpy and transformed by `prepare` (jit(batch_transform) unless given)."""
+    if on_device:
+        return device_batches(sampler, batch_transform)
+    prepare = prepare or jax.jit(batch_transform)
+    return lambda key: prepare(sampler.sample(), key)
+
+
 def modality_config(modality: str, task: str, cameras: tuple, preset: Preset) -> modalities.ModalityConfig:
     """The policy's observation transform at this preset's sizes (points, Gaussians, voxels)."""
     return modalities.ModalityConfig(
@@ -131,8 +140,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
     sampler = OfflineSampler(dataset, train_keys, sampler_config)
     batch_transform = make_batch_transform(train_transform, seq_len > 1, preset.scene_shift)
     prepare = jax.jit(batch_transform)
-    next_batch = (device_batches(sampler, batch_transform) if preset.sample_on_device else
-                  lambda key: prepare(sampler.sample(), key))
+    next_batch = batch_source(sampler, batch_transform, preset.sample_on_device, prepare)
     mesh = parallel.make_mesh(args.devices) if args.devices > 1 else None
     update = parallel.data_parallel_update(algo.update_step, mesh)
 
@@ -183,9 +191,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         with timer.stage("frozen_features"):
             sampler, batch_transform = frozen_feature_sampler(dataset, workdir, state, sampler, train_keys,
                                                               sampler_config, seq_len, preset)
-        prepare = jax.jit(batch_transform)
-        next_batch = (device_batches(sampler, batch_transform) if preset.sample_on_device else
-                      lambda key: prepare(sampler.sample(), key))
+        next_batch = batch_source(sampler, batch_transform, preset.sample_on_device)
 
     observer = make_observer(env, cams, size, size, depth=bool(set(modalities.required_obs_keys(mod_config))
                                                                 & {camera_keys(c)["depth"] for c in cams}))

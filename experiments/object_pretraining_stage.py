@@ -35,8 +35,8 @@ def pretrain_encoder(dataset, keys: tuple[str, ...], sampler_config: SamplerConf
     views (gsrl_jax.data.object_replacement) with the same keys, the rest from `dataset`."""
     if object_targets.DATASET_KEY not in keys:
         raise ValueError(f"object pretraining reads obs/{object_targets.DATASET_KEY}; the sampler's keys are {keys}")
-    sampler, draw = pretraining_batches(dataset, keys, sampler_config.batch_size * sampler_config.seq_length,
-                                        sampler_config.seed, replaced)
+    sampler, draw, n_replaced = pretraining_batches(
+        dataset, keys, sampler_config.batch_size * sampler_config.seq_length, sampler_config.seed, replaced)
     if shift is not None and set_key is None:
         raise ValueError("object shifts need the observation's set key (points or gaussians)")
 
@@ -65,15 +65,15 @@ def pretrain_encoder(dataset, keys: tuple[str, ...], sampler_config: SamplerConf
             curve.append({"step": step, "loss": float(metrics["loss"])})
             print(f"[run] object pretraining step {step}/{steps}: loss {curve[-1]['loss']:.4f}", flush=True)
     record = {"steps": steps, "curve": curve, "seconds": time.time() - t0, "target_dim": target_dim,
-              "replaced_per_batch": draw.replaced}
+              "replaced_per_batch": n_replaced}
     return object_pretraining.encoder_params(state), record
 
 
 def pretraining_batches(dataset, keys: tuple[str, ...], total: int, seed: int,
                         replaced: tuple[object, float] | None = None):
-    """-> (the recorded views' sampler, draw() -> a raw batch of `total` single steps). With
-    `replaced` = (dataset, share), round(total * share) of them come from that dataset of
-    re-placed views, after the recorded ones; draw.replaced says how many."""
+    """-> (the recorded views' sampler, draw() -> a raw batch of `total` single steps, how many
+    of them are re-placed views). With `replaced` = (dataset, share), round(total * share) of
+    them come from that dataset of re-placed views, after the recorded ones."""
     n_replaced = 0 if replaced is None else int(round(total * replaced[1]))
     if replaced is not None and not 0 < n_replaced < total:
         raise ValueError(f"a replaced share of {replaced[1]} leaves no draws from one source in a batch of {total}")
@@ -88,8 +88,7 @@ def pretraining_batches(dataset, keys: tuple[str, ...], total: int, seed: int,
             return batch
         return jax.tree.map(lambda a, b: np.concatenate([a, b]), batch, other.sample())
 
-    draw.replaced = n_replaced
-    return sampler, draw
+    return sampler, draw, n_replaced
 
 
 def obs_spec_target_dim(obs_spec, sampler, prepare, key) -> int:

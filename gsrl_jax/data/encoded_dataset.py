@@ -9,12 +9,30 @@ import jax
 import numpy as np
 
 from gsrl_jax.data import modalities
-from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, dataset_fingerprint
+from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, dataset_fingerprint, derived_record
 
 
 # Low-dim keys copied as they are beside the Gaussians: robosuite's object state, which a
 # learner may train on as an auxiliary target (gsrl_jax.rl.object_targets) but never acts on.
 KEPT_KEYS = ("object",)
+
+
+def demo_steps(demo: dict, keys) -> dict[str, np.ndarray]:
+    """Every step of a read demo, (L + 1, ...) per key: its observations and the last next one."""
+    return {k: np.concatenate([demo["obs"][k], demo["next_obs"][k][-1:]]) for k in keys}
+
+
+def apply_in_chunks(fn, steps: dict[str, np.ndarray], chunk: int) -> np.ndarray:
+    """fn(part, start) over `steps` in slices of `chunk` (static shapes: the last slice padded
+    with its final step, its padded outputs dropped) -> the outputs concatenated, (L, ...)."""
+    n = len(next(iter(steps.values())))
+    outs = []
+    for start in range(0, n, chunk):
+        part = {k: v[start:start + chunk] for k, v in steps.items()}
+        pad = chunk - len(next(iter(part.values())))
+        part = {k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) if pad else v for k, v in part.items()}
+        outs.append(np.asarray(fn(part, start))[: chunk - pad])
+    return np.concatenate(outs)
 
 
 def encode_dataset(dataset: Path, out: Path, mod: modalities.ModalityConfig, encode_fn, seed: int,
@@ -33,11 +51,7 @@ def encode_dataset(dataset: Path, out: Path, mod: modalities.ModalityConfig, enc
                  "seed": seed, "cropped_to": crop, "real_depth": mod.real_depth, "crop_fill": mod.crop_fill,
                  "kept_keys": list(KEPT_KEYS)}
     if out.exists():
-        import h5py
-
-        with h5py.File(out, "r") as f:
-            previous = f["data"].attrs.get("made_from")
-        if previous is not None and json.loads(previous) == made_from:
+        if derived_record(out, "made_from") == made_from:
             return out
         print(f"[run] {out} was encoded from other inputs; encoding again", flush=True)
     features = jax.jit(jax.vmap(lambda o, k: modalities.gaussian_features(o, k, mod, encode_fn)))
@@ -49,16 +63,9 @@ def encode_dataset(dataset: Path, out: Path, mod: modalities.ModalityConfig, enc
     with RobomimicDataset(dataset) as src, DatasetWriter(out, src.env_args, attrs=attrs) as dst:
         for i, name in enumerate(tqdm(src.demo_names(), desc="encode dataset", unit="demo")):
             demo = src.read_demo(name)
-            steps = {k: np.concatenate([demo["obs"][k], demo["next_obs"][k][-1:]]) for k in raw_keys}
-            n = len(demo["actions"]) + 1
-            outs = []
-            for start in range(0, n, chunk):
-                part = {k: v[start:start + chunk] for k, v in steps.items()}
-                pad = chunk - len(next(iter(part.values())))
-                part = {k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) if pad else v for k, v in part.items()}
-                keys = jax.random.split(jax.random.fold_in(key, i * 100_000 + start), chunk)
-                outs.append(np.asarray(features(part, keys))[: chunk - pad])
-            g = np.concatenate(outs).astype(np.float32)
+            g = apply_in_chunks(
+                lambda part, start: features(part, jax.random.split(jax.random.fold_in(key, i * 100_000 + start), chunk)),
+                demo_steps(demo, raw_keys), chunk).astype(np.float32)
             kept = tuple(mod.proprio_keys) + tuple(k for k in KEPT_KEYS if k in demo["obs"])
             low_dim = {k: demo["obs"][k] for k in kept}
             next_low_dim = {k: demo["next_obs"][k] for k in kept if k in demo["next_obs"]}

@@ -27,7 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsrl_jax.data.robomimic_io import DatasetError, DatasetWriter, RobomimicDataset, dataset_fingerprint
+from gsrl_jax.data.robomimic_io import (DatasetError, DatasetWriter, RobomimicDataset, dataset_fingerprint,
+                                       derived_record)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,8 +68,9 @@ def free_joints(m, index: np.ndarray) -> list[int]:
     """qpos addresses of the free joints among the placed entries (position 3 + quaternion 4)."""
     import mujoco
 
+    placed = set(index.tolist())
     starts = [int(m.jnt_qposadr[j]) for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
-    return [a for a in starts if a in set(index.tolist())]
+    return [a for a in starts if a in placed]
 
 
 def robot_geoms(m) -> np.ndarray:
@@ -145,14 +147,9 @@ def build_replacements(dataset_path: str | os.PathLike, out: str | os.PathLike,
 
     out = Path(out)
     made_from = {"source": dataset_fingerprint(dataset_path), "config": dataclasses.asdict(config)}
-    if out.exists():
-        import h5py
-
-        with h5py.File(out, "r") as f:
-            previous = f["data"].attrs.get("object_replacements")
-        if previous is not None and json.loads(previous) == made_from:
-            with RobomimicDataset(out) as ds:
-                return {"path": str(out), "reused": True, "frames": ds.total}
+    if derived_record(out, "object_replacements") == made_from:
+        with RobomimicDataset(out) as ds:
+            return {"path": str(out), "reused": True, "frames": ds.total}
     with RobomimicDataset(dataset_path) as src:
         task = TASK_OF_ENV.get(src.env_name)
         if task is None:

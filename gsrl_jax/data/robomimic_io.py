@@ -102,6 +102,16 @@ def make_env_args(env_name: str, env_kwargs: Mapping[str, Any], **extra: Any) ->
             "env_kwargs": dict(env_kwargs), **extra}
 
 
+def derived_record(path: str | os.PathLike, attr: str) -> dict | None:
+    """The JSON record a file derived from other inputs keeps in `data.attrs[attr]` (what it was
+    made from), or None where `path` does not exist or has none; callers rebuild on a mismatch."""
+    if not Path(path).exists():
+        return None
+    with h5py.File(path, "r") as f:
+        record = f["data"].attrs.get(attr)
+    return None if record is None else json.loads(record)
+
+
 def camera_of_key(key: str) -> str | None:
     """'agentview_image' -> 'agentview' (any of the camera_keys suffixes); None otherwise."""
     for suffix in ("_image", "_depth", "_intrinsics", "_extrinsics"):
