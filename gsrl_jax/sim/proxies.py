@@ -84,6 +84,10 @@ class PolytopeGroup:
     # MuJoCo's OpenGL renderer leaves geoms with alpha < 1 out of the depth buffer (robosuite's
     # depth sees through TwoArmTransport's bin walls and lid) but draws them in segmentation.
     transparent: bool = struct.field(pytree_node=False)
+    # Opaque mesh geoms the proxies leave out (hidden inside a same-body hull, or below
+    # min_extent) but whose own triangles may show (RenderConfig(meshes="triangles")): the
+    # polytope cast skips this group; it carries their materials, labels and bounds.
+    mesh_only: bool = struct.field(pytree_node=False, default=False)
 
 
 @struct.dataclass
@@ -99,6 +103,9 @@ class RenderScene:
     # Materials, normal models and lights for RenderConfig(shading="mujoco"), built on request by
     # gsrl_jax.sim.render.build_render_scene (gsrl_jax.sim.shading.build_shade_model); None here.
     shade: object = None
+    # The visual meshes' triangles for RenderConfig(meshes="triangles") (gsrl_jax.sim.meshes),
+    # built on request by gsrl_jax.sim.render.build_render_scene(..., meshes=True); None here.
+    meshes: object = None
 
     @property
     def num_polytopes(self) -> int:
@@ -319,17 +326,23 @@ def _contained(points: np.ndarray, planes: np.ndarray, tol: float) -> bool:
     return bool(np.all(points @ planes[:, :3].T - planes[:, 3] <= tol))
 
 
-def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConfig()) -> RenderScene:
-    """Render proxies of every geom robosuite's renderer would draw (by group, alpha > 0)."""
+def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConfig(),
+                       mesh_only_group: bool = False) -> RenderScene:
+    """Render proxies of every geom robosuite's renderer would draw (by group, alpha > 0).
+
+    mesh_only_group: also a last group (`PolytopeGroup.mesh_only`) of the opaque mesh geoms left
+    out, for the triangle renderer; the polytope cast ignores it."""
     m = mj_model
     if not isinstance(m, mujoco.MjModel):
         raise TypeError(f"build_render_scene expects a mujoco.MjModel, got {type(m).__name__}")
     closeup = _closeup_test(m, config)
     fine = dataclasses.replace(config, max_planes=max(config.max_planes, config.closeup_max_planes))
     candidates = []  # (geom, body, planes, surface points in the geom frame)
+    drawn = []  # every geom robosuite draws
     for g in range(m.ngeom):
         if int(m.geom_group[g]) not in config.geom_groups or float(m.geom_rgba[g, 3]) <= 0.0:
             continue
+        drawn.append(g)
         out = _geom_planes(m, g, config)
         if out and closeup(g, np.concatenate([pts for _, pts in out])):
             out = _geom_planes(m, g, fine)
@@ -362,7 +375,14 @@ def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConf
         if not hidden:
             kept.append((g, b, planes, pts))
 
-    by_count: dict[tuple[bool, int], list] = {}
+    by_count: dict[tuple, list] = {}
+    if mesh_only_group:
+        have = {g for g, *_ in kept}
+        for g in drawn:
+            if g in have or int(m.geom_type[g]) != _MESH or float(m.geom_rgba[g, 3]) < 1.0:
+                continue
+            planes, pts = _geom_planes(m, g, dataclasses.replace(config, max_pieces=1))[0]
+            by_count.setdefault((False, config.max_planes, True), []).append((g, int(m.geom_bodyid[g]), planes, pts))
     for g, b, planes, pts in kept:
         if len(planes) <= 6:
             f = 6
@@ -371,10 +391,10 @@ def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConf
         else:
             f = config.max_planes if len(planes) <= config.max_planes else fine.max_planes
         transparent = float(m.geom_rgba[g, 3]) < 1.0
-        by_count.setdefault((transparent, f), []).append((g, b, planes, pts))
+        by_count.setdefault((transparent, f, False), []).append((g, b, planes, pts))
     groups = []
-    for transparent, f in sorted(by_count):
-        items = by_count[(transparent, f)]
+    for transparent, f, mesh_only in sorted(by_count, key=lambda key: (key[2], key[0], key[1])):
+        items = by_count[(transparent, f, mesh_only)]
         padded = np.stack([np.concatenate([p, np.tile(_PAD_PLANE, (f - len(p), 1))]) for _, _, p, _ in items])
         groups.append(
             PolytopeGroup(
@@ -390,6 +410,7 @@ def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConf
                                  jnp.float32),
                 alpha=jnp.asarray([float(m.geom_rgba[g, 3]) for g, *_ in items], jnp.float32),
                 transparent=transparent,
+                mesh_only=mesh_only,
             )
         )
     names = tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, c) or "" for c in range(m.ncam))

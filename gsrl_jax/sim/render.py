@@ -50,6 +50,7 @@ from flax import struct
 
 from gsrl_jax.camera import intrinsics_from_fovy, look_at, pixel_centers
 from gsrl_jax.sim import proxies
+from gsrl_jax.sim.meshes import MeshConfig, barycentric, build_mesh_clusters
 from gsrl_jax.sim.proxies import ProxyConfig, RenderScene
 from gsrl_jax.sim.shading import build_shade_model, light_surface, shading_normals
 from gsrl_jax.sim.textures import sample as sample_texture
@@ -59,12 +60,14 @@ from gsrl_jax.types import Camera
 # the same state change (proxies, shading, culling), so that datasets and multi-view caches
 # rendered by an older renderer are told apart (they store RENDERER). 2: greedy hull
 # simplification, 192-plane hands, convex pieces, flat shading. 3: shading "mujoco".
+# 4: meshes "triangles" (either shading).
 
 # OpenCV camera axes in MuJoCo's camera frame (x right, y up, looking down -z).
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
 
 
 SHADINGS = ("flat", "mujoco")
+MESH_MODES = ("proxies", "triangles")
 # Sample points (x right, y down, pixel units from the pixel's top-left corner) of 4x MSAA: the
 # standard rotated grid (0.375, 0.125), (0.875, 0.375), (0.125, 0.625), (0.625, 0.875), counted
 # from the bottom-left as OpenGL counts, so y is mirrored for top-first rows. Measured on Lift
@@ -102,12 +105,21 @@ class RenderConfig:
     # labels keep the centre sample either way. 4 costs four casts per frame. None: 4 with
     # shading "mujoco", 1 with "flat" (`num_samples`).
     samples: int | None = None
+    # "proxies": meshes are their convex proxies (gsrl_jax.sim.proxies). "triangles": the opaque
+    # visual meshes' own triangles with MuJoCo's smooth normals (gsrl_jax.sim.meshes), needing a
+    # scene built with build_render_scene(..., meshes=True) and cull "tiles".
+    meshes: str = "proxies"
 
     def __post_init__(self):
         if self.shading not in SHADINGS:
             raise ValueError(f"RenderConfig.shading must be one of {SHADINGS}, got {self.shading!r}")
         if self.cull not in ("tiles", "view"):
             raise ValueError(f"RenderConfig.cull must be 'tiles' or 'view', got {self.cull!r}")
+        if self.meshes not in MESH_MODES:
+            raise ValueError(f"RenderConfig.meshes must be one of {MESH_MODES}, got {self.meshes!r}")
+        if self.meshes == "triangles" and self.cull != "tiles":
+            raise ValueError('RenderConfig(meshes="triangles") casts through the "tiles" cull only, '
+                             f"got cull={self.cull!r}")
         if self.samples not in (None, 1, 4):
             raise ValueError(f"RenderConfig.samples must be None, 1 or 4, got {self.samples}")
         for name in ("tile", "step_tests", "planes_per_step"):
@@ -124,6 +136,9 @@ class RenderConfig:
 
 def renderer_id(config: "RenderConfig") -> tuple[int, str]:
     """(RENDER_VERSION, RENDERER) of the pixels a config makes; datasets and caches store them."""
+    if config.meshes == "triangles":
+        return 4, (f"gsrl_jax.sim.render v4 (ray-cast convex proxies and mesh triangles, {config.shading} shading, "
+                   f"{config.num_samples} samples)")
     if config.shading == "flat" and config.num_samples == 1:
         return 2, "gsrl_jax.sim.render v2 (ray-cast convex proxies)"
     return 3, f"gsrl_jax.sim.render v3 (ray-cast convex proxies, {config.shading} shading, {config.num_samples} samples)"
@@ -134,14 +149,25 @@ RENDER_VERSION, RENDERER = renderer_id(RenderConfig())
 
 
 def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConfig(),
-                       shading: str | None = None) -> RenderScene:
+                       shading: str | None = None, meshes: bool = False,
+                       mesh_config: MeshConfig = MeshConfig()) -> RenderScene:
     """`gsrl_jax.sim.proxies.build_render_scene`, plus the shade model (materials, normals, lights,
     textures) when `shading` (default: RenderConfig()'s) is "mujoco": that part takes minutes on a
-    CPU (mesh surface sampling), so "flat" scenes do without it."""
-    scene = proxies.build_render_scene(mj_model, config)
+    CPU (mesh surface sampling), so "flat" scenes do without it; plus, with `meshes`, the visual
+    meshes' triangles for RenderConfig(meshes="triangles") (`with_mesh_triangles`)."""
+    scene = proxies.build_render_scene(mj_model, config, mesh_only_group=meshes)
     if (shading or RenderConfig().shading) == "mujoco":
         scene = scene.replace(shade=build_shade_model(mj_model, scene.groups))
+    if meshes:
+        scene = with_mesh_triangles(scene, mj_model, mesh_config)
     return scene
+
+
+def with_mesh_triangles(scene: RenderScene, mj_model: mujoco.MjModel,
+                        mesh_config: MeshConfig = MeshConfig()) -> RenderScene:
+    """The scene with its opaque visual meshes' triangle clusters (`gsrl_jax.sim.meshes`); seconds.
+    Meshes the proxies leave out are drawn only if the scene has their `mesh_only` group."""
+    return scene.replace(meshes=build_mesh_clusters(mj_model, scene.groups, mesh_config))
 
 
 @struct.dataclass
@@ -334,7 +360,7 @@ def _cast_view(scene, n_all, rays, config, offsets, near=None, opaque_only=False
     def cast_set(rays_part, near_part, transparent):
         best = None
         for i, ((n_c, d_c, c_cam, _, _), grp) in enumerate(zip(n_all, scene.groups)):
-            if grp.transparent != transparent:
+            if grp.transparent != transparent or grp.mesh_only:
                 continue
             vis = _view_visible(c_cam, grp.radius[None], half_angle, scene.near_depth)
             t, g, f = _nearest_hits(n_c, d_c, vis, rays_part, near_part[..., None], config.planes_per_step)
@@ -418,26 +444,12 @@ def _pair_nearest_hits(n_c, d_c, vis, rays_t, near, step_tests):
     """
     C, G, F, _ = n_c.shape
     T, Q = rays_t.shape[1:3]
-    S = _pairs_per_step(C, T, Q, G, F, step_tests)
-    total = C * T * G
-    count = jnp.sum(vis, dtype=jnp.int32)
-    (pairs,) = jnp.nonzero(vis.reshape(-1), size=total + (-total) % S, fill_value=0)
-    pairs = pairs.astype(jnp.int32)
-    rays_f = rays_t.reshape(C * T, Q, 2)
-    near_f = None if jnp.ndim(near) == 0 else near.reshape(C * T, Q)
     n_f = n_c.reshape(C * G, F, 3)
     d_f = d_c.reshape(C * G, F)
 
-    def body(state):
-        s, best_t, best_g, best_f = state
-        pair = jax.lax.dynamic_slice_in_dim(pairs, s * S, S)  # (S,) flat (camera, tile, polytope)
-        valid = s * S + jnp.arange(S) < count
-        tile = pair // G  # camera * T + tile
-        local = pair % G
-        poly = (pair // (T * G)) * G + local  # camera * G + polytope
+    def cast(local, poly, r, near_q):
         n = n_f[poly][:, None]  # (S, 1, F, 3)
         d = d_f[poly][:, None]  # (S, 1, F)
-        r = rays_f[tile]  # (S, Q, 2)
         den = n[..., 0] * r[..., 0:1] + n[..., 1] * r[..., 1:2] + n[..., 2]  # (S, Q, F)
         t = d / den
         entry = jnp.where(den < 0, t, -jnp.inf)
@@ -446,8 +458,38 @@ def _pair_nearest_hits(n_c, d_c, vis, rays_t, near, step_tests):
         t_in = jnp.max(entry, axis=-1)  # (S, Q)
         f_in = jnp.argmax(entry, axis=-1).astype(jnp.int32)
         t_out = jnp.min(exit_, axis=-1)
+        hit = (t_in <= t_out) & (t_in > near_q) & ~jnp.any(outside, axis=-1)
+        return t_in, f_in, hit
+
+    return _pairs_loop(vis, rays_t, near, _pairs_per_step(C, T, Q, G, F, step_tests), cast)
+
+
+def _pairs_loop(vis, rays_t, near, S, cast):
+    """The compacted pair loop of `_pair_nearest_hits` around an intersection kernel.
+
+    vis (C, T, G) visible (camera, tile, primitive) pairs; cast(local (S,), poly (S,) camera * G +
+    local, rays (S, Q, 2), near (S, Q) or scalar) -> (t (S, Q), face (S, Q) int32, hit (S, Q)).
+    Returns the nearest hits (C, T, Q): depth (inf: none), primitive index (-1: none), face.
+    """
+    C, T, G = vis.shape
+    Q = rays_t.shape[2]
+    total = C * T * G
+    count = jnp.sum(vis, dtype=jnp.int32)
+    (pairs,) = jnp.nonzero(vis.reshape(-1), size=total + (-total) % S, fill_value=0)
+    pairs = pairs.astype(jnp.int32)
+    rays_f = rays_t.reshape(C * T, Q, 2)
+    near_f = None if jnp.ndim(near) == 0 else near.reshape(C * T, Q)
+
+    def body(state):
+        s, best_t, best_g, best_f = state
+        pair = jax.lax.dynamic_slice_in_dim(pairs, s * S, S)  # (S,) flat (camera, tile, primitive)
+        valid = s * S + jnp.arange(S) < count
+        tile = pair // G  # camera * T + tile
+        local = pair % G
+        poly = (pair // (T * G)) * G + local  # camera * G + primitive
         near_q = near if near_f is None else near_f[tile]
-        hit = (t_in <= t_out) & (t_in > near_q) & ~jnp.any(outside, axis=-1) & valid[:, None]
+        t_in, f_in, hit = cast(local, poly, rays_f[tile], near_q)
+        hit = hit & valid[:, None]
         t_hit = jnp.where(hit, t_in, jnp.inf)
         # Nearest per pixel among this step's pairs, then the lowest index among ties, then its face.
         step_t = jnp.full((C * T, Q), jnp.inf).at[tile].min(t_hit)
@@ -469,6 +511,63 @@ def _pair_nearest_hits(n_c, d_c, vis, rays_t, near, step_tests):
     return t, g, f
 
 
+def _pair_triangle_hits(mc, axes, origin, vis, rays_t, near, step_tests):
+    """Nearest front-facing triangle hit per pixel over the visible (camera, tile, cluster) pairs.
+
+    mc the scene's MeshClusters (N clusters of K triangles); axes (C, N, 3, 3) camera-from-geom
+    rotations of the clusters; origin (C, N, 3) the camera's position in each cluster's geom
+    frame; vis (C, T, N); rays_t, near as in `_pair_nearest_hits`. A pixel's ray is
+    r = (x, y, 1) in the camera frame, so in the geom frame its direction is axes^T r and each of
+    Moller-Trumbore's ray-dependent terms (`gsrl_jax.sim.meshes.ray_triangle`) is r . (axes w) for a
+    vector w of the triangle and the origin: three dot products per ray and triangle, and the ray
+    parameter is the depth along the optical axis. Returns depth (C, T, Q), cluster index (-1:
+    none) and the triangle's index in its cluster.
+    """
+    C, N = axes.shape[:2]
+    T, Q = rays_t.shape[1:3]
+    K = mc.tri.shape[1]
+    axes_f = axes.reshape(C * N, 3, 3)
+    origin_f = origin.reshape(C * N, 3)
+
+    def cast(local, poly, r, near_q):
+        tri = mc.tri[local]  # (S, K, 3, 3)
+        v0, e1, e2 = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+        tvec = origin_f[poly][:, None] - v0  # (S, K, 3)
+        qvec = jnp.cross(tvec, e1)
+        t_num = jnp.sum(e2 * qvec, -1)  # (S, K)
+        a = axes_f[poly]  # (S, 3, 3)
+        # Camera-frame coefficient vectors of det = r . (e2 x e1), u det = r . (e2 x tvec),
+        # v det = r . qvec.
+        w_det, w_u, w_v = (jnp.einsum("sij,skj->ski", a, w)
+                           for w in (jnp.cross(e2, e1), jnp.cross(e2, tvec), qvec))
+
+        def dot(w):  # (S, Q, K)
+            return (r[..., 0:1] * w[:, None, :, 0] + r[..., 1:2] * w[:, None, :, 1]) + w[:, None, :, 2]
+
+        det, u, v = dot(w_det), dot(w_u), dot(w_v)
+        near_k = near_q if jnp.ndim(near_q) == 0 else near_q[..., None]
+        hit = (det > 0) & (u >= 0) & (v >= 0) & (u + v <= det) & (t_num[:, None] > near_k * det)
+        t = jnp.where(hit, t_num[:, None] / jnp.where(det > 0, det, 1.0), jnp.inf)
+        k_best = jnp.argmin(t, axis=-1).astype(jnp.int32)
+        t_k = jnp.min(t, axis=-1)
+        return t_k, k_best, jnp.isfinite(t_k)
+
+    S = max(1, min(C * T * N, step_tests // (Q * K)))
+    return _pairs_loop(vis, rays_t, near, S, cast)
+
+
+def _mesh_geometry(mc, data, rot, trans):
+    """Per camera and cluster: camera-from-geom rotations (C, N, 3, 3), the camera's position in
+    the geom frame (C, N, 3) and the bounding-box centre in the camera frame (C, N, 3)."""
+    R = jnp.asarray(data.geom_xmat, jnp.float32).reshape(-1, 3, 3)[mc.geom]  # (N, 3, 3)
+    x = jnp.asarray(data.geom_xpos, jnp.float32)[mc.geom]
+    axes = jnp.einsum("cij,njk->cnik", rot, R)
+    eye = -jnp.einsum("cji,cj->ci", rot, trans)  # rot is orthogonal (a mirror's too)
+    origin = jnp.einsum("nji,cnj->cni", R, eye[:, None] - x[None])
+    c_cam = jnp.einsum("cij,nj->cni", rot, x + jnp.einsum("nij,nj->ni", R, mc.center)) + trans[:, None]
+    return axes, origin, c_cam
+
+
 def _tiles(rays, H: int, W: int, tile: int):
     """Static tile layout (T, Q), the tiles' rays (C, T, Q, 2) and their bounds lo, hi (C, T, 2)."""
     layout = _tile_layout(H, W, tile)
@@ -477,12 +576,14 @@ def _tiles(rays, H: int, W: int, tile: int):
     return layout, rays_t, jnp.min(rays_t, axis=2) - _RAY_MARGIN, jnp.max(rays_t, axis=2) + _RAY_MARGIN
 
 
-def _cast_tiles(scene, n_all, rays, H, W, config, offsets, near=None, opaque_only=False):
+def _cast_tiles(scene, n_all, rays, H, W, config, offsets, near=None, opaque_only=False, meshes=None):
     """The "tiles" cull: each tile casts against the polytopes its pyramid of rays may meet.
 
     near: None (the scene's near clip) or per pixel (C, P), nothing at or before it is hit (a
     tile culls the polytopes wholly nearer than its pixels' smallest). opaque_only: the
-    transparent layer's hits come back empty."""
+    transparent layer's hits come back empty. meshes: None, or `_mesh_geometry`'s output for
+    scene.meshes: the polytopes of those meshes are left out and their triangles cast instead;
+    a triangle hit's face is -1 - its index in scene.meshes.tri flattened to (N * K, 3, 3)."""
     C, P = rays.shape[:2]
     layout, rays_t, lo, hi = _tiles(rays, H, W, config.tile)
     if near is None:
@@ -494,11 +595,21 @@ def _cast_tiles(scene, n_all, rays, H, W, config, offsets, near=None, opaque_onl
     def cast_set(transparent):
         best = None
         for i, ((n_c, d_c, c_cam, box_axes, _), grp) in enumerate(zip(n_all, scene.groups)):
-            if grp.transparent != transparent:
+            if grp.transparent != transparent or grp.mesh_only:
                 continue
             vis = _tile_visible(c_cam, box_axes, grp.half, grp.radius, lo, hi, near_tile)
+            if meshes is not None:
+                vis = vis & ~scene.meshes.replaced[offsets[i] : offsets[i + 1]]
             t, g, f = _pair_nearest_hits(n_c, d_c, vis, rays_t, near_px, config.step_tests)
             best = _merge(best, (t, jnp.where(g >= 0, g + offsets[i], -1), f))
+        if meshes is not None and not transparent:
+            mc = scene.meshes
+            axes, origin, c_mesh = meshes
+            vis = _tile_visible(c_mesh, axes, mc.half, mc.radius, lo, hi, near_tile)
+            t, g, k = _pair_triangle_hits(mc, axes, origin, vis, rays_t, near_px, config.step_tests)
+            gi = jnp.maximum(g, 0)
+            best = _merge(best, (t, jnp.where(g >= 0, mc.poly[gi], -1),
+                                 jnp.where(g >= 0, -1 - (gi * mc.tri.shape[1] + k), 0)))
         return _no_hits(rays_t.shape[:3]) if best is None else best
 
     hits = cast_set(False) + (_no_hits(rays_t.shape[:3]) if opaque_only else cast_set(True))
@@ -577,13 +688,38 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
     rgb_all = [grp.rgb for grp in scene.groups]
     body_all = [grp.body for grp in scene.groups]
     offsets = [int(o) for o in np.cumsum([0] + [int(grp.geom.shape[0]) for grp in scene.groups])]
+    triangles = config.meshes == "triangles"
+    if triangles and scene.meshes is None:
+        raise ValueError('RenderConfig(meshes="triangles") needs a scene built with '
+                         'gsrl_jax.sim.render.build_render_scene(model, meshes=True) (or with_mesh_triangles)')
+    trans = cams.world_to_cam[:, :3, 3].astype(jnp.float32)
+    mesh_geo = _mesh_geometry(scene.meshes, data, rot, trans) if triangles else None
     if config.cull == "tiles":
-        hits = _cast_tiles(scene, n_all, rays, H, W, config, offsets)
+        hits = _cast_tiles(scene, n_all, rays, H, W, config, offsets, meshes=mesh_geo)
     else:
         hits = _cast_view(scene, n_all, rays, config, offsets)
     t, g, f, t_tr, g_tr, f_tr = hits
 
     normals_w = jnp.concatenate([a[-1] for a in n_all], 0)  # (Gtot, Fmax, 3)
+    geom_tab = jnp.concatenate([grp.geom for grp in scene.groups], 0)
+    geom_xmat = jnp.asarray(data.geom_xmat, jnp.float32).reshape(-1, 3, 3)
+    geom_xpos = jnp.asarray(data.geom_xpos, jnp.float32)
+
+    def triangle(f):
+        """Hit triangle (rows v0, e1, e2) and corner normals, geom frame, of faces f < 0."""
+        ti = jnp.maximum(-1 - f, 0)
+        return (scene.meshes.tri.reshape(-1, 3, 3)[ti], scene.meshes.normals.reshape(-1, 3, 3)[ti])
+
+    def face_normal(g, f):
+        """World-frame outward normal of the hit face: a polytope's plane, or a triangle's."""
+        gi = jnp.maximum(g, 0)
+        if not triangles:
+            return normals_w[gi, f]
+        tri, _ = triangle(f)
+        n_l = jnp.cross(tri[..., 1, :], tri[..., 2, :])
+        n_l = n_l / jnp.maximum(jnp.linalg.norm(n_l, axis=-1, keepdims=True), 1e-20)
+        n_t = jnp.einsum("cpij,cpj->cpi", geom_xmat[geom_tab[gi]], n_l)
+        return jnp.where((f < 0)[..., None], n_t, normals_w[gi, jnp.maximum(f, 0)])
     rgb_tab = jnp.concatenate(rgb_all, 0)
     body_tab = jnp.concatenate(body_all, 0)
     alpha_tab = jnp.concatenate([grp.alpha for grp in scene.groups], 0)
@@ -594,7 +730,7 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
 
     def shaded_flat(g, f):
         gi = jnp.maximum(g, 0)
-        normal = normals_w[gi, f]  # (C, P, 3) world-frame outward normal of the entry face
+        normal = face_normal(g, f)  # (C, P, 3) world-frame outward normal of the entry face
         shade = (
             config.ambient
             + config.diffuse * jnp.maximum(normal @ light, 0.0)
@@ -606,7 +742,6 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
         if scene.shade is None:
             raise ValueError('RenderConfig(shading="mujoco") needs a scene built with '
                              'gsrl_jax.sim.render.build_render_scene(model, shading="mujoco")')
-        geom_tab = jnp.concatenate([grp.geom for grp in scene.groups], 0)
         eye = -jnp.einsum("cji,cj->ci", rot, cams.world_to_cam[:, :3, 3].astype(jnp.float32))  # (C, 3)
         forward = rot[:, 2, :]  # OpenCV +z, world frame
         focal = cams.K[:, 0, 0].astype(jnp.float32)
@@ -619,16 +754,16 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
             ray_w = jnp.einsum("cji,cpj->cpi", rot_v, jnp.concatenate([rays, jnp.ones_like(rays[..., :1])], -1))
             p_w = eye_v[:, None] + jnp.where(jnp.isfinite(t), t, 0.0)[..., None] * ray_w
             geom = geom_tab[gi]
-            R = jnp.asarray(data.geom_xmat, jnp.float32).reshape(-1, 3, 3)[geom]  # (C, P, 3, 3)
-            x = jnp.asarray(data.geom_xpos, jnp.float32)[geom]
+            R = geom_xmat[geom]  # (C, P, 3, 3)
+            x = geom_xpos[geom]
             p_l = jnp.einsum("cpji,cpj->cpi", R, p_w - x)
-            face_l = jnp.einsum("cpji,cpj->cpi", R, normals_w[gi, f])
+            n_face = face_normal(g, f)
+            face_l = jnp.einsum("cpji,cpj->cpi", R, n_face)
             n_l = shading_normals(scene.shade.surfaces, gi, p_l, face_l, jnp.einsum("cpji,cpj->cpi", R, ray_w))
             n_w = jnp.einsum("cpij,cpj->cpi", R, n_l)
             # Metres of surface per pixel step, for the texture's mip level: OpenGL's level uses
             # the longer of the surface steps of one pixel right and one pixel down, (t / f)
             # (e - ray (n.e) / (n.ray)) for the camera axis e on the face plane n.
-            n_face = normals_w[gi, f]
             n_ray = jnp.sum(n_face * ray_w, -1, keepdims=True)
             n_ray = jnp.where(jnp.abs(n_ray) < 1e-3, jnp.where(n_ray < 0, -1e-3, 1e-3), n_ray)
 
@@ -639,8 +774,23 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
             depth_t = jnp.where(jnp.isfinite(t), t, 0.0)
             footprint = depth_t / focal[:, None] * jnp.maximum(pixel_step(0), pixel_step(1))
             tex = sample_texture(scene.shade.textures, gi, p_l, footprint, scene.shade.surfaces.tex_mean[gi])
-            return light_surface(scene.shade.lights, scene.shade.surfaces, gi, p_w, n_w,
-                                 eye_v[:, None], forward[:, None], tex, rgb_scale=rgb_scale)
+            lit = light_surface(scene.shade.lights, scene.shade.surfaces, gi, p_w, n_w,
+                                eye_v[:, None], forward[:, None], tex, rgb_scale=rgb_scale)
+            if not triangles:
+                return lit
+            # A triangle is lit at its corners, with their normals, and the colour interpolated
+            # over it (OpenGL's fixed-function Gouraud shading; the texture modulates per pixel).
+            tri, corner_n = triangle(f)
+            bary = barycentric(tri, p_l)  # (C, P, 3)
+            corners = tri[..., 0:1, :] + jnp.concatenate([jnp.zeros_like(tri[..., :1, :]), tri[..., 1:, :]], -2)
+            gouraud = 0.0
+            for j in range(3):
+                pj = jnp.einsum("cpij,cpj->cpi", R, corners[..., j, :]) + x
+                nj = jnp.einsum("cpij,cpj->cpi", R, corner_n[..., j, :])
+                gouraud = gouraud + bary[..., j : j + 1] * light_surface(
+                    scene.shade.lights, scene.shade.surfaces, gi, pj, nj, eye_v[:, None], forward[:, None],
+                    jnp.ones_like(tex), rgb_scale=rgb_scale)
+            return jnp.where((f < 0)[..., None], jnp.clip(gouraud * tex, 0.0, 1.0), lit)
 
         def shaded(g, f, t):  # noqa: F811  (MuJoCo's lighting replaces the flat look)
             return shade_view(g, f, t, rot, eye)
@@ -653,7 +803,7 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
     color = jnp.where(hit[..., None], shaded(g, f, t), background)
     if config.shading == "mujoco" and scene.shade.mirror_geom >= 0:
         color = _add_reflection(scene, data, cams, config, rays, rot, eye, offsets, g, f, color,
-                                normals_w, geom_tab, shade_view)
+                                face_normal, geom_tab, shade_view)
     # One transparent layer in front of the opaque hit: alpha-blend it, and label it.
     front = (g_tr >= 0) & (t_tr < t)
     a = jnp.where(front, alpha_tab[jnp.maximum(g_tr, 0)], 0.0)[..., None]
@@ -668,7 +818,7 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
     return color.reshape(C, H, W, 3), depth, seg
 
 
-def _add_reflection(scene, data, cams, config, rays, rot, eye, offsets, g, f, color, normals_w, geom_tab,
+def _add_reflection(scene, data, cams, config, rays, rot, eye, offsets, g, f, color, face_normal, geom_tab,
                     shade_view):
     """MuJoCo's reflection in the mirror geom (`gsrl_jax.sim.shading.reflecting_geom`): where a
     pixel shows the mirror's plane, the scene seen from the camera's mirror image, beyond the
@@ -691,11 +841,13 @@ def _add_reflection(scene, data, cams, config, rays, rot, eye, offsets, g, f, co
     ray_w = jnp.einsum("cji,cpj->cpi", rot, jnp.concatenate([rays, jnp.ones_like(rays[..., :1])], -1))
     den = jnp.sum(ray_w * n_m, -1)
     t_plane = -height[:, None] / jnp.where(jnp.abs(den) < 1e-9, -1e-9, den)
-    on = ((g >= 0) & (geom_tab[gi] == mg) & (jnp.sum(normals_w[gi, f] * n_m, -1) > 0.99)
+    on = ((g >= 0) & (geom_tab[gi] == mg) & (jnp.sum(face_normal(g, f) * n_m, -1) > 0.99)
           & (height[:, None] > 0) & (t_plane > 0))
     near = jnp.where(on, t_plane, jnp.inf)
     if config.cull == "tiles":
-        hits = _cast_tiles(scene, n_all_m, rays, cams.height, cams.width, config, offsets, near, opaque_only=True)
+        mesh_geo = _mesh_geometry(scene.meshes, data, rot_m, trans_m) if config.meshes == "triangles" else None
+        hits = _cast_tiles(scene, n_all_m, rays, cams.height, cams.width, config, offsets, near, opaque_only=True,
+                           meshes=mesh_geo)
     else:
         hits = _cast_view(scene, n_all_m, rays, config, offsets, near, opaque_only=True)
     t_r, g_r, f_r = hits[:3]

@@ -1,0 +1,178 @@
+"""The visual meshes' own triangles, for RenderConfig(meshes="triangles").
+
+A convex proxy (gsrl_jax.sim.proxies) stands in for a mesh with a hull of a few dozen planes:
+its silhouette and its normals are those of the hull, not of the mesh (the Panda's fingers,
+hand and links). This module keeps every triangle of every opaque visual mesh the scene draws,
+in the mesh geom's frame, grouped into clusters of `cluster_size` spatially close triangles.
+A cluster's bounding box takes the place of a polytope in the renderer's tile cull, so a tile
+tests only the clusters its rays may meet, and each test is one ray-triangle intersection
+(`ray_triangle`). Back faces are culled, as MuJoCo's renderer does (its scene flag
+mjRND_CULL_FACE is on by default); the robot's shell meshes have inner walls that only this
+keeps out of sight.
+
+The clusters come from splitting the mesh's triangles in two, along the longest side of their
+centroids' bounding box, at a multiple of `cluster_size` near the median, until each part
+holds at most `cluster_size` triangles (a binary space partition read as its leaves). Padding
+triangles are all zeros: their determinant is 0, so they are never hit.
+
+Shading follows MuJoCo's smooth meshes: each triangle corner carries the mesh's normal there
+(`mesh_normal` addressed by `mesh_facenormal`, what mjr_uploadMesh sends to OpenGL), and
+OpenGL's fixed-function pipeline lights the corners and interpolates the colour over the
+triangle (Gouraud shading, `gsrl_jax.sim.render`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+
+_MESH = 7  # mjtGeom mjGEOM_MESH
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshConfig:
+    """How meshes become triangle clusters."""
+
+    # Triangles per cluster: CPU, Lift 84 px agentview + hand camera, 4 samples: 64 is the
+    # measured sweet spot between per-pair overhead (smaller) and culling slack (larger).
+    cluster_size: int = 64
+
+    def __post_init__(self):
+        if int(self.cluster_size) < 1:
+            raise ValueError(f"MeshConfig.cluster_size must be >= 1, got {self.cluster_size}")
+
+
+@struct.dataclass
+class MeshClusters:
+    """N clusters of K triangles, in their geom frames."""
+
+    tri: jax.Array  # (N, K, 3, 3) float32 rows v0, e1 = v1 - v0, e2 = v2 - v0 (zeros: padding)
+    normals: jax.Array  # (N, K, 3, 3) float32 unit normals at v0, v1, v2 (MuJoCo's smooth normals)
+    geom: jax.Array  # (N,) int32 MuJoCo geom id (its pose gives the cluster's)
+    poly: jax.Array  # (N,) int32 index of one of the geom's polytopes in the scene's concatenated groups
+    center: jax.Array  # (N, 3) float32 bounding-box centre, geom frame
+    half: jax.Array  # (N, 3) float32 bounding-box half-extents, geom axes
+    radius: jax.Array  # (N,) float32 bounding-sphere radius about `center`
+    replaced: jax.Array  # (Gtot,) bool: polytopes whose geom the triangles draw (left out of the cast)
+
+    @property
+    def num_triangles(self) -> int:
+        return int(self.tri.shape[0] * self.tri.shape[1])
+
+
+def _clusters(centroids: np.ndarray, k: int) -> list[np.ndarray]:
+    """Index sets of at most k triangles each, by recursive splits (module docstring)."""
+    out = []
+    stack = [np.arange(len(centroids))]
+    while stack:
+        idx = stack.pop()
+        if len(idx) <= k:
+            out.append(idx)
+            continue
+        pts = centroids[idx]
+        axis = int(np.argmax(np.ptp(pts, axis=0)))
+        order = idx[np.argsort(pts[:, axis], kind="stable")]
+        # Left part a multiple of k (at least one cluster, at most all but one): full leaves.
+        cut = max(k, min(len(idx) - 1, int(round(len(idx) / 2 / k)) * k))
+        stack += [order[cut:], order[:cut]]
+    return out
+
+
+def mesh_triangles(m: mujoco.MjModel, geom: int) -> tuple[np.ndarray, np.ndarray]:
+    """(corners (T, 3, 3), corner normals (T, 3, 3)) of a mesh geom, geom frame, float64."""
+    if int(m.geom_type[geom]) != _MESH:
+        raise ValueError(f"geom {geom} is not a mesh (type {int(m.geom_type[geom])})")
+    mesh = int(m.geom_dataid[geom])
+    vadr, vnum = int(m.mesh_vertadr[mesh]), int(m.mesh_vertnum[mesh])
+    nadr, nnum = int(m.mesh_normaladr[mesh]), int(m.mesh_normalnum[mesh])
+    fadr, fnum = int(m.mesh_faceadr[mesh]), int(m.mesh_facenum[mesh])
+    verts = np.asarray(m.mesh_vert[vadr : vadr + vnum], np.float64)  # already in the geom frame
+    normals = np.asarray(m.mesh_normal[nadr : nadr + nnum], np.float64)
+    corners = verts[np.asarray(m.mesh_face[fadr : fadr + fnum], np.int64)]
+    corner_n = normals[np.asarray(m.mesh_facenormal[fadr : fadr + fnum], np.int64)]
+    corner_n /= np.maximum(np.linalg.norm(corner_n, axis=-1, keepdims=True), 1e-12)
+    return corners, corner_n
+
+
+def build_mesh_clusters(m: mujoco.MjModel, groups, config: MeshConfig = MeshConfig()) -> MeshClusters | None:
+    """Triangle clusters of the opaque mesh geoms among the polytopes of `groups`
+    (RenderScene.groups, concatenated in order); None when there are none."""
+    k = int(config.cluster_size)
+    tri, nrm, geom, poly, center, half, radius = [], [], [], [], [], [], []
+    replaced = []
+    first: dict[int, int] = {}
+    offset = 0
+    for grp in groups:
+        ids = [int(g) for g in np.asarray(grp.geom)]
+        for i, g in enumerate(ids):
+            take = (not grp.transparent) and int(m.geom_type[g]) == _MESH
+            replaced.append(take)
+            if take and g not in first:
+                first[g] = offset + i
+        offset += len(ids)
+    for g, p in first.items():
+        corners, corner_n = mesh_triangles(m, g)
+        area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+        keep = area > 0
+        corners, corner_n = corners[keep], corner_n[keep]
+        for idx in _clusters(corners.mean(1), k):
+            c = corners[idx]
+            rows = np.zeros((k, 3, 3))
+            rows[: len(idx), 0] = c[:, 0]
+            rows[: len(idx), 1] = c[:, 1] - c[:, 0]
+            rows[: len(idx), 2] = c[:, 2] - c[:, 0]
+            n = np.zeros((k, 3, 3))
+            n[: len(idx)] = corner_n[idx]
+            pts = c.reshape(-1, 3)
+            lo, hi = pts.min(0), pts.max(0)
+            mid = 0.5 * (lo + hi)
+            tri.append(rows), nrm.append(n), geom.append(g), poly.append(p), center.append(mid)
+            # Widened so float32 rounding cannot let a triangle poke out of its bounds.
+            half.append(0.5 * (hi - lo) * (1 + 1e-5) + 1e-6)
+            radius.append(np.linalg.norm(pts - mid, axis=1).max() * (1 + 1e-5) + 1e-6)
+    if not tri:
+        return None
+    f32 = lambda a: jnp.asarray(np.asarray(a), jnp.float32)  # noqa: E731
+    return MeshClusters(
+        tri=f32(np.stack(tri)), normals=f32(np.stack(nrm)), geom=jnp.asarray(geom, jnp.int32),
+        poly=jnp.asarray(poly, jnp.int32), center=f32(center), half=f32(half), radius=f32(radius),
+        replaced=jnp.asarray(np.asarray(replaced, bool)),
+    )
+
+
+def ray_triangle(tri, origin, direction):
+    """Möller-Trumbore intersection of rays with front-facing triangles (batched, broadcast).
+
+    tri (..., 3, 3) rows v0, e1, e2; origin, direction (..., 3). Returns (t, hit): the ray
+    parameter of the hit (origin + t direction) and whether the ray meets the triangle's front
+    (counter-clockwise) side at t > 0. Edges count as inside (u, v >= 0, u + v <= 1), so a ray
+    through a shared edge hits one of its triangles at least.
+    """
+    v0, e1, e2 = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    pvec = jnp.cross(direction, e2)
+    det = jnp.sum(e1 * pvec, -1)
+    tvec = origin - v0
+    qvec = jnp.cross(tvec, e1)
+    u = jnp.sum(tvec * pvec, -1)
+    v = jnp.sum(direction * qvec, -1)
+    t_num = jnp.sum(e2 * qvec, -1)
+    hit = (det > 0) & (u >= 0) & (v >= 0) & (u + v <= det) & (t_num > 0)
+    return t_num / jnp.where(det > 0, det, 1.0), hit
+
+
+def barycentric(tri, p):
+    """Weights (..., 3) of v0, v1, v2 for points p (..., 3) in the triangles' planes."""
+    v0, e1, e2 = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    w = p - v0
+    d00, d01, d11 = jnp.sum(e1 * e1, -1), jnp.sum(e1 * e2, -1), jnp.sum(e2 * e2, -1)
+    d20, d21 = jnp.sum(w * e1, -1), jnp.sum(w * e2, -1)
+    den = d00 * d11 - d01 * d01
+    den = jnp.where(den > 0, den, 1.0)
+    b1 = (d11 * d20 - d01 * d21) / den
+    b2 = (d00 * d21 - d01 * d20) / den
+    return jnp.stack([1.0 - b1 - b2, b1, b2], -1)
