@@ -10,8 +10,8 @@ fingers anywhere in their range, free objects slid and turned on their support) 
 robosuite (`env.sim.render`, its MjRenderContextOffscreen: 4x MSAA, the model's lights and the
 headlight, MUJOCO_GL=egl or osmesa) for each of the task's cameras at each size, and then by the
 port from the same MjModel / MjData poses, once per `--shadings` entry: "flat" (the default
-RenderConfig, the "before"), "mujoco" (4 colour samples) or "NAME:K" (RenderConfig(shading=NAME,
-samples=K)).
+RenderConfig, the "before"), "mujoco" (4 colour samples), "NAME:K" (RenderConfig(shading=NAME,
+samples=K)) or "NAME:K:triangles" (and meshes="triangles": the visual meshes' own triangles).
 Rows are (task, camera, size, shading) with the mean absolute difference over pixels, channels
 and states (in 0-255 units) and the PSNR of the pooled mean squared error (dB, peak 255); the
 worst single frame's PSNR is given too. All robosuite frames are rendered before any JAX work:
@@ -44,7 +44,7 @@ from gsrl_jax.sim.specs import TASK_SPECS  # noqa: E402
 from gsrl_jax.sim.random_states import random_states  # noqa: E402
 from gsrl_jax.sim.render import RENDERER, RenderConfig, build_render_scene, poses_from_mjdata, render_cameras  # noqa: E402
 
-DEFAULT_OUT = os.path.join(os.path.dirname(__file__), "results", "render_rgb_fidelity_20261222.json")
+DEFAULT_OUT = os.path.join(os.path.dirname(__file__), "results", "render_rgb_fidelity_20261224.json")
 
 
 def robosuite_frames(env, states, cameras, sizes) -> dict:
@@ -89,9 +89,19 @@ def metrics(ours: np.ndarray, ref: np.ndarray) -> dict:
 
 
 def shading_config(name: str) -> RenderConfig:
-    """"flat", "mujoco" (4 samples), or "NAME:K" for RenderConfig(shading=NAME, samples=K)."""
-    shading, _, k = name.partition(":")
-    return RenderConfig(shading=shading, samples=int(k) if k else None)
+    """"flat", "mujoco" (4 samples), "NAME:K" for RenderConfig(shading=NAME, samples=K), and
+    "NAME:K:MESHES" (or "NAME::MESHES") for meshes=MESHES too."""
+    parts = name.split(":")
+    if len(parts) > 3:
+        raise ValueError(f"shading {name!r}: expected NAME[:K[:MESHES]]")
+    shading = parts[0]
+    k = parts[1] if len(parts) > 1 else ""
+    meshes = parts[2] if len(parts) > 2 else "proxies"
+    return RenderConfig(shading=shading, samples=int(k) if k else None, meshes=meshes)
+
+
+def needs_triangles(shadings) -> bool:
+    return any(shading_config(name).meshes == "triangles" for name in shadings)
 
 
 def speed(shadings, envs=24, size=32, reps=3) -> list[dict]:
@@ -101,7 +111,7 @@ def speed(shadings, envs=24, size=32, reps=3) -> list[dict]:
     m, _ = load_model("lift")
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
-    scene = build_render_scene(m, shading="mujoco")
+    scene = build_render_scene(m, shading="mujoco", meshes=needs_triangles(shadings))
     states = random_states(m, d, envs, seed=1)
     poses = []
     for q in states:
@@ -166,7 +176,7 @@ def main(argv=None):
 
     rows = []
     for task, (m, cams, poses, refs) in cases.items():
-        scene = build_render_scene(m, shading="mujoco")
+        scene = build_render_scene(m, shading="mujoco", meshes=needs_triangles(shadings))
         for name in shadings:
             cfg = shading_config(name)
             for s in sizes:

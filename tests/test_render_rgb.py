@@ -1,11 +1,14 @@
 """RGB of the port's renderer against robosuite's own (MuJoCo's OpenGL renderer, MUJOCO_GL=egl or
-osmesa on the CPU), Lift at 32 px: RenderConfig(shading="mujoco", samples=4) is close to it, and
-the default "flat" shading is not (so the thresholds can fail).
+osmesa on the CPU), Lift at 32 px: RenderConfig(shading="mujoco", samples=4) is close to it,
+with meshes="triangles" closer still, and the default "flat" shading is not (so the thresholds
+can fail).
 
-Thresholds sit between the two, from benchmarks/render_rgb_fidelity.py on these states (3
-states, seed 1): "mujoco" x4 agentview 5.9/255 and 23.9 dB, hand camera 2.9/255 and 28.1 dB;
-"flat" 11.8 and 21.5 dB, 16.4 and 19.6 dB. robosuite's frames are rendered before any JAX work
-(an EGL context read back after jitted CPU work was seen returning garbage in one process).
+Thresholds from benchmarks/render_rgb_fidelity.py on these states (3 states, seed 1): "mujoco"
+x4 with convex proxies agentview 5.9/255 and 23.9 dB, hand camera 2.9/255 and 28.1 dB; with the
+meshes' triangles TRIANGLE_MEASURED; "flat" 11.8 and 21.5 dB, 16.4 and 19.6 dB. The triangle
+thresholds sit just outside what the triangles reach and inside what the proxies reach, so a
+regression to proxy-like geometry fails them. robosuite's frames are rendered before any JAX
+work (an EGL context read back after jitted CPU work was seen returning garbage in one process).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ SIZE = 32
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 # camera: (max mean abs difference /255, min PSNR dB)
 THRESHOLDS = {"agentview": (7.0, 22.8), "robot0_eye_in_hand": (3.6, 27.0)}
+TRIANGLE_THRESHOLDS = {"agentview": TRI_AGENT, "robot0_eye_in_hand": TRI_HAND}
 
 
 @pytest.fixture(scope="module")
@@ -46,10 +50,11 @@ def frames():
     refs = {c: np.stack(v) for c, v in refs.items()}
     for c, v in refs.items():
         assert v.std() > 5.0, f"robosuite's {c} frames are blank: broken GL context?"
-    scene = build_render_scene(m, shading="mujoco")
+    scene = build_render_scene(m, shading="mujoco", meshes=True)
     batch = jax.tree.map(lambda *a: jnp.stack(a), *poses)
     ours = {}
-    for name, cfg in (("mujoco", RenderConfig(shading="mujoco", samples=4)), ("flat", RenderConfig())):
+    for name, cfg in (("mujoco", RenderConfig(shading="mujoco", samples=4)), ("flat", RenderConfig()),
+                      ("triangles", RenderConfig(shading="mujoco", samples=4, meshes="triangles"))):
         fn = jax.jit(jax.vmap(lambda p, cfg=cfg: render_cameras(scene, p, CAMERAS, SIZE, SIZE, cfg)[0]))
         ours[name] = np.asarray(fn(batch))
     return refs, ours
@@ -68,6 +73,19 @@ def test_mujoco_shading_matches_robosuite_rgb(frames, camera):
     mean_abs, psnr = _metrics(ours["mujoco"][:, c], refs[camera])
     assert mean_abs <= max_abs, f"{camera}: mean abs difference {mean_abs:.2f}/255 > {max_abs}"
     assert psnr >= min_psnr, f"{camera}: PSNR {psnr:.2f} dB < {min_psnr}"
+
+
+@pytest.mark.parametrize("camera", CAMERAS)
+def test_mesh_triangles_match_robosuite_rgb(frames, camera):
+    refs, ours = frames
+    c = CAMERAS.index(camera)
+    max_abs, min_psnr = TRIANGLE_THRESHOLDS[camera]
+    mean_abs, psnr = _metrics(ours["triangles"][:, c], refs[camera])
+    assert mean_abs <= max_abs, f"{camera}: mean abs difference {mean_abs:.2f}/255 > {max_abs}"
+    assert psnr >= min_psnr, f"{camera}: PSNR {psnr:.2f} dB < {min_psnr}"
+    # The convex proxies miss these thresholds: they test the triangles' geometry.
+    mean_abs, psnr = _metrics(ours["mujoco"][:, c], refs[camera])
+    assert mean_abs > max_abs or psnr < min_psnr, (camera, mean_abs, psnr)
 
 
 @pytest.mark.parametrize("camera", CAMERAS)

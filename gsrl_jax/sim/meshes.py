@@ -15,10 +15,14 @@ centroids' bounding box, at a multiple of `cluster_size` near the median, until 
 holds at most `cluster_size` triangles (a binary space partition read as its leaves). Padding
 triangles are all zeros: their determinant is 0, so they are never hit.
 
-Shading follows MuJoCo's smooth meshes: each triangle corner carries the mesh's normal there
-(`mesh_normal` addressed by `mesh_facenormal`, what mjr_uploadMesh sends to OpenGL), and
-OpenGL's fixed-function pipeline lights the corners and interpolates the colour over the
-triangle (Gouraud shading, `gsrl_jax.sim.render`).
+Shading follows MuJoCo's smooth meshes: each triangle corner carries the normal that
+mjr_uploadMesh (mujoco src/render/classic/render_context.c) sends to OpenGL, and OpenGL's
+fixed-function pipeline lights the corners and interpolates the colour over the triangle
+(Gouraud shading, `gsrl_jax.sim.render`). That normal is the mesh's (`mesh_normal` addressed by
+`mesh_facenormal`), except on a mesh without texture coordinates, where a corner normal whose
+dot product with the face's normal (from its winding) is below 0.8 is replaced by the face's
+normal (`render_normals`): the Panda gripper's finger meshes have corners whose normals point
+into the finger, and MuJoCo shows those faces lit.
 """
 
 from __future__ import annotations
@@ -99,6 +103,21 @@ def mesh_triangles(m: mujoco.MjModel, geom: int) -> tuple[np.ndarray, np.ndarray
     return corners, corner_n
 
 
+# mjr_uploadMesh's test: a corner normal this far from its face's (dot product below) is replaced.
+_CORNER_NORMAL_MIN_DOT = 0.8
+
+
+def render_normals(m: mujoco.MjModel, geom: int, corners: np.ndarray, corner_n: np.ndarray) -> np.ndarray:
+    """The corner normals MuJoCo's renderer uses (module docstring): (T, 3, 3) unit vectors."""
+    mesh = int(m.geom_dataid[geom])
+    if int(m.mesh_texcoordadr[mesh]) >= 0:
+        return corner_n
+    face = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    face /= np.maximum(np.linalg.norm(face, axis=-1, keepdims=True), 1e-12)
+    far = np.sum(corner_n * face[:, None], -1) < _CORNER_NORMAL_MIN_DOT
+    return np.where(far[..., None], face[:, None], corner_n)
+
+
 def build_mesh_clusters(m: mujoco.MjModel, groups, config: MeshConfig = MeshConfig()) -> MeshClusters | None:
     """Triangle clusters of the opaque mesh geoms among the polytopes of `groups`
     (RenderScene.groups, concatenated in order); None when there are none."""
@@ -117,6 +136,7 @@ def build_mesh_clusters(m: mujoco.MjModel, groups, config: MeshConfig = MeshConf
         offset += len(ids)
     for g, p in first.items():
         corners, corner_n = mesh_triangles(m, g)
+        corner_n = render_normals(m, g, corners, corner_n)
         area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
         keep = area > 0
         corners, corner_n = corners[keep], corner_n[keep]

@@ -780,6 +780,8 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
                 return lit
             # A triangle is lit at its corners, with their normals, and the colour interpolated
             # over it (OpenGL's fixed-function Gouraud shading; the texture modulates per pixel).
+            # Measured on Lift at 84 px (4 states): the hand camera 1.10/255 and 31.0 dB this way,
+            # 1.29/255 and 29.9 dB lit per pixel with the interpolated normal.
             tri, corner_n = triangle(f)
             bary = barycentric(tri, p_l)  # (C, P, 3)
             corners = tri[..., 0:1, :] + jnp.concatenate([jnp.zeros_like(tri[..., :1, :]), tri[..., 1:, :]], -2)
