@@ -4,10 +4,11 @@ with meshes="triangles" closer still, and the default "flat" shading is not (so 
 can fail).
 
 Thresholds from benchmarks/render_rgb_fidelity.py on these states (3 states, seed 1): "mujoco"
-x4 with convex proxies agentview 5.9/255 and 23.9 dB, hand camera 2.9/255 and 28.1 dB; with the
-meshes' triangles TRIANGLE_MEASURED; "flat" 11.8 and 21.5 dB, 16.4 and 19.6 dB. The triangle
-thresholds sit just outside what the triangles reach and inside what the proxies reach, so a
-regression to proxy-like geometry fails them. robosuite's frames are rendered before any JAX
+x4 with convex proxies agentview 5.9/255 and 23.9 dB, hand camera 2.9/255 and 28.1 dB; "flat"
+11.8 and 21.5 dB, 16.4 and 19.6 dB. With its first 4 states (2026-12-24) the proxies reach
+agentview 3.56/255 and 26.6 dB, hand camera 2.51 and 28.0 dB, and the meshes' triangles 1.87 and
+33.2 dB, 0.85 and 42.2 dB: the triangle thresholds sit a little outside the triangles' values and
+well inside the proxies', so a regression to proxy-like geometry or normals fails them. robosuite's frames are rendered before any JAX
 work (an EGL context read back after jitted CPU work was seen returning garbage in one process).
 """
 
@@ -28,7 +29,7 @@ SIZE = 32
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 # camera: (max mean abs difference /255, min PSNR dB)
 THRESHOLDS = {"agentview": (7.0, 22.8), "robot0_eye_in_hand": (3.6, 27.0)}
-TRIANGLE_THRESHOLDS = {"agentview": TRI_AGENT, "robot0_eye_in_hand": TRI_HAND}
+TRIANGLE_THRESHOLDS = {"agentview": (2.5, 31.0), "robot0_eye_in_hand": (1.3, 38.0)}
 
 
 @pytest.fixture(scope="module")

@@ -42,8 +42,8 @@ _MESH = 7  # mjtGeom mjGEOM_MESH
 class MeshConfig:
     """How meshes become triangle clusters."""
 
-    # Triangles per cluster: CPU, Lift 84 px agentview + hand camera, 4 samples: 64 is the
-    # measured sweet spot between per-pair overhead (smaller) and culling slack (larger).
+    # Triangles per cluster. Smaller clusters cull tighter but cost more pairs (each pair pays
+    # its gathers and a scatter into its tile); 64, an 8 x 8 tile's pixel count, is not tuned.
     cluster_size: int = 64
 
     def __post_init__(self):
