@@ -47,7 +47,8 @@ def _crop_for(config, image_size: int):
 def _set_encoder_for(config, preset: Preset):
     """`config` with every observation encoder's set keypoints, precision, frame and (unless 0)
     width the preset's."""
-    sizes = {"set_keypoints": preset.set_keypoints, "set_compute_dtype": preset.set_compute_dtype,
+    sizes = {"set_keypoints": preset.set_keypoints, "set_keypoint_scores": preset.set_keypoint_scores,
+             "set_compute_dtype": preset.set_compute_dtype,
              "set_frame": preset.set_frame,
              **({"set_dim": preset.set_width} if preset.set_width else {})}
     return _rewrite_fields(config, lambda name, value: dataclasses.replace(value, **sizes)

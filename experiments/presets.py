@@ -46,6 +46,9 @@ class Preset:
     # Keypoints of the points / Gaussians set encoder (ObsEncoderConfig.set_keypoints; 0: the
     # paper's SetTransformer alone)
     set_keypoints: int
+    # What scores those keypoints (ObsEncoderConfig.set_keypoint_scores): "features" (the
+    # attention blocks' output) or "content" (each element's own appearance, not its position)
+    set_keypoint_scores: str
     # Width of the set encoder's attention blocks (ObsEncoderConfig.set_dim); 0: the learner's
     # own (128, or 16 with small_networks)
     set_width: int
@@ -135,6 +138,7 @@ GPU = Preset(
     real_depth=False,
     gaussian_crop_fill="empty",  # ours; see the CPU preset
     set_keypoints=32,  # robomimic's image keypoints (SpatialSoftmax num_kp)
+    set_keypoint_scores="features",  # ObsEncoderConfig's
     set_width=0,  # ObsEncoderConfig's 128 (the paper gives no SetTransformer width)
     set_compute_dtype="float32",  # the paper's (PyTorch's default) precision
     set_frame="world_and_hands",  # ObsEncoderConfig's
@@ -200,6 +204,7 @@ CPU = Preset(
     # Keypoints placed the cube no closer in set_encoder_probe (8 keypoints: 2.50 / 1.84 cm after
     # 125 / 250 steps; none: 2.28 / 1.84 cm), so the measured preset keeps the paper's encoder.
     set_keypoints=0,
+    set_keypoint_scores="features",
     set_width=0,  # ObsEncoderConfig.small()'s 16
     set_compute_dtype="float32",  # this CPU has no bfloat16 arithmetic
     set_frame="world_and_hands",
@@ -322,7 +327,8 @@ def preset_from_record(fields: dict) -> Preset:
     object loss / scene translation, and those before `demo_perturbation` had unperturbed demos, and those before `learner_lr_decay`
     kept their rates constant, and those before `set_frame` saw world positions as well, and those
     before `object_pretrain_steps` started their encoders at random, and those before
-    `object_pretrain_replacements` pretrained on recorded views only.
+    `object_pretrain_replacements` pretrained on recorded views only, and those before
+    `set_keypoint_scores` scored keypoints from the attention features.
     Unknown or missing fields raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
@@ -330,7 +336,7 @@ def preset_from_record(fields: dict) -> Preset:
                      "aux_object_weight": 0.0, "scene_shift": 0.0, "set_frame": "world_and_hands",
                      "demo_perturbation": 0.0, "learner_lr_decay": False, "object_pretrain_steps": 0,
                      "freeze_pretrained_encoder": False, "object_pretrain_shift": 0.0, "object_pretrain_replacements": 0,
-                     "object_pretrain_replaced_share": 0.5, **fields})
+                     "object_pretrain_replaced_share": 0.5, "set_keypoint_scores": "features", **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:
@@ -391,6 +397,10 @@ def check(preset: Preset) -> None:
         raise ValueError(f"policy_average_decay={preset.policy_average_decay}: must be in [0, 1)")
     if preset.iris_subgoal not in ("features", "proprio"):
         raise ValueError(f"iris_subgoal={preset.iris_subgoal!r}: must be 'features' or 'proprio'")
+    from gsrl_jax.nets.set_transformer import KEYPOINT_SCORES
+
+    if preset.set_keypoint_scores not in KEYPOINT_SCORES:
+        raise ValueError(f"set_keypoint_scores={preset.set_keypoint_scores!r}: must be one of {KEYPOINT_SCORES}")
     if preset.set_compute_dtype not in ("float32", "bfloat16"):
         raise ValueError(f"set_compute_dtype={preset.set_compute_dtype!r}: must be 'float32' or 'bfloat16'")
     from gsrl_jax.data.modalities import CROP_FILLS

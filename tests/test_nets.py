@@ -159,6 +159,41 @@ def test_set_transformer_keypoints_match_float64_reference():
     assert np.max(np.abs(expected - without)) > 1e-2
 
 
+def test_content_keypoints_follow_a_translated_scene():
+    """Keypoints scored by content weigh each element by its own non-position columns (float64
+    reference of the per-element MLP), so moving every element by d moves each keypoint by d,
+    where keypoints scored by the attention features do not follow."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 16, 17))
+    mask = jnp.arange(16)[None, :] < jnp.array([[16], [9]])
+    kw = dict(feature_dim=5, dim=8, num_heads=2, num_inducing=4, num_blocks=1, num_keypoints=3,
+              position_features=6, keypoint_temperature=2.0)
+    content = SetTransformer(**kw, keypoint_scores="content")
+    params = content.init(jax.random.PRNGKey(1), x, mask)
+    _, state = content.apply(params, x, mask, capture_intermediates=True)
+    logits = np.asarray(state["intermediates"]["keypoint_scores"]["__call__"][0], np.float64)
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+    hidden = np.maximum(np.asarray(x, np.float64)[..., 6:] @ p["keypoint_content"]["kernel"]
+                        + p["keypoint_content"]["bias"], 0.0)
+    normed = (hidden - hidden.mean(-1, keepdims=True)) / np.sqrt(hidden.var(-1, keepdims=True) + 1e-6)
+    normed = normed * p["keypoint_content_norm"]["scale"] + p["keypoint_content_norm"]["bias"]
+    expected = normed @ p["keypoint_scores"]["kernel"] + p["keypoint_scores"]["bias"]
+    np.testing.assert_allclose(logits, expected, rtol=1e-4, atol=1e-4)
+
+    shift = jnp.zeros(17).at[:6].set(jnp.array([0.7, -0.4, 0.2, 0.7, -0.4, 0.2]))
+
+    def keypoint_logits(module, params, x):
+        _, state = module.apply(params, x, mask, capture_intermediates=True)
+        return np.asarray(state["intermediates"]["keypoint_scores"]["__call__"][0])
+
+    np.testing.assert_allclose(keypoint_logits(content, params, x + shift), logits, rtol=1e-5, atol=1e-5)
+    features = SetTransformer(**kw)
+    fparams = features.init(jax.random.PRNGKey(1), x, mask)
+    assert np.max(np.abs(keypoint_logits(features, fparams, x + shift)
+                         - keypoint_logits(features, fparams, x))) > 1e-2
+    with pytest.raises(ValueError, match="keypoint_scores"):
+        SetTransformer(**kw, keypoint_scores="colour").init(jax.random.PRNGKey(1), x, mask)
+
+
 def test_set_transformer_bfloat16_tracks_float32():
     """bfloat16 activations over the same float32 parameters: the encoding stays within bf16's
     rounding of the float32 one, and its gradient points the same way."""

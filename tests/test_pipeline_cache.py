@@ -213,7 +213,11 @@ def test_presets_set_every_set_encoder_width_and_keypoints(algo):
     cpu = _set_encoders(learner_configs.learner_config(algo, CPU))
     small = cpu[0].small()
     assert all(e.set_dim == small.set_dim and e.set_keypoints == CPU.set_keypoints
+               and e.set_keypoint_scores == CPU.set_keypoint_scores
                and e.set_compute_dtype == "float32" for e in cpu)
+    content = dataclasses.replace(CPU, set_keypoints=4, set_keypoint_scores="content")
+    chosen = _set_encoders(learner_configs.learner_config(algo, content))
+    assert chosen and all(e.set_keypoints == 4 and e.set_keypoint_scores == "content" for e in chosen)
 
 
 def _crop_sizes(config) -> list[int]:

@@ -24,6 +24,7 @@ def test_every_preset_passes_its_own_check(name):
     ("video_envs=99", "video_envs=99: must be <= num_rollouts"),
     ("set_compute_dtype=float16", "set_compute_dtype='float16': must be 'float32' or 'bfloat16'"),
     ("gaussian_crop_fill=pad", "gaussian_crop_fill='pad': must be one of"),
+    ("set_keypoint_scores=colour", "set_keypoint_scores='colour': must be one of"),
     ("num_gaussians=256", "encoder_gaussians=512 must equal num_gaussians=256"),
 ])
 def test_bad_values_are_named_before_work_starts(item, message):

@@ -49,6 +49,10 @@ class ObsEncoderConfig:
     # pools its feature maps into num_kp=32 keypoints; sets get the same number. 0 turns them off
     # (the paper's SetTransformer).
     set_keypoints: int = 32
+    # What scores a set keypoint (SetTransformer.keypoint_scores): "features", the attention
+    # blocks' output; "content", each element's own colour, opacity, scale and rotation, so
+    # that a keypoint follows an object wherever it is placed.
+    set_keypoint_scores: str = "features"
     # "bfloat16": the set encoder's activations in bfloat16 (SetTransformer.compute_dtype)
     set_compute_dtype: str = "float32"
     # Where a set modality's observation places things. "world_and_hands" (ours, see set_inputs):
@@ -148,7 +152,8 @@ class ObsEncoder(nn.Module):
             mask = x[..., -1] > 0.0 if self.modality == "gaussians" else None
             world = c.set_frame == "world_and_hands"
             x = SetTransformer(c.feature_dim, c.set_dim, c.set_heads, c.set_inducing, c.set_blocks,
-                               num_keypoints=c.set_keypoints, compute_dtype=c.set_compute_dtype,
+                               num_keypoints=c.set_keypoints, keypoint_scores=c.set_keypoint_scores,
+                               compute_dtype=c.set_compute_dtype,
                                position_features=num_position_columns(self.proprio_keys, world),
                                name=self.modality)(set_inputs(x, obs, self.proprio_keys, world), mask)
         elif self.modality == "voxels":

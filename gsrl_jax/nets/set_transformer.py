@@ -17,6 +17,15 @@ coordinates as a feature as soon as one score picks its elements out, instead of
 to decode them from pooled attention features. The keypoints enter the output layer beside the
 pooled feature.
 
+Where a keypoint's score comes from (`keypoint_scores`):
+- "features": the attention blocks' output for each element, which mixes in every element's
+  position, so a score can learn to prefer an element for where it lies.
+- "content": a per-element MLP of the element's own non-position columns (colour, opacity,
+  scale, rotation), so the score of an element depends on what it looks like and never on where
+  it is. A keypoint that picks out the cube's red Gaussians at one placement then picks them out
+  at every placement, as SpatialSoftmax's convolution scores a pixel by its neighbourhood alone,
+  wherever it lies in the image.
+
 `compute_dtype` "bfloat16" runs the embedding, the attention blocks and the pooling in bfloat16
 with float32 parameters (an update over 100 x 12 sets of 2048 elements moves hundreds of GB,
 so its speed is the bytes per activation); keypoint weights, positions and the output layer
@@ -29,6 +38,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+KEYPOINT_SCORES = ("features", "content")
 
 class MAB(nn.Module):
     """Multihead attention block: H = LN(Q + Att(Q, K)); out = LN(H + rFF(H))."""
@@ -80,6 +90,7 @@ class SetTransformer(nn.Module):
     # Keypoint scores are scaled by this at init so that a few elements, not all of them, share
     # a keypoint from the first step (LayerNorm'd features give unit-variance logits).
     keypoint_temperature: float = 4.0
+    keypoint_scores: str = "features"  # or "content" (see the module docstring)
     compute_dtype: str = "float32"  # or "bfloat16" (see the module docstring)
 
     @nn.compact
@@ -88,6 +99,9 @@ class SetTransformer(nn.Module):
             raise ValueError(f"SetTransformer expects (B, N, F), got shape {x.shape}")
         if mask is not None and mask.shape != x.shape[:2]:
             raise ValueError(f"SetTransformer mask must have shape {x.shape[:2]}, got {mask.shape}")
+        if self.keypoint_scores not in KEYPOINT_SCORES:
+            raise ValueError(f"SetTransformer.keypoint_scores must be one of {KEYPOINT_SCORES}, "
+                             f"got {self.keypoint_scores!r}")
         dtype = jnp.dtype(self.compute_dtype)
         h = nn.Dense(self.dim, dtype=dtype, name="embed")(x.astype(jnp.float32))
         for i in range(self.num_blocks):
@@ -98,8 +112,14 @@ class SetTransformer(nn.Module):
             seed, nn.relu(nn.Dense(self.dim, dtype=dtype)(h)), mask)
         features = [pooled[..., 0, :].astype(jnp.float32)]
         if self.num_keypoints:
-            features.append(self._keypoints(h.astype(jnp.float32), x[..., : self.position_features].astype(jnp.float32),
-                                            mask))
+            x32 = x.astype(jnp.float32)
+            if self.keypoint_scores == "content":
+                content = x32[..., self.position_features:]
+                score_input = nn.LayerNorm(name="keypoint_content_norm")(
+                    nn.relu(nn.Dense(self.dim, name="keypoint_content")(content)))
+            else:
+                score_input = h.astype(jnp.float32)
+            features.append(self._keypoints(score_input, x32[..., : self.position_features], mask))
         return nn.Dense(self.feature_dim, name="out")(jnp.concatenate(features, axis=-1))
 
     def _keypoints(self, h: jax.Array, positions: jax.Array, mask: jax.Array | None) -> jax.Array:
