@@ -173,6 +173,26 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         timer.previous = record.get("timings_s", {})
         print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
     records = {s: r for s, r in records.items() if s <= start}
+    observer = make_observer(env, cams, size, size, depth=bool(set(modalities.required_obs_keys(mod_config))
+                                                                & {camera_keys(c)["depth"] for c in cams}))
+
+    def observe(env_state, k):
+        return transform(observer(env.flat_state(env_state)), k)
+
+    def frame(env_state):
+        return observer(env.flat_state(env_state))[camera_keys(cams[0])["image"]]
+
+    video_envs = min(preset.video_envs, preset.num_rollouts) if mesh is None else 0
+    eval_config = evaluate.EvalConfig(num_rollouts=preset.num_rollouts, horizon=preset.horizon,
+                                      video_envs=video_envs)
+    rollout = evaluate.make_rollout(env, observe, algo.policy_step, algo.initial_policy_state, eval_config,
+                                    frame_fn=frame if video_envs else None, mesh=mesh)
+    if start < preset.learner_steps:
+        # The stages up to the first evaluation leave part of the 2-core CPU idle: the
+        # evaluation's compile runs beside them, on a state of the structure it will be given.
+        if timer.clock is not None:
+            timer.clock.thread_labels[evaluate.COMPILE_THREAD] = "evaluate"
+        rollout.compile_ahead(state)
     pretraining = None
     if preset.object_pretrain_steps > 0 and not hasattr(algo, "load_encoder"):
         # a preset's pretraining serves IRIS; the other learners train their encoders as the paper's
@@ -193,20 +213,6 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
                                                               sampler_config, seq_len, preset)
         next_batch = batch_source(sampler, batch_transform, preset.sample_on_device)
 
-    observer = make_observer(env, cams, size, size, depth=bool(set(modalities.required_obs_keys(mod_config))
-                                                                & {camera_keys(c)["depth"] for c in cams}))
-
-    def observe(env_state, k):
-        return transform(observer(env.flat_state(env_state)), k)
-
-    def frame(env_state):
-        return observer(env.flat_state(env_state))[camera_keys(cams[0])["image"]]
-
-    video_envs = min(preset.video_envs, preset.num_rollouts) if mesh is None else 0
-    eval_config = evaluate.EvalConfig(num_rollouts=preset.num_rollouts, horizon=preset.horizon,
-                                      video_envs=video_envs)
-    rollout = evaluate.make_rollout(env, observe, algo.policy_step, algo.initial_policy_state, eval_config,
-                                    frame_fn=frame if video_envs else None, mesh=mesh)
     video_path = workdir / "rollouts.gif"
 
     def run_eval(step: int):

@@ -4,8 +4,10 @@ A run's wall time mixes compiling and computing, and on a fresh machine the comp
 large programs (the batched rollout with the encoder inside, the learner's update) can be
 minutes of it. `CompileClock` listens to JAX's three compile phases (tracing to a jaxpr,
 lowering to MLIR, the backend's compile) while it is active and sums their seconds by the
-jitted function's name and by the caller's current label (a pipeline stage). A program loaded
-from the persistent compilation cache reports only its tracing and lowering.
+jitted function's name and by the caller's current label (a pipeline stage). A compile on a
+thread named in `thread_labels` (a compile started ahead, in the background) is booked to that
+thread's label instead, so it counts for the stage it serves. A program loaded from the
+persistent compilation cache reports only its tracing and lowering.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ class CompileClock:
 
     def __init__(self):
         self.label = "other"
+        self.thread_labels: dict[str, str] = {}  # thread name -> label of the compiles it runs
         self.by_label: dict[str, float] = collections.defaultdict(float)
         self.by_function: dict[str, dict[str, float]] = collections.defaultdict(
             lambda: collections.defaultdict(float))
@@ -37,8 +40,9 @@ class CompileClock:
         if phase is None:
             return
         name = str(kwargs.get("fun_name", "?"))
+        label = self.thread_labels.get(threading.current_thread().name, self.label)
         with self._lock:
-            self.by_label[self.label] += duration
+            self.by_label[label] += duration
             self.by_function[name][phase] += duration
 
     def __enter__(self) -> "CompileClock":

@@ -8,11 +8,18 @@ Episode length is the control step of the first success, or the horizon.
 Envs that reach success keep stepping (shapes stay static); their later steps do not change
 the result. The learner is passed in as an argument (its parameters change between
 evaluations), the env and encoder are closed over (static for a run).
+
+The unroll is one large program (physics, cameras, encoder and policy in one scan): on the
+2-core CPU its compile takes 100 s of the cpu preset's 20 minutes. `Rollout.compile_ahead`
+compiles it on a background thread from a learner state of the right structure, so a caller can
+overlap that compile with work that leaves a core idle (the object pretraining); the first
+evaluation then waits for it and runs the same executable a plain call would have compiled.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import threading
 from typing import Any, Callable, Mapping
 
 import jax
@@ -61,7 +68,7 @@ def make_rollout(
     config: EvalConfig = EvalConfig(),
     frame_fn: Callable[[Any], jax.Array] | None = None,
     mesh=None,
-) -> Callable[[Any, jax.Array], Rollouts]:
+) -> "Rollout":
     """A jitted `rollout(learner_state, key) -> Rollouts` over `config.num_rollouts` envs.
 
     `frame_fn(env_state) -> (H, W, 3) uint8` gives the video frame of one env; it is needed
@@ -105,13 +112,64 @@ def make_rollout(
         raise ValueError("video frames are recorded on one device; use video_envs=0 with a mesh")
     # Frames ride along in the same compiled unroll (one compile, not two).
     compiled = parallel.sharded_over_envs(unroll if config.video_envs else (lambda p, k: unroll(p, k)[:3]), mesh)
+    return Rollout(compiled, n, config.video_envs)
 
-    def rollout(learner_state, key: jax.Array) -> Rollouts:
-        out = compiled(learner_state, jax.random.split(key, n))
-        frames = jnp.swapaxes(out[3], 0, 1) if config.video_envs else None  # (video_envs, T, H, W, 3)
+
+COMPILE_THREAD = "rollout-compile"  # the thread of Rollout.compile_ahead (CompileClock.thread_labels)
+
+
+def _signature(tree) -> tuple:
+    """What an AOT executable is specialised to: the tree's structure and each leaf's shape and dtype."""
+    leaves, treedef = jax.tree.flatten(tree)
+    return treedef, tuple((jnp.shape(x), jnp.result_type(x), bool(getattr(x, "weak_type", False))) for x in leaves)
+
+
+class Rollout:
+    """`rollout(learner_state, key) -> Rollouts`; `compile_ahead(learner_state)` starts its compile
+    on a background thread (see the module docstring)."""
+
+    def __init__(self, compiled: Callable, num_rollouts: int, video_envs: int):
+        self._jitted, self._n, self._video_envs = compiled, num_rollouts, video_envs
+        self._thread: threading.Thread | None = None
+        self._ahead: tuple | None = None  # (signature, executable) once compiled ahead
+        self._ahead_error: BaseException | None = None
+
+    def compile_ahead(self, learner_state) -> bool:
+        """Compile for states shaped like `learner_state` in the background; False (nothing
+        started) where the unroll is split over devices, which has no single executable."""
+        if not hasattr(self._jitted, "lower") or self._thread is not None:
+            return False
+        keys = jax.random.split(jax.random.PRNGKey(0), self._n)
+        signature = _signature((learner_state, keys))
+
+        def work():
+            try:
+                self._ahead = (signature, self._jitted.lower(learner_state, keys).compile())
+            except Exception as error:  # the first call then compiles as usual, and says why
+                self._ahead_error = error
+
+        self._thread = threading.Thread(target=work, name=COMPILE_THREAD, daemon=True)
+        self._thread.start()
+        return True
+
+    def __call__(self, learner_state, key: jax.Array) -> Rollouts:
+        keys = jax.random.split(key, self._n)
+        if self._thread is not None:
+            self._thread.join()
+        if self._ahead_error is not None:
+            print(f"[evaluate] compiling ahead failed ({type(self._ahead_error).__name__}: "
+                  f"{self._ahead_error}); compiling now", flush=True)
+            self._ahead_error = None
+        out = None
+        if self._ahead is not None and self._ahead[0] == _signature((learner_state, keys)):
+            try:
+                out = self._ahead[1](learner_state, keys)
+            except TypeError:  # an aval the signature does not see (e.g. a sharding): compile now
+                self._ahead = None
+        if out is None:
+            out = self._jitted(learner_state, keys)
+        frames = jnp.swapaxes(out[3], 0, 1) if self._video_envs else None  # (video_envs, T, H, W, 3)
         return Rollouts(success=out[0], episode_length=out[1], unstable=out[2], frames=frames)
-
-    return rollout
 
 
 def summarize(rollouts: Rollouts) -> dict:
