@@ -187,9 +187,9 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
                                       video_envs=video_envs)
     rollout = evaluate.make_rollout(env, observe, algo.policy_step, algo.initial_policy_state, eval_config,
                                     frame_fn=frame if video_envs else None, mesh=mesh)
-    if start < preset.learner_steps:
-        # The stages up to the first evaluation leave part of the 2-core CPU idle: the
-        # evaluation's compile runs beside them, on a state of the structure it will be given.
+    if preset.compile_eval_ahead and start < preset.learner_steps:
+        # the evaluation's compile runs beside the stages up to the first evaluation, on a state
+        # of the structure it will be given
         if timer.clock is not None:
             timer.clock.thread_labels[evaluate.COMPILE_THREAD] = "evaluate"
         rollout.compile_ahead(state)

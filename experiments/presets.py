@@ -115,6 +115,10 @@ class Preset:
     num_rollouts: int
     horizon: int | None  # None: the task's robomimic horizon
     video_envs: int
+    # Compile the evaluation's rollout on a background thread while the stages before the first
+    # evaluation run (evaluate.Rollout.compile_ahead); the stages it runs beside slow down by
+    # the share of the cores it takes.
+    compile_eval_ahead: bool
     checkpoint_every: int
 
 
@@ -166,6 +170,7 @@ GPU = Preset(
     num_rollouts=50,  # robomimic
     horizon=None,
     video_envs=4,
+    compile_eval_ahead=False,  # not measured on a GPU host yet
     checkpoint_every=10_000,
 )
 
@@ -201,10 +206,15 @@ CPU = Preset(
     # no measured difference at 24 rollouts; "empty" costs nothing and gives one set per state
     # (BENCHMARKS, "without resampling").
     gaussian_crop_fill="empty",
-    # Keypoints placed the cube no closer in set_encoder_probe (8 keypoints: 2.50 / 1.84 cm after
-    # 125 / 250 steps; none: 2.28 / 1.84 cm), so the measured preset keeps the paper's encoder.
-    set_keypoints=0,
-    set_keypoint_scores="features",
+    # Eight keypoints scored by each Gaussian's own appearance, so that one follows the red cube
+    # wherever it is placed: over seeds 0-2 the preset scored 95.8 / 54.2 / 58.3% at step 3000
+    # and 83.3 / 87.5 / 79.2% at 4500, against 75.0 / 45.8 / 58.3% and 70.8 / 66.7 / 87.5% with
+    # no keypoints (BENCHMARKS, "Keypoints that follow the cube"). They cost ~80 s of pretraining
+    # and ~50-100 s of evaluation, where the set encoder runs on raw Gaussians. Keypoints scored
+    # by the attention features placed the cube no closer in set_encoder_probe, and the paper's
+    # SetTransformer has none.
+    set_keypoints=8,
+    set_keypoint_scores="content",
     set_width=0,  # ObsEncoderConfig.small()'s 16
     set_compute_dtype="float32",  # this CPU has no bfloat16 arithmetic
     set_frame="world_and_hands",
@@ -218,10 +228,11 @@ CPU = Preset(
     # of 384 sets (BENCHMARKS, "The cpu preset learns Lift"), so the steps the budget allows help.
     # With the frozen pretrained encoder an update runs on precomputed features (~40 steps/s);
     # over seeds 0-2 the same training scored 59.7 / 62.5 / 65.3% at steps 1500 / 2250 / 3000
-    # (BENCHMARKS, "Re-placed objects"); this preset itself: 18 / 11 / 14 of 24 (59.7%), seed 0
-    # in 20.7 min from empty caches, idle. One evaluation, at the end: each costs ~2-4 minutes.
-    learner_steps=3000,
-    eval_every=3000,
+    # (BENCHMARKS, "Re-placed objects"), and with keypoints that follow the cube 69.4% at 3000
+    # and 83.3% at 4500 (the 1500 steps cost ~10 s). One evaluation, at the end: each costs
+    # ~4 minutes.
+    learner_steps=4500,
+    eval_every=4500,
     batch_size=32,
     voxel_batch_size=8,
     sample_on_device=False,  # where host and device are one CPU, numpy batches cost no copy
@@ -240,20 +251,25 @@ CPU = Preset(
     # object loss"): no gain, so the paper's learners.
     aux_object_weight=0.0,
     # IRIS's set encoder first learns to read the object state for 750 steps, half of each batch
-    # from views re-rendered with the cube placed anew, then stays frozen: 1500 steps after it
-    # scored 59.7% over seeds 0-2 (recorded views only: 61.1%; the paper's learner on these 40
-    # demos: 45.8% and 25% on seeds 0 / 1). The object state is a training label only; the policy
-    # acts on Gaussians from predicted depth (BENCHMARKS, "A set encoder pretrained to read the
-    # cube", "Re-placed objects"). IRIS only: BCQ and IQL skip it.
+    # from views re-rendered with the cube placed anew, then stays frozen. The object state is a
+    # training label only; the policy acts on Gaussians from predicted depth (BENCHMARKS, "A set
+    # encoder pretrained to read the cube", "Re-placed objects"). IRIS only: BCQ and IQL skip it.
     object_pretrain_steps=750,
     freeze_pretrained_encoder=True,
     object_pretrain_shift=0.0,  # +-3 cm shifts of the recorded Gaussians: no gain over two seeds
+    # Without the re-placed views (94.5 s of the budget) seed 0 scored 19/24 against 20/24 with
+    # them; seeds 1 and 2 were not measured (BENCHMARKS, "Keypoints that follow the cube")
     object_pretrain_replacements=1,
     object_pretrain_replaced_share=0.5,
     scene_shift=0.0,  # measured on seed 0 only (BENCHMARKS, "Random scene translation")
     num_rollouts=24,  # 12 could not tell 1/12 from 3/12 across seeds; 24 in one batched unroll
     horizon=120,  # a scripted Lift demo succeeds in ~60-100 control steps
     video_envs=1,
+    # From empty caches on the idle machine the evaluation took 184.1 s compiled ahead against
+    # 372.1 s compiled at its call; the re-placed views' two stages that the compile ran beside
+    # took 147.8 s against 94.5 s, and the pretraining 306.9 s against 302.6 s (BENCHMARKS,
+    # "The evaluation's compile, started ahead")
+    compile_eval_ahead=True,
     checkpoint_every=250,
 )
 
@@ -312,6 +328,7 @@ TINY = dataclasses.replace(
     num_points=64, voxel_resolution=8, learner_steps=4, eval_every=2, batch_size=4, voxel_batch_size=2,
     object_pretrain_steps=2,
     num_rollouts=2, horizon=3, video_envs=1, checkpoint_every=2,
+    compile_eval_ahead=True,  # the smoke test runs the threaded compile too
 )
 
 PRESETS = {"cpu": CPU, "gpu": GPU, "gpu_fast": GPU_FAST, "tiny": TINY}
@@ -328,7 +345,8 @@ def preset_from_record(fields: dict) -> Preset:
     kept their rates constant, and those before `set_frame` saw world positions as well, and those
     before `object_pretrain_steps` started their encoders at random, and those before
     `object_pretrain_replacements` pretrained on recorded views only, and those before
-    `set_keypoint_scores` scored keypoints from the attention features.
+    `set_keypoint_scores` scored keypoints from the attention features, and those before
+    `compile_eval_ahead` compiled the evaluation at its first call.
     Unknown or missing fields raise TypeError."""
     return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
                      "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
@@ -336,7 +354,8 @@ def preset_from_record(fields: dict) -> Preset:
                      "aux_object_weight": 0.0, "scene_shift": 0.0, "set_frame": "world_and_hands",
                      "demo_perturbation": 0.0, "learner_lr_decay": False, "object_pretrain_steps": 0,
                      "freeze_pretrained_encoder": False, "object_pretrain_shift": 0.0, "object_pretrain_replacements": 0,
-                     "object_pretrain_replaced_share": 0.5, "set_keypoint_scores": "features", **fields})
+                     "object_pretrain_replaced_share": 0.5, "set_keypoint_scores": "features",
+                     "compile_eval_ahead": False, **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:

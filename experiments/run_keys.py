@@ -23,9 +23,10 @@ class StaleRunError(RuntimeError):
     """A run folder holds a learner trained with other settings than the ones asked for."""
 
 
-# Preset fields that only schedule training and evaluation: a rerun that changes them continues
-# the same learner (e.g. more learner_steps resume from the last checkpoint).
-SCHEDULE_FIELDS = ("learner_steps", "eval_every", "checkpoint_every", "video_envs")
+# Preset fields that only schedule training and evaluation, or say when the evaluation compiles:
+# a rerun that changes them continues the same learner (e.g. more learner_steps resume from the
+# last checkpoint).
+SCHEDULE_FIELDS = ("learner_steps", "eval_every", "checkpoint_every", "video_envs", "compile_eval_ahead")
 # Preset fields the Gaussian encoder (and its multi-view data) depends on.
 ENCODER_FIELDS = ("multiview_states", "multiview_arc_views", "encoder_image_size", "encoder_depth_steps",
                   "encoder_render_steps", "encoder_raster_capacity", "encoder_gaussians", "real_depth")
