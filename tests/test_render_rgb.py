@@ -5,11 +5,12 @@ can fail).
 
 Thresholds from benchmarks/render_rgb_fidelity.py on these states (3 states, seed 1): "mujoco"
 x4 with convex proxies agentview 5.9/255 and 23.9 dB, hand camera 2.9/255 and 28.1 dB; "flat"
-11.8 and 21.5 dB, 16.4 and 19.6 dB. With its first 4 states (2026-12-24) the proxies reach
-agentview 3.56/255 and 26.6 dB, hand camera 2.51 and 28.0 dB, and the meshes' triangles 1.87 and
-33.2 dB, 0.85 and 42.2 dB: the triangle thresholds sit a little outside the triangles' values and
-well inside the proxies', so a regression to proxy-like geometry or normals fails them. robosuite's frames are rendered before any JAX
-work (an EGL context read back after jitted CPU work was seen returning garbage in one process).
+11.8 and 21.5 dB, 16.4 and 19.6 dB. On its first 4 states the proxies reach agentview 3.56/255
+and 26.6 dB, hand camera 2.51 and 28.0 dB, and the meshes' triangles 1.87 and 33.2 dB, 0.85 and
+42.2 dB: the triangle thresholds sit a little outside the triangles' values and well inside the
+proxies', so a regression to proxy-like geometry or normals fails them. robosuite's frames are
+rendered before any JAX work (an EGL context read back after jitted CPU work was seen returning
+garbage in one process).
 """
 
 from __future__ import annotations
@@ -66,26 +67,27 @@ def _metrics(ours, ref):
     return float(np.abs(diff).mean()), float(10 * np.log10(255.0**2 / max(float(np.mean(diff**2)), 1e-12)))
 
 
-@pytest.mark.parametrize("camera", CAMERAS)
-def test_mujoco_shading_matches_robosuite_rgb(frames, camera):
+def _assert_within(frames, name, camera, thresholds):
+    """The `name` render of `camera` is within (max mean abs /255, min PSNR dB) of robosuite's."""
     refs, ours = frames
-    c = CAMERAS.index(camera)
-    max_abs, min_psnr = THRESHOLDS[camera]
-    mean_abs, psnr = _metrics(ours["mujoco"][:, c], refs[camera])
+    max_abs, min_psnr = thresholds
+    mean_abs, psnr = _metrics(ours[name][:, CAMERAS.index(camera)], refs[camera])
     assert mean_abs <= max_abs, f"{camera}: mean abs difference {mean_abs:.2f}/255 > {max_abs}"
     assert psnr >= min_psnr, f"{camera}: PSNR {psnr:.2f} dB < {min_psnr}"
+
+
+@pytest.mark.parametrize("camera", CAMERAS)
+def test_mujoco_shading_matches_robosuite_rgb(frames, camera):
+    _assert_within(frames, "mujoco", camera, THRESHOLDS[camera])
 
 
 @pytest.mark.parametrize("camera", CAMERAS)
 def test_mesh_triangles_match_robosuite_rgb(frames, camera):
     refs, ours = frames
-    c = CAMERAS.index(camera)
     max_abs, min_psnr = TRIANGLE_THRESHOLDS[camera]
-    mean_abs, psnr = _metrics(ours["triangles"][:, c], refs[camera])
-    assert mean_abs <= max_abs, f"{camera}: mean abs difference {mean_abs:.2f}/255 > {max_abs}"
-    assert psnr >= min_psnr, f"{camera}: PSNR {psnr:.2f} dB < {min_psnr}"
+    _assert_within(frames, "triangles", camera, (max_abs, min_psnr))
     # The convex proxies miss these thresholds: they test the triangles' geometry.
-    mean_abs, psnr = _metrics(ours["mujoco"][:, c], refs[camera])
+    mean_abs, psnr = _metrics(ours["mujoco"][:, CAMERAS.index(camera)], refs[camera])
     assert mean_abs > max_abs or psnr < min_psnr, (camera, mean_abs, psnr)
 
 

@@ -103,7 +103,8 @@ class SetTransformer(nn.Module):
             raise ValueError(f"SetTransformer.keypoint_scores must be one of {KEYPOINT_SCORES}, "
                              f"got {self.keypoint_scores!r}")
         dtype = jnp.dtype(self.compute_dtype)
-        h = nn.Dense(self.dim, dtype=dtype, name="embed")(x.astype(jnp.float32))
+        x32 = x.astype(jnp.float32)
+        h = nn.Dense(self.dim, dtype=dtype, name="embed")(x32)
         for i in range(self.num_blocks):
             h = ISAB(self.dim, self.num_heads, self.num_inducing, dtype, name=f"isab_{i}")(h, mask)
         seed = self.param("seed", nn.initializers.xavier_uniform(), (1, self.dim))
@@ -112,7 +113,6 @@ class SetTransformer(nn.Module):
             seed, nn.relu(nn.Dense(self.dim, dtype=dtype)(h)), mask)
         features = [pooled[..., 0, :].astype(jnp.float32)]
         if self.num_keypoints:
-            x32 = x.astype(jnp.float32)
             if self.keypoint_scores == "content":
                 content = x32[..., self.position_features:]
                 score_input = nn.LayerNorm(name="keypoint_content_norm")(
