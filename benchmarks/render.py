@@ -17,6 +17,7 @@ JAX work: in one process an EGL context read back after heavy jitted CPU work re
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pickle
@@ -32,12 +33,13 @@ import numpy as np  # noqa: E402
 
 from gsrl_jax.io_utils import atomic_path  # noqa: E402
 from harness import write_results  # noqa: E402
+from render_rgb_fidelity import shading_config  # noqa: E402
 from gsrl_jax.sim.render import Poses, RenderConfig, camera_id, camera_from_pose, cull_stats, render_cameras  # noqa: E402
 
 TASK_ROBOTS = {"Lift": "Panda", "PickPlaceCan": "Panda", "NutAssemblySquare": "Panda", "TwoArmTransport": ["Panda", "Panda"]}
 
 
-def _robosuite_case(task, cameras, batch, seed=0, shading="flat"):
+def _robosuite_case(task, cameras, batch, seed=0, shading="flat", meshes=False):
     import mujoco
     import robosuite
     from robosuite.controllers import load_composite_controller_config
@@ -76,7 +78,7 @@ def _robosuite_case(task, cameras, batch, seed=0, shading="flat"):
     stacked = [np.stack(a).astype(np.float32) for a in zip(*poses)]
     poses = dict(geom_xpos=stacked[0], geom_xmat=stacked[1].reshape(batch, -1, 3, 3),
                  cam_xpos=stacked[2], cam_xmat=stacked[3].reshape(batch, -1, 3, 3))
-    return env, m, build_render_scene(m, shading=shading), poses
+    return env, m, build_render_scene(m, shading=shading, meshes=meshes), poses
 
 
 def _time_robosuite(env, cameras, sizes, frames):
@@ -124,7 +126,7 @@ def _bench(scene, poses_np, cameras, batch, size, config, iters):
 
 def _settings(config):
     keys = ("cull", "tile", "step_tests") if config.cull == "tiles" else ("cull", "planes_per_step", "pixel_chunk")
-    keys += ("shading", "num_samples")
+    keys += ("shading", "num_samples", "meshes")
     return {k: getattr(config, k) for k in keys}
 
 
@@ -158,8 +160,9 @@ def main(argv=None):
     ap.add_argument("--step-tests", type=int, default=RenderConfig.step_tests, help="RenderConfig.step_tests (tiles)")
     ap.add_argument("--planes-per-step", default="192", help="comma list of RenderConfig.planes_per_step (view cull)")
     ap.add_argument("--pixel-chunk", type=int, default=None, help="RenderConfig.pixel_chunk (view cull)")
-    ap.add_argument("--shadings", default="flat", help="comma list of RenderConfig.shading: flat, mujoco "
-                    "(MuJoCo's lighting with 4x supersampling, what robosuite draws)")
+    ap.add_argument("--shadings", default="flat", help="comma list of flat, mujoco (MuJoCo's lighting with "
+                    "4x supersampling, what robosuite draws), NAME:K (K colour samples) or NAME:K:triangles "
+                    "(the visual meshes' own triangles), as render_rgb_fidelity.shading_config reads them")
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--robosuite-frames", type=int, default=20)
     ap.add_argument("--scene-file", default=None, help="pickled (scene, poses) from --save-scene")
@@ -173,16 +176,19 @@ def main(argv=None):
     iters = args.iters
     if args.quick:
         sizes, batches, chunks, iters, args.robosuite_frames = [24], [2], chunks[:1], 1, 2
-    shadings = args.shadings.split(",")
-    if any(sh not in ("flat", "mujoco") for sh in shadings):
-        ap.error(f"--shadings takes flat and/or mujoco, got {args.shadings!r}")
+    try:
+        looks = [shading_config(name) for name in args.shadings.split(",")]
+    except ValueError as e:
+        ap.error(f"--shadings {args.shadings!r}: {e}")
     configs = []
-    for shading in shadings:
+    for look in looks:
         for cull in culls:
             if cull == "tiles":
-                configs.append(RenderConfig(cull="tiles", tile=args.tile, step_tests=args.step_tests, shading=shading))
+                configs.append(dataclasses.replace(look, cull="tiles", tile=args.tile, step_tests=args.step_tests))
             elif cull == "view":
-                configs += [RenderConfig(cull="view", planes_per_step=c, pixel_chunk=args.pixel_chunk, shading=shading)
+                if look.meshes == "triangles":
+                    ap.error("--shadings with triangles casts through the tiles cull only")
+                configs += [dataclasses.replace(look, cull="view", planes_per_step=c, pixel_chunk=args.pixel_chunk)
                             for c in chunks]
             else:
                 ap.error(f"--cull takes tiles and/or view, got {cull!r}")
@@ -203,7 +209,8 @@ def main(argv=None):
     else:
         # a "mujoco" scene carries the lighting tables as well; "flat" configs ignore them
         env, _, scene, poses = _robosuite_case(args.task, cameras, max(batches),
-                                               shading="mujoco" if "mujoco" in shadings else "flat")
+                                               shading="mujoco" if any(c.shading == "mujoco" for c in looks) else "flat",
+                                               meshes=any(c.meshes == "triangles" for c in looks))
         if args.save_scene:
             with atomic_path(args.save_scene) as tmp, open(tmp, "wb") as f:
                 pickle.dump((jax.tree.map(np.asarray, scene), poses), f)
