@@ -33,8 +33,9 @@ import numpy as np  # noqa: E402
 
 from gsrl_jax.io_utils import atomic_path  # noqa: E402
 from harness import write_results  # noqa: E402
-from render_rgb_fidelity import shading_config  # noqa: E402
-from gsrl_jax.sim.render import Poses, RenderConfig, camera_id, camera_from_pose, cull_stats, render_cameras  # noqa: E402
+
+from gsrl_jax.sim.render import (Poses, RenderConfig, camera_id, camera_from_pose, config_from_spec,  # noqa: E402
+                                 cull_stats, render_cameras)
 
 TASK_ROBOTS = {"Lift": "Panda", "PickPlaceCan": "Panda", "NutAssemblySquare": "Panda", "TwoArmTransport": ["Panda", "Panda"]}
 
@@ -162,7 +163,7 @@ def main(argv=None):
     ap.add_argument("--pixel-chunk", type=int, default=None, help="RenderConfig.pixel_chunk (view cull)")
     ap.add_argument("--shadings", default="flat", help="comma list of flat, mujoco (MuJoCo's lighting with "
                     "4x supersampling, what robosuite draws), NAME:K (K colour samples) or NAME:K:triangles "
-                    "(the visual meshes' own triangles), as render_rgb_fidelity.shading_config reads them")
+                    "(the visual meshes' own triangles): render.config_from_spec")
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--robosuite-frames", type=int, default=20)
     ap.add_argument("--scene-file", default=None, help="pickled (scene, poses) from --save-scene")
@@ -177,7 +178,7 @@ def main(argv=None):
     if args.quick:
         sizes, batches, chunks, iters, args.robosuite_frames = [24], [2], chunks[:1], 1, 2
     try:
-        looks = [shading_config(name) for name in args.shadings.split(",")]
+        looks = [config_from_spec(name) for name in args.shadings.split(",")]
     except ValueError as e:
         ap.error(f"--shadings {args.shadings!r}: {e}")
     configs = []

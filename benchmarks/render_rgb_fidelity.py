@@ -42,7 +42,8 @@ from harness import write_results  # noqa: E402
 from gsrl_jax.sim.build import make_robosuite_env  # noqa: E402
 from gsrl_jax.sim.specs import TASK_SPECS  # noqa: E402
 from gsrl_jax.sim.random_states import random_states  # noqa: E402
-from gsrl_jax.sim.render import RENDERER, RenderConfig, build_render_scene, poses_from_mjdata, render_cameras  # noqa: E402
+from gsrl_jax.sim.render import (RENDERER, RenderConfig, build_render_scene, config_from_spec,  # noqa: E402
+                                 poses_from_mjdata, render_cameras)
 
 DEFAULT_OUT = os.path.join(os.path.dirname(__file__), "results", "render_rgb_fidelity_20261224.json")
 
@@ -90,14 +91,8 @@ def metrics(ours: np.ndarray, ref: np.ndarray) -> dict:
 
 def shading_config(name: str) -> RenderConfig:
     """"flat", "mujoco" (4 samples), "NAME:K" for RenderConfig(shading=NAME, samples=K), and
-    "NAME:K:MESHES" (or "NAME::MESHES") for meshes=MESHES too."""
-    parts = name.split(":")
-    if len(parts) > 3:
-        raise ValueError(f"shading {name!r}: expected NAME[:K[:MESHES]]")
-    shading = parts[0]
-    k = parts[1] if len(parts) > 1 else ""
-    meshes = parts[2] if len(parts) > 2 else "proxies"
-    return RenderConfig(shading=shading, samples=int(k) if k else None, meshes=meshes)
+    "NAME:K:MESHES" (or "NAME::MESHES") for meshes=MESHES too (render.config_from_spec)."""
+    return config_from_spec(name)
 
 
 def needs_triangles(shadings) -> bool:

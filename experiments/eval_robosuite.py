@@ -104,7 +104,7 @@ def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None
     from gsrl_jax.sim.env import EnvConfig, make_env
 
     from experiments import learner_configs, learner_loop, pipeline
-    from experiments.presets import preset_from_record
+    from experiments.presets import preset_from_record, render_config
 
     try:
         preset = preset_from_record(results["config"]["preset"])
@@ -125,7 +125,8 @@ def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None
     ckpt_dir = Path(run_dir) / "learner" / "ckpt"
 
     transform = rse.policy_transform(mod, encoder_dir, is_hand)
-    observe = rse.make_mjx_observe(env, mod, transform, size)
+    look = render_config(preset)  # the run's own look, so the MJX side reproduces its evaluation
+    observe = rse.make_mjx_observe(env, mod, transform, size, look)
     state0 = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     obs_spec = rse.obs_spec_of(jax.eval_shape(observe, state0, jax.random.PRNGKey(0)))
     recorded = {k: list(v) for k, v in results["config"].get("obs_spec", {}).items()}
@@ -138,7 +139,7 @@ def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None
     algo, state = rse.restore_learner(algo_name, learner_config, obs_spec, env.action_dim, str(ckpt_dir), step)
     frame_fn, video_envs = None, min(preset.video_envs, n)
     if video_envs:  # the run's rollout carried frames: the same program, so its compile cache serves
-        frame_observer = make_observer(env, cams, size, size, depth=rse.needs_depth(mod))
+        frame_observer = make_observer(env, cams, size, size, depth=rse.needs_depth(mod), render=look)
         frame_fn = lambda s: frame_observer(env.flat_state(s))[camera_keys(cams[0])["image"]]  # noqa: E731
     rollout = evaluate.make_rollout(env, observe, algo.policy_step, algo.initial_policy_state,
                                     evaluate.EvalConfig(num_rollouts=n, horizon=horizon, video_envs=video_envs),

@@ -29,7 +29,7 @@ from gsrl_jax.types import Batch
 
 from experiments.crash_points import crash_point
 from experiments.learner_configs import learner_config, sequence_length
-from experiments.presets import Preset
+from experiments.presets import Preset, render_config
 from experiments.run_keys import check_resumable, run_key
 from experiments.stage_timer import Timer
 
@@ -107,8 +107,25 @@ def modality_config(modality: str, task: str, cameras: tuple, preset: Preset) ->
         real_depth=preset.real_depth and modality == "gaussians", crop_fill=preset.gaussian_crop_fill)
 
 
+def evaluation_look(dataset: Path, preset: Preset):
+    """The RenderConfig the evaluation draws its cameras with: the preset's look, which must be
+    the one the dataset's images were drawn with where the file records it (a robomimic file
+    from robosuite records none). Raises ValueError naming both where they differ."""
+    from gsrl_jax.data.observe import dataset_render_config
+    from gsrl_jax.data.robomimic_io import RobomimicDataset
+
+    look = render_config(preset)
+    with RobomimicDataset(dataset) as ds:
+        recorded = "render_look" in ds.data_attrs
+    if recorded and dataset_render_config(dataset) != look:
+        raise ValueError(f"{dataset}: its images were drawn with {dataset_render_config(dataset)}, the preset's "
+                         f"render_look={preset.render_look!r} draws {look}: the policy would be evaluated on "
+                         "another look than it trained on")
+    return look
+
+
 def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn, workdir: Path, timer: Timer,
-                       encoder_id: str = ""):
+                       encoder_id: str = "", replacements_ahead=None):
     from gsrl_jax.data.observe import make_observer
     from gsrl_jax.sim.env import EnvConfig, make_env
 
@@ -174,7 +191,8 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         print(f"[run] resumed learner at step {start} ({len(evaluations)} evaluations so far)", flush=True)
     records = {s: r for s, r in records.items() if s <= start}
     observer = make_observer(env, cams, size, size, depth=bool(set(modalities.required_obs_keys(mod_config))
-                                                                & {camera_keys(c)["depth"] for c in cams}))
+                                                                & {camera_keys(c)["depth"] for c in cams}),
+                             render=evaluation_look(raw_dataset, preset))
 
     def observe(env_state, k):
         return transform(observer(env.flat_state(env_state)), k)
@@ -202,7 +220,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         replaced = None
         if preset.object_pretrain_replacements > 0:
             replaced = replaced_views(raw_dataset, workdir, preset, args.seed, mod_config, encode_fn, timer,
-                                      encoder_id)
+                                      encoder_id, replacements_ahead)
         state, pretraining = _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler_config,
                                        seq_len, preset, obs_spec, jax.random.fold_in(init_key, 1), timer, args.task,
                                        replaced)
@@ -315,16 +333,36 @@ def frozen_feature_sampler(dataset: Path, workdir: Path, state, sampler: Offline
     return features, make_batch_transform(transform, seq_len > 1)
 
 
+def pretrains_on_replacements(algo_name: str, preset: Preset) -> bool:
+    """Does this run's object pretraining read re-placed views? IRIS's does where the preset asks
+    for them; the other learners skip the pretraining."""
+    return (preset.object_pretrain_steps > 0 and preset.object_pretrain_replacements > 0
+            and hasattr(learner(algo_name), "load_encoder"))
+
+
+def replacements_path(workdir: Path) -> Path:
+    return workdir / "object_replacements.hdf5"
+
+
+def replacement_config(preset: Preset, seed: int):
+    from gsrl_jax.data.object_replacement import ReplacementConfig
+
+    return ReplacementConfig(per_state=preset.object_pretrain_replacements, seed=seed)
+
+
 def replaced_views(raw_dataset: Path, workdir: Path, preset: Preset, seed: int, mod_config, encode_fn,
-                   timer: Timer, encoder_id: str) -> Path:
+                   timer: Timer, encoder_id: str, ahead=None) -> Path:
     """The dataset's states re-rendered with their objects placed anew
     (gsrl_jax.data.object_replacement), in the learner's observation keys: for Gaussians
-    encoded by the same frozen encoder as the dataset."""
-    from gsrl_jax.data.object_replacement import ReplacementConfig, build_replacements
+    encoded by the same frozen encoder as the dataset. `ahead` (replacements_ahead.ReplacementsAhead)
+    is the same build already running on a background thread: this waits for it."""
+    from gsrl_jax.data.object_replacement import build_replacements
 
     with timer.stage("object_replacements"):
-        record = build_replacements(raw_dataset, workdir / "object_replacements.hdf5", ReplacementConfig(
-            per_state=preset.object_pretrain_replacements, seed=seed))
+        if ahead is not None:
+            record = ahead.result()
+        else:
+            record = build_replacements(raw_dataset, replacements_path(workdir), replacement_config(preset, seed))
         print(f"[run] object replacements: {json.dumps(record)}", flush=True)
     path = Path(record["path"])
     if encode_fn is not None:

@@ -49,8 +49,10 @@ from gsrl_jax.io_utils import atomic_path, atomic_write_text
 from gsrl_jax.sim.specs import TASK_SPECS
 
 from experiments.crash_points import crash_point
-from experiments.learner_loop import train_and_evaluate
-from experiments.presets import PRESETS, Preset
+from experiments.learner_loop import (pretrains_on_replacements, replacement_config, replacements_path,
+                                     train_and_evaluate)
+from experiments.presets import PRESETS, Preset, render_config
+from experiments.replacements_ahead import THREAD as REPLACEMENTS_THREAD, ReplacementsAhead
 from experiments.run_keys import ENCODER_FIELDS, dataset_fingerprint, fingerprint, params_fingerprint, run_key
 from experiments.stage_timer import Timer
 
@@ -140,18 +142,19 @@ def ensure_dataset(args, preset: Preset, size: int) -> Path:
             ds.check_task(args.task)
         return args.dataset
     from gsrl_jax.data.generate import GenerateConfig, generate
-    from gsrl_jax.sim.render import RENDER_VERSION
+    from gsrl_jax.sim.render import renderer_tag
 
     tag = "" if preset.demo_horizon is None else f"_h{preset.demo_horizon}"
     if preset.demo_perturbation:
         tag += f"_dart{preset.demo_perturbation:g}"
-    # the renderer's version is in the name: images from an older renderer are never reused
-    name = f"{args.task}_{preset.num_demos}demos_{size}px{tag}_r{RENDER_VERSION}_seed{args.seed}.hdf5"
+    render = render_config(preset)
+    # the renderer's version and look are in the name: images drawn otherwise are never reused
+    name = f"{args.task}_{preset.num_demos}demos_{size}px{tag}_{renderer_tag(render)}_seed{args.seed}.hdf5"
     path = args.out / "cache" / "datasets" / name
     stats = generate(GenerateConfig(task=args.task, num_demos=preset.num_demos, image_size=size,
                                     batch_size=preset.demo_batch_size, seed=args.seed,
                                     horizon=preset.demo_horizon,
-                                    perturbation=preset.demo_perturbation), path)
+                                    perturbation=preset.demo_perturbation, render=render), path)
     print(f"[run] dataset {path} ({json.dumps({k: v for k, v in stats.items() if k != 'path'})})", flush=True)
     return path
 
@@ -236,6 +239,12 @@ def _run(args, preset: Preset, workdir: Path, timer: Timer) -> int:
     with timer.stage("dataset"):
         dataset = ensure_dataset(args, preset, size)
     crash_point("dataset")
+    ahead = None
+    if (preset.replacements_ahead and pretrains_on_replacements(args.algo, preset)
+            and not (workdir / "progress.json").exists()):  # a resumed run may be past the pretraining
+        if timer.clock is not None:
+            timer.clock.thread_labels[REPLACEMENTS_THREAD] = "object_replacements"
+        ahead = ReplacementsAhead(dataset, replacements_path(workdir), replacement_config(preset, args.seed))
     encode_fn, encoder_info = None, None
     if args.modality == "gaussians":
         with timer.stage("encoder"):
@@ -245,7 +254,8 @@ def _run(args, preset: Preset, workdir: Path, timer: Timer) -> int:
 
         encode_fn = functools.partial(encode, params, is_hand=encoder_is_hand(args.task))
     evaluations, info = train_and_evaluate(args, preset, dataset, size, encode_fn, workdir, timer,
-                                           encoder_id=encoder_info["fingerprint"] if encoder_info else "")
+                                           encoder_id=encoder_info["fingerprint"] if encoder_info else "",
+                                           replacements_ahead=ahead)
     best = max(evaluations, key=lambda e: e["success_rate"])
     results = {
         "task": args.task, "algo": args.algo, "modality": args.modality, "seed": args.seed,

@@ -23,6 +23,11 @@ class Preset:
     # per-episode noise scale on the executed arm deltas; 0 records the experts' own paths
     demo_perturbation: float
     image_size: int  # policy camera resolution (robomimic image datasets: 84)
+    # How the port draws every camera image of the run, demos, training views and evaluations
+    # alike (gsrl_jax.sim.render.config_from_spec): "flat", the renderer's default look, or
+    # "mujoco:4:triangles", MuJoCo's lighting of the meshes' own triangles with robosuite's 4x
+    # MSAA, which is what robosuite's own cameras show
+    render_look: str
     # encoder (paper Sec. IV): multi-view data and the two training stages
     multiview_states: int  # demo states rendered from all views
     multiview_arc_views: int  # extra cameras on an arc around the workspace
@@ -119,11 +124,15 @@ class Preset:
     # evaluation run (evaluate.Rollout.compile_ahead); the stages it runs beside slow down by
     # the share of the cores it takes.
     compile_eval_ahead: bool
+    # Build the object pretraining's re-placed views on a background thread while the encoder
+    # trains (experiments/replacements_ahead.py); the same file either way.
+    replacements_ahead: bool
     checkpoint_every: int
 
 
 GPU = Preset(
     name="gpu",
+    render_look="flat",  # RenderConfig's default
     num_demos=200,  # paper Sec. V: 200 PH demos per task
     demo_batch_size=64,
     demo_horizon=None,
@@ -171,11 +180,13 @@ GPU = Preset(
     horizon=None,
     video_envs=4,
     compile_eval_ahead=False,  # not measured on a GPU host yet
+    replacements_ahead=False,  # no preset on a GPU host re-places objects
     checkpoint_every=10_000,
 )
 
 CPU = Preset(
     name="cpu",
+    render_look="flat",  # RenderConfig's default
     # IRIS on the true Lift state scores 53% over seeds 0-2 with 10 demos and 86% with 40 (step
     # 750), but on Gaussians 40 demos did not beat 10: 6/24 at best over 1500 steps, and 9-11/24
     # after 2700 steps at 320 compact slots (seeds 0 and 1), against 11-12/24 here. They cost the
@@ -270,6 +281,9 @@ CPU = Preset(
     # took 147.8 s against 94.5 s, and the pretraining 306.9 s against 302.6 s (BENCHMARKS,
     # "The evaluation's compile, started ahead")
     compile_eval_ahead=True,
+    # the encoder stage's compiles leave one of the two cores idle (BENCHMARKS, "The re-placed
+    # views built beside the encoder")
+    replacements_ahead=True,
     checkpoint_every=250,
 )
 
@@ -334,6 +348,17 @@ TINY = dataclasses.replace(
 PRESETS = {"cpu": CPU, "gpu": GPU, "gpu_fast": GPU_FAST, "tiny": TINY}
 
 
+# What a field that a run recorded before the field existed meant (preset_from_record).
+RECORD_DEFAULTS = {"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
+                   "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
+                   "iris_subgoal": "features", "aux_object_weight": 0.0, "scene_shift": 0.0,
+                   "set_frame": "world_and_hands", "demo_perturbation": 0.0, "learner_lr_decay": False,
+                   "object_pretrain_steps": 0, "freeze_pretrained_encoder": False, "object_pretrain_shift": 0.0,
+                   "object_pretrain_replacements": 0, "object_pretrain_replaced_share": 0.5,
+                   "set_keypoint_scores": "features", "compile_eval_ahead": False, "render_look": "flat",
+                   "replacements_ahead": False}
+
+
 def preset_from_record(fields: dict) -> Preset:
     """The Preset a run's results.json recorded (`config.preset`). Runs recorded before
     `gaussian_crop_fill` existed resampled the cropped Gaussians, and those recorded before
@@ -346,16 +371,10 @@ def preset_from_record(fields: dict) -> Preset:
     before `object_pretrain_steps` started their encoders at random, and those before
     `object_pretrain_replacements` pretrained on recorded views only, and those before
     `set_keypoint_scores` scored keypoints from the attention features, and those before
-    `compile_eval_ahead` compiled the evaluation at its first call.
+    `compile_eval_ahead` compiled the evaluation at its first call, and those before `render_look`
+    drew the flat look, and those before `replacements_ahead` built the re-placed views in turn.
     Unknown or missing fields raise TypeError."""
-    return Preset(**{"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_width": 0,
-                     "set_compute_dtype": "float32", "sample_on_device": False, "policy_average_decay": 0.0,
-                     "iris_subgoal": "features", "encoder_gaussians": fields.get("num_gaussians", 0),
-                     "aux_object_weight": 0.0, "scene_shift": 0.0, "set_frame": "world_and_hands",
-                     "demo_perturbation": 0.0, "learner_lr_decay": False, "object_pretrain_steps": 0,
-                     "freeze_pretrained_encoder": False, "object_pretrain_shift": 0.0, "object_pretrain_replacements": 0,
-                     "object_pretrain_replaced_share": 0.5, "set_keypoint_scores": "features",
-                     "compile_eval_ahead": False, **fields})
+    return Preset(**{**RECORD_DEFAULTS, "encoder_gaussians": fields.get("num_gaussians", 0), **fields})
 
 
 def apply_overrides(preset: Preset, overrides: list[str]) -> Preset:
@@ -420,6 +439,10 @@ def check(preset: Preset) -> None:
 
     if preset.set_keypoint_scores not in KEYPOINT_SCORES:
         raise ValueError(f"set_keypoint_scores={preset.set_keypoint_scores!r}: must be one of {KEYPOINT_SCORES}")
+    try:
+        render_config(preset)
+    except ValueError as err:
+        raise ValueError(f"render_look={preset.render_look!r}: {err}") from None
     if preset.set_compute_dtype not in ("float32", "bfloat16"):
         raise ValueError(f"set_compute_dtype={preset.set_compute_dtype!r}: must be 'float32' or 'bfloat16'")
     from gsrl_jax.data.modalities import CROP_FILLS
@@ -448,3 +471,10 @@ def check(preset: Preset) -> None:
         raise ValueError(f"video_envs={preset.video_envs}: must be <= num_rollouts={preset.num_rollouts}")
     if preset.encoder_image_size % 16:
         raise ValueError(f"encoder_image_size={preset.encoder_image_size}: the encoder needs a multiple of 16")
+
+
+def render_config(preset: Preset):
+    """The gsrl_jax.sim.render.RenderConfig of the preset's `render_look`."""
+    from gsrl_jax.sim.render import config_from_spec
+
+    return config_from_spec(preset.render_look)

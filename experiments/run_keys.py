@@ -13,7 +13,7 @@ import numpy as np
 
 from gsrl_jax.data.robomimic_io import dataset_fingerprint
 
-from experiments.presets import Preset
+from experiments.presets import RECORD_DEFAULTS, Preset
 
 __all__ = ["StaleRunError", "SCHEDULE_FIELDS", "ENCODER_FIELDS", "fingerprint", "dataset_fingerprint",
            "params_fingerprint", "run_key", "check_resumable"]
@@ -23,10 +23,12 @@ class StaleRunError(RuntimeError):
     """A run folder holds a learner trained with other settings than the ones asked for."""
 
 
-# Preset fields that only schedule training and evaluation, or say when the evaluation compiles:
+# Preset fields that only schedule training and evaluation, or say when the evaluation compiles
+# and the re-placed views are built:
 # a rerun that changes them continues the same learner (e.g. more learner_steps resume from the
 # last checkpoint).
-SCHEDULE_FIELDS = ("learner_steps", "eval_every", "checkpoint_every", "video_envs", "compile_eval_ahead")
+SCHEDULE_FIELDS = ("learner_steps", "eval_every", "checkpoint_every", "video_envs", "compile_eval_ahead",
+                   "replacements_ahead")
 # Preset fields the Gaussian encoder (and its multi-view data) depends on.
 ENCODER_FIELDS = ("multiview_states", "multiview_arc_views", "encoder_image_size", "encoder_depth_steps",
                   "encoder_render_steps", "encoder_raster_capacity", "encoder_gaussians", "real_depth")
@@ -44,7 +46,9 @@ def run_key(args, preset: Preset) -> dict:
 
 def check_resumable(old: dict, new: dict, workdir: Path) -> None:
     """Raise StaleRunError naming what differs when a run folder's learner was trained otherwise."""
-    diff = {k: (old["preset"].get(k), v) for k, v in new["preset"].items() if old["preset"].get(k) != v}
+    # a field the old record predates meant what preset_from_record says it meant
+    old_preset = {**RECORD_DEFAULTS, **old["preset"]}
+    diff = {k: (old_preset.get(k), v) for k, v in new["preset"].items() if old_preset.get(k) != v}
     diff.update({k: (old.get(k), v) for k, v in new.items() if k != "preset" and old.get(k) != v})
     if diff:
         raise StaleRunError(f"{workdir} holds a learner trained with other settings {diff} (old, new); "

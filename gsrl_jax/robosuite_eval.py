@@ -442,13 +442,15 @@ def run_rollouts(config: BackendConfig, policy_spec, flat_states: np.ndarray, st
 
 
 # ------------------------------------------------------------------------------------ MJX side
-def make_mjx_observe(env, mod_config: modalities.ModalityConfig, transform, size: int):
+def make_mjx_observe(env, mod_config: modalities.ModalityConfig, transform, size: int, render=None):
     """observe(env_state, key) of the MJX evaluation: the port's observer at `size` px (depth only
-    where the modality reads it), then the modality transform, as train_and_evaluate builds it."""
+    where the modality reads it) in the look `render` (a RenderConfig; None: the default), then
+    the modality transform, as train_and_evaluate builds it."""
     from gsrl_jax.data.observe import make_observer
+    from gsrl_jax.sim.render import RenderConfig
 
     cams = tuple(mod_config.camera_names)
-    observer = make_observer(env, cams, size, size, depth=needs_depth(mod_config))
+    observer = make_observer(env, cams, size, size, depth=needs_depth(mod_config), render=render or RenderConfig())
 
     def observe(env_state, k):
         return transform(observer(env.flat_state(env_state)), k)

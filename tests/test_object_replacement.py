@@ -165,3 +165,35 @@ def test_a_file_without_images_is_refused(lift_env, source, tmp_path):
         rep.build_replacements(path, tmp_path / "out.hdf5", env=lift_env, progress=False)
     with pytest.raises(ValueError, match="per_state"):
         rep.ReplacementConfig(per_state=0)
+
+
+def test_a_build_on_a_background_thread_writes_the_same_file(lift_env, source, built):
+    """experiments/replacements_ahead.py: the run's build beside the encoder stage."""
+    from experiments.replacements_ahead import ReplacementsAhead
+
+    path, _ = source
+    out, record, demo = built
+    ahead = ReplacementsAhead(path, out.with_name("ahead.hdf5"), rep.ReplacementConfig(per_state=2, seed=1), lift_env)
+    got = ahead.result()
+    assert not got["reused"] and got["frames"] == record["frames"] and got["built_ahead_s"] > 0
+    with RobomimicDataset(got["path"]) as ds:
+        again = ds.read_demo(ds.demo_names()[0])
+    np.testing.assert_array_equal(again["states"], demo["states"])
+    for key in demo["obs"]:
+        np.testing.assert_array_equal(again["obs"][key], demo["obs"][key], err_msg=key)
+
+
+def test_a_background_build_hands_its_error_to_the_caller(lift_env, source, tmp_path):
+    from experiments.replacements_ahead import ReplacementsAhead
+
+    _, states = source
+    n = len(states)
+    low = {"robot0_eef_pos": np.zeros((n, 3), np.float32)}
+    path = tmp_path / "lowdim.hdf5"
+    with DatasetWriter(path, {"env_name": "Lift", "type": 1, "env_kwargs": {}}) as writer:
+        writer.add_demo({"states": states, "actions": np.zeros((n, 7)), "rewards": np.zeros(n),
+                         "dones": np.eye(n)[-1], "obs": low, "next_obs": low})
+    ahead = ReplacementsAhead(path, tmp_path / "out.hdf5", rep.ReplacementConfig(), lift_env)
+    with pytest.raises(DatasetError, match="no camera images"):
+        ahead.result()
+    assert not (tmp_path / "out.hdf5").exists()

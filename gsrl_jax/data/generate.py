@@ -45,7 +45,7 @@ from gsrl_jax.data.robomimic_io import (
     make_env_args,
 )
 from gsrl_jax.io_utils import atomic_path
-from gsrl_jax.sim.render import RENDERER
+from gsrl_jax.sim.render import RenderConfig, look_record, renderer_id
 from gsrl_jax.sim.specs import TASKS
 
 
@@ -81,6 +81,9 @@ class GenerateConfig:
     # executed arm deltas, in action units; 0 records the experts' own paths, as robomimic's
     # human demos are.
     perturbation: float = 0.0
+    # The look of the stored images (gsrl_jax.sim.render.RenderConfig); the file records it, and
+    # re-renderings of its states (training views, re-placed objects) follow it.
+    render: RenderConfig = RenderConfig()
 
     def __post_init__(self):
         if not self.perturbation >= 0.0:
@@ -244,7 +247,10 @@ def _config_record(config: GenerateConfig) -> dict:
     rec = dataclasses.asdict(config)
     rec.pop("num_demos")  # asking for more demos later continues the same stream
     rec.pop("max_batches")
-    rec["renderer"] = RENDERER  # parts rendered by another renderer version do not resume
+    rec.pop("render")
+    rec["renderer"] = renderer_id(config.render)[1]  # parts rendered by another renderer do not resume
+    if config.render != RenderConfig():
+        rec["render_look"] = look_record(config.render)  # the default's record predates the field
     if rec["horizon"] is None:
         rec.pop("horizon")  # parts written before the field existed stay resumable
     if rec["perturbation"] == 0.0:
@@ -268,9 +274,10 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
     if out.exists():
         with RobomimicDataset(out) as existing:
             made_by = existing.data_attrs.get("renderer")
-            if made_by is not None and made_by != RENDERER:
+            wanted = renderer_id(config.render)[1]
+            if made_by is not None and made_by != wanted:
                 raise DatasetError(f"{out}: its images come from another renderer ({made_by!r}, now "
-                                   f"{RENDERER!r}); remove it to regenerate")
+                                   f"{wanted!r}); remove it to regenerate")
             if len(existing.demos) >= config.num_demos:
                 return {"path": str(out), "reused": True, "demos": len(existing.demos)}
         raise DatasetError(f"{out}: exists with fewer than {config.num_demos} demos; remove it "
@@ -294,7 +301,7 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
     cams = tuple(config.camera_names or env.camera_names)
     rollout = rollout or Rollout(env, expert, config.horizon or env.horizon, stop_after=config.hold_steps[1],
                                  perturbation=config.perturbation)
-    observe = batched_observer(env, cams, config.image_size, config.image_size, config.depth)
+    observe = batched_observer(env, cams, config.image_size, config.image_size, config.depth, config.render)
     base_key = jax.random.PRNGKey(config.seed)
 
     parts = sorted(parts_dir.glob("batch_*.npz"))
@@ -352,7 +359,9 @@ def generate(config: GenerateConfig, out: str | Path, progress: bool = True, env
     env_args = make_env_args(env.env_name, env_kwargs)
     model_xml = robosuite_xml(config.task)
     with DatasetWriter(out, env_args, compression=config.compression,
-                       attrs={"renderer": RENDERER, "generator": "gsrl_jax.data.generate",
+                       attrs={"renderer": renderer_id(config.render)[1],
+                              "render_look": json.dumps(look_record(config.render)),
+                              "generator": "gsrl_jax.data.generate",
                               "generate_config": json.dumps(record)}) as writer:
         written = 0
         for part in sorted(parts_dir.glob("batch_*.npz")):

@@ -14,11 +14,12 @@ File layout (hdf5; `load_multiview` returns the same names as numpy arrays):
     camera_names  (V,)            bytes
     source        (S, 2)          int64 (demo index, step) each state came from (where known)
     states        (S, D)          the flat simulator states rendered (robomimic `states` rows)
-attrs: task, renderer, dataset (source path).
+attrs: task, renderer, render_look (the RenderConfig look, JSON), dataset (source path).
 """
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +29,7 @@ import numpy as np
 
 from gsrl_jax.data.robomimic_io import TASK_OF_ENV
 from gsrl_jax.io_utils import atomic_path
-from gsrl_jax.sim.render import RENDERER
+from gsrl_jax.sim.render import RenderConfig, look_record, renderer_id
 from gsrl_jax.sim.specs import is_eye_in_hand
 
 MULTIVIEW_KEYS = ("rgb", "depth", "K", "world_to_cam", "is_hand", "camera_names")
@@ -50,6 +51,10 @@ class MultiviewConfig:
     fovy_deg: float = 45.0  # robosuite cameras' fovy
     chunk: int = 8  # states per renderer call
     seed: int = 0
+    # The views' look (gsrl_jax.sim.render.RenderConfig). None: build_multiview draws them as the
+    # dataset's own images were drawn (observe.dataset_render_config), so that the encoder trains
+    # on the look it later encodes; render_multiview draws them with the default.
+    render: RenderConfig | None = None
 
 
 def arc_views(key, config: MultiviewConfig):
@@ -75,10 +80,12 @@ def make_multiview_renderer(env, config: MultiviewConfig):
     import jax.numpy as jnp
 
     from gsrl_jax.camera import intrinsics_from_fovy
-    from gsrl_jax.sim.render import build_render_scene, camera_params, render_views
+    from gsrl_jax.data.observe import render_scene
+    from gsrl_jax.sim.render import camera_params, render_views
     from gsrl_jax.types import Camera
 
-    scene = build_render_scene(env.mj_model)
+    look = config.render or RenderConfig()
+    scene = render_scene(env, look)
     size = config.image_size
     task_cams = tuple(env.camera_names)
     K_arc = intrinsics_from_fovy(config.fovy_deg, size, size).astype(jnp.float32)
@@ -92,7 +99,7 @@ def make_multiview_renderer(env, config: MultiviewConfig):
         w2c = jnp.concatenate([jnp.stack([c.world_to_cam for c in cams]), arc_views(key, config)])
         batch = Camera(K=K.astype(jnp.float32), world_to_cam=w2c.astype(jnp.float32),
                        height=size, width=size)
-        rgb, depth, _ = render_views(scene, data, batch)
+        rgb, depth, _ = render_views(scene, data, batch, look)
         return {"rgb": rgb, "depth": depth, "K": batch.K, "world_to_cam": batch.world_to_cam}
 
     names = task_cams + tuple(f"arc{i}" for i in range(config.num_arc_views))
@@ -123,7 +130,14 @@ def select_states(dataset_path: str | os.PathLike, config: MultiviewConfig = Mul
 
 def build_multiview(dataset_path: str | os.PathLike, out: str | os.PathLike,
                     config: MultiviewConfig = MultiviewConfig(), env=None, progress: bool = True) -> dict:
-    """Render config.num_states dataset states from all views into `out` (written atomically)."""
+    """Render config.num_states dataset states from all views into `out` (written atomically),
+    with the dataset's own look unless config.render names one."""
+    import dataclasses
+
+    from gsrl_jax.data.observe import dataset_render_config
+
+    if config.render is None:
+        config = dataclasses.replace(config, render=dataset_render_config(dataset_path))
     task, states, source = select_states(dataset_path, config)
     return render_multiview(task, states, out, config, source=source, env=env, progress=progress,
                             dataset=str(dataset_path))
@@ -174,7 +188,9 @@ def render_multiview(task: str, states: np.ndarray, out: str | os.PathLike,
         if source is not None:
             f.create_dataset("source", data=np.asarray(source, np.int64))
         f.attrs["task"] = task
-        f.attrs["renderer"] = RENDERER
+        look = config.render or RenderConfig()
+        f.attrs["renderer"] = renderer_id(look)[1]
+        f.attrs["render_look"] = json.dumps(look_record(look))
         f.attrs["dataset"] = dataset
     return {"path": str(out), "states": S, "views": V, "bytes": Path(out).stat().st_size}
 

@@ -138,11 +138,12 @@ def replace_objects(place, nq: int, flat: np.ndarray, key: jax.Array, joints: li
 def build_replacements(dataset_path: str | os.PathLike, out: str | os.PathLike,
                        config: ReplacementConfig = ReplacementConfig(), env=None, progress: bool = True) -> dict:
     """Write `out`: for every demo of `dataset_path`, each eligible step re-placed
-    `config.per_state` times and rendered with the dataset's cameras at its image size. An
-    existing `out` made from the same dataset and config is reused. -> a record of the build."""
+    `config.per_state` times and rendered with the dataset's cameras at its image size, in the
+    look its images were drawn with (observe.dataset_render_config). An existing `out` made from
+    the same dataset and config is reused. -> a record of the build."""
     import mujoco
 
-    from gsrl_jax.data.observe import batched_observer, observe_states
+    from gsrl_jax.data.observe import batched_observer, dataset_render_config, observe_states
     from gsrl_jax.data.robomimic_io import TASK_OF_ENV, camera_of_key
 
     out = Path(out)
@@ -171,7 +172,7 @@ def build_replacements(dataset_path: str | os.PathLike, out: str | os.PathLike,
         d = mujoco.MjData(m)
         joints = free_joints(m, placed_qpos(env))
         robot, objects = robot_geoms(m), object_geoms(m, joints)
-        observe = batched_observer(env, cams, size, size, depth)
+        observe = batched_observer(env, cams, size, size, depth, dataset_render_config(dataset_path))
         place = jax.jit(env.task_logic.place)
         base = jax.random.PRNGKey(config.seed)
         record = {"demos": 0, "frames": 0, "eligible": 0, "rejected_draws": 0, "unplaced": 0}

@@ -13,6 +13,7 @@ world-to-camera extrinsics are stored per step, since the eye-in-hand camera mov
 from __future__ import annotations
 
 import functools
+import json
 from typing import Callable, Sequence
 
 import jax
@@ -20,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gsrl_jax.data.robomimic_io import camera_keys
-from gsrl_jax.sim.render import RENDERER
+from gsrl_jax.sim.render import RenderConfig
 
 
 def low_dim_obs(obs: dict) -> dict:
@@ -42,20 +43,50 @@ def camera_obs(env, data, camera_names: Sequence[str], height: int, width: int) 
     return out
 
 
+_SCENES: dict = {}
+
+
+def render_scene(env, render: RenderConfig = RenderConfig()):
+    """The env model's render scene for `render`'s look, built once per (env, shading, meshes)
+    in this process: MuJoCo's lighting tables take minutes to build on a CPU, and a run renders
+    its demos, training views, re-placed objects and evaluations with one look."""
+    from gsrl_jax.sim.render import build_render_scene
+
+    key = (id(env), render.shading, render.meshes)
+    if key not in _SCENES:
+        _SCENES[key] = (env, build_render_scene(env.mj_model, shading=render.shading,
+                                                meshes=render.meshes == "triangles"))
+    return _SCENES[key][1]
+
+
+def dataset_render_config(path) -> RenderConfig:
+    """The RenderConfig whose look drew a dataset's images, from the `render_look` attribute the
+    generator writes; files without it (robomimic's own, or older ones) get the default. Whatever
+    renders a file's states again (training views, re-placed objects) draws them this way."""
+    from gsrl_jax.data.robomimic_io import RobomimicDataset
+    from gsrl_jax.sim.render import config_from_look
+
+    with RobomimicDataset(path) as ds:
+        raw = ds.data_attrs.get("render_look")
+    return config_from_look(json.loads(raw) if raw else None)
+
+
 def make_observer(env, camera_names: Sequence[str] | None = None, height: int = 84,
-                  width: int = 84, depth: bool = True) -> Callable[[jax.Array], dict]:
-    """fn(flat_state) -> robomimic obs dict of one state; jit and vmap it over states."""
-    from gsrl_jax.sim.render import build_render_scene, render_cameras
+                  width: int = 84, depth: bool = True,
+                  render: RenderConfig = RenderConfig()) -> Callable[[jax.Array], dict]:
+    """fn(flat_state) -> robomimic obs dict of one state, its images drawn with `render`; jit
+    and vmap it over states."""
+    from gsrl_jax.sim.render import render_cameras
 
     cams = tuple(camera_names or env.camera_names)
-    scene = build_render_scene(env.mj_model)
+    scene = render_scene(env, render)
 
     def observe(flat_state: jax.Array) -> dict:
         state = env.state_from_flat(flat_state)  # its Data carries the camera poses (camlight)
         out = dict(low_dim_obs(state.obs))
         if cams:
             data = state.data
-            rgb, dep, _ = render_cameras(scene, data, cams, height, width)
+            rgb, dep, _ = render_cameras(scene, data, cams, height, width, render)
             for i, cam in enumerate(cams):
                 keys = camera_keys(cam)
                 out[keys["image"]] = rgb[i]
@@ -71,11 +102,11 @@ _JIT_CACHE: dict = {}
 
 
 def batched_observer(env, camera_names: Sequence[str] | None = None, height: int = 84,
-                     width: int = 84, depth: bool = True) -> Callable:
-    """jit(vmap(make_observer(...))), built once per (env, cameras, size) in this process."""
-    key = ("observe", id(env), tuple(camera_names or env.camera_names), height, width, depth)
+                     width: int = 84, depth: bool = True, render: RenderConfig = RenderConfig()) -> Callable:
+    """jit(vmap(make_observer(...))), built once per (env, cameras, size, look) in this process."""
+    key = ("observe", id(env), tuple(camera_names or env.camera_names), height, width, depth, render)
     if key not in _JIT_CACHE:
-        _JIT_CACHE[key] = (env, jax.jit(jax.vmap(make_observer(env, camera_names, height, width, depth))))
+        _JIT_CACHE[key] = (env, jax.jit(jax.vmap(make_observer(env, camera_names, height, width, depth, render))))
     return _JIT_CACHE[key][1]
 
 
@@ -133,11 +164,13 @@ def replay(env, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np
 
 
 def states_to_obs(src, dst, camera_names: Sequence[str] | None = None, image_size: int = 84,
-                  depth: bool = True, env=None, chunk: int = 16, progress: bool = True) -> dict:
+                  depth: bool = True, env=None, chunk: int = 16, progress: bool = True,
+                  render: RenderConfig = RenderConfig()) -> dict:
     """robomimic's dataset_states_to_obs through the MJX port: re-render every demo's
     observations from its `states` (obs[t] from states[t], next_obs[t] from states[t + 1], the
-    last by stepping the last action), keeping actions, rewards, dones, masks and any stored
-    observation keys the port does not produce."""
+    last by stepping the last action) with `render`'s look, keeping actions, rewards, dones,
+    masks and any stored observation keys the port does not produce."""
+    from gsrl_jax.sim.render import look_record, renderer_id
     from tqdm import tqdm
 
     from gsrl_jax.data.robomimic_io import TASK_OF_ENV, DatasetError, DatasetWriter, RobomimicDataset
@@ -153,13 +186,13 @@ def states_to_obs(src, dst, camera_names: Sequence[str] | None = None, image_siz
         if env is None:
             env = port_env(task)
         cams = tuple(camera_names or env.camera_names)
-        observe = batched_observer(env, cams, image_size, image_size, depth)
+        observe = batched_observer(env, cams, image_size, image_size, depth, render)
         step = jitted_step(env)
         env_args = dict(ds.env_args)
         env_args["env_kwargs"] = {**ds.env_kwargs, "camera_names": list(cams),
                                   "camera_heights": image_size, "camera_widths": image_size}
         with DatasetWriter(dst, env_args, masks=ds.masks or None,
-                           attrs={"renderer": RENDERER,
+                           attrs={"renderer": renderer_id(render)[1], "render_look": json.dumps(look_record(render)),
                                   "source": str(src)}) as writer:
             for name in tqdm(ds.demo_names(), desc="states -> obs", disable=not progress):
                 info = ds.demos[name]

@@ -144,8 +144,56 @@ def renderer_id(config: "RenderConfig") -> tuple[int, str]:
     return 3, f"gsrl_jax.sim.render v3 (ray-cast convex proxies, {config.shading} shading, {config.num_samples} samples)"
 
 
-# What the default RenderConfig renders, which is what the data pipeline uses.
+# What the default RenderConfig renders, which is what the data pipeline uses unless a preset
+# names another look.
 RENDER_VERSION, RENDERER = renderer_id(RenderConfig())
+
+# The fields that change a frame's pixels; the rest (culling, chunking) only change the cost.
+LOOK_FIELDS = ("shading", "samples", "meshes", "light_dir", "ambient", "diffuse", "headlight",
+               "background_rgb", "opengl_rows")
+
+
+def renderer_tag(config: "RenderConfig") -> str:
+    """A short file-name tag of the pixels a config makes: "r2" for the default look, else the
+    version with the shading, the colour samples and the mesh mode, e.g. "r4-mujoco4-triangles"."""
+    version, _ = renderer_id(config)
+    if config.meshes == "proxies" and config.shading == "flat" and config.num_samples == 1:
+        return f"r{version}"
+    return f"r{version}-{config.shading}{config.num_samples}-{config.meshes}"
+
+
+def config_from_spec(spec: str) -> "RenderConfig":
+    """A look written as "SHADING[:SAMPLES[:MESHES]]", e.g. "flat" (the default), "mujoco"
+    (MuJoCo's lighting, 4 samples), "mujoco:1" or "mujoco:4:triangles" (the meshes' own
+    triangles); an empty SAMPLES keeps the shading's own count. Raises ValueError naming the part
+    RenderConfig refuses."""
+    parts = spec.split(":")
+    if not spec or len(parts) > 3:
+        raise ValueError(f"render look {spec!r}: expected SHADING[:SAMPLES[:MESHES]], e.g. 'mujoco:4:triangles'")
+    samples = parts[1] if len(parts) > 1 else ""
+    if samples and not samples.isdigit():
+        raise ValueError(f"render look {spec!r}: SAMPLES must be a number, got {samples!r}")
+    return RenderConfig(shading=parts[0], samples=int(samples) if samples else None,
+                        meshes=parts[2] if len(parts) > 2 else "proxies")
+
+
+def look_record(config: "RenderConfig") -> dict:
+    """The config's look fields as JSON-ready values (datasets store them, so that whatever
+    renders a file's states again draws them the same way)."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in
+            ((k, getattr(config, k)) for k in LOOK_FIELDS)}
+
+
+def config_from_look(record: dict | None) -> "RenderConfig":
+    """The RenderConfig whose look a `look_record` describes (None: the default). Raises
+    ValueError for a field RenderConfig does not have or a value it refuses."""
+    if not record:
+        return RenderConfig()
+    unknown = sorted(set(record) - set(LOOK_FIELDS))
+    if unknown:
+        raise ValueError(f"render look record has fields RenderConfig's look does not: {unknown}")
+    values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in record.items()}
+    return RenderConfig(**values)
 
 
 def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConfig(),
