@@ -265,6 +265,8 @@ CPU = Preset(
     # from views re-rendered with the cube placed anew, then stays frozen. The object state is a
     # training label only; the policy acts on Gaussians from predicted depth (BENCHMARKS, "A set
     # encoder pretrained to read the cube", "Re-placed objects"). IRIS only: BCQ and IQL skip it.
+    # 400 steps took 2.1 minutes off the run and scored 17/24 on seed 0 against 19/24 here
+    # (BENCHMARKS, "The cpu preset on an AMD EPYC machine").
     object_pretrain_steps=750,
     freeze_pretrained_encoder=True,
     object_pretrain_shift=0.0,  # +-3 cm shifts of the recorded Gaussians: no gain over two seeds
@@ -281,9 +283,11 @@ CPU = Preset(
     # took 147.8 s against 94.5 s, and the pretraining 306.9 s against 302.6 s (BENCHMARKS,
     # "The evaluation's compile, started ahead")
     compile_eval_ahead=True,
-    # the encoder stage's compiles leave one of the two cores idle (BENCHMARKS, "The re-placed
-    # views built beside the encoder")
-    replacements_ahead=True,
+    # Built beside the encoder, the re-placed views took 48 s off their own stage and added about
+    # as much to the encoder and the pretraining: the evaluation's compile ahead already fills the
+    # idle core (same results, 1226.8 s against 1200.5 s idle; BENCHMARKS, "The cpu preset on an
+    # AMD EPYC machine")
+    replacements_ahead=False,
     checkpoint_every=250,
 )
 

@@ -153,14 +153,18 @@ def test_a_second_build_reuses_the_file_and_a_new_config_rebuilds(lift_env, sour
     assert not other["reused"] and other["frames"] == 5
 
 
-def test_a_file_without_images_is_refused(lift_env, source, tmp_path):
-    _, states = source
+def _low_dim_file(states, path):
+    """A one-demo dataset of `states` without camera images."""
     n = len(states)
     low = {"robot0_eef_pos": np.zeros((n, 3), np.float32)}
-    path = tmp_path / "lowdim.hdf5"
     with DatasetWriter(path, {"env_name": "Lift", "type": 1, "env_kwargs": {}}) as writer:
         writer.add_demo({"states": states, "actions": np.zeros((n, 7)), "rewards": np.zeros(n),
                          "dones": np.eye(n)[-1], "obs": low, "next_obs": low})
+    return path
+
+
+def test_a_file_without_images_is_refused(lift_env, source, tmp_path):
+    path = _low_dim_file(source[1], tmp_path / "lowdim.hdf5")
     with pytest.raises(DatasetError, match="no camera images"):
         rep.build_replacements(path, tmp_path / "out.hdf5", env=lift_env, progress=False)
     with pytest.raises(ValueError, match="per_state"):
@@ -186,13 +190,7 @@ def test_a_build_on_a_background_thread_writes_the_same_file(lift_env, source, b
 def test_a_background_build_hands_its_error_to_the_caller(lift_env, source, tmp_path):
     from experiments.replacements_ahead import ReplacementsAhead
 
-    _, states = source
-    n = len(states)
-    low = {"robot0_eef_pos": np.zeros((n, 3), np.float32)}
-    path = tmp_path / "lowdim.hdf5"
-    with DatasetWriter(path, {"env_name": "Lift", "type": 1, "env_kwargs": {}}) as writer:
-        writer.add_demo({"states": states, "actions": np.zeros((n, 7)), "rewards": np.zeros(n),
-                         "dones": np.eye(n)[-1], "obs": low, "next_obs": low})
+    path = _low_dim_file(source[1], tmp_path / "lowdim.hdf5")
     ahead = ReplacementsAhead(path, tmp_path / "out.hdf5", rep.ReplacementConfig(), lift_env)
     with pytest.raises(DatasetError, match="no camera images"):
         ahead.result()
