@@ -220,7 +220,9 @@ CPU = Preset(
     # Eight keypoints scored by each Gaussian's own appearance, so that one follows the red cube
     # wherever it is placed: over seeds 0-2 the preset scored 95.8 / 54.2 / 58.3% at step 3000
     # and 83.3 / 87.5 / 79.2% at 4500, against 75.0 / 45.8 / 58.3% and 70.8 / 66.7 / 87.5% with
-    # no keypoints (BENCHMARKS, "Keypoints that follow the cube"). They cost ~80 s of pretraining
+    # no keypoints (BENCHMARKS, "Keypoints that follow the cube"; an Intel Xeon: on an AMD EPYC,
+    # where the same code draws other data, the preset scored 79.2 / 75.0 / 62.5% at 4500, "The
+    # cpu preset on an AMD EPYC machine"). They cost ~80 s of pretraining
     # and ~50-100 s of evaluation, where the set encoder runs on raw Gaussians. Keypoints scored
     # by the attention features placed the cube no closer in set_encoder_probe, and the paper's
     # SetTransformer has none.
