@@ -111,14 +111,14 @@ def evaluation_look(dataset: Path, preset: Preset):
     """The RenderConfig the evaluation draws its cameras with: the preset's look, which must be
     the one the dataset's images were drawn with where the file records it (a robomimic file
     from robosuite records none). Raises ValueError naming both where they differ."""
-    from gsrl_jax.data.observe import dataset_render_config
+    from gsrl_jax.data.observe import recorded_render_config
     from gsrl_jax.data.robomimic_io import RobomimicDataset
 
     look = render_config(preset)
     with RobomimicDataset(dataset) as ds:
-        recorded = "render_look" in ds.data_attrs
-    if recorded and dataset_render_config(dataset) != look:
-        raise ValueError(f"{dataset}: its images were drawn with {dataset_render_config(dataset)}, the preset's "
+        recorded = recorded_render_config(ds.data_attrs)
+    if recorded is not None and recorded != look:
+        raise ValueError(f"{dataset}: its images were drawn with {recorded}, the preset's "
                          f"render_look={preset.render_look!r} draws {look}: the policy would be evaluated on "
                          "another look than it trained on")
     return look

@@ -139,11 +139,12 @@ def build_replacements(dataset_path: str | os.PathLike, out: str | os.PathLike,
                        config: ReplacementConfig = ReplacementConfig(), env=None, progress: bool = True) -> dict:
     """Write `out`: for every demo of `dataset_path`, each eligible step re-placed
     `config.per_state` times and rendered with the dataset's cameras at its image size, in the
-    look its images were drawn with (observe.dataset_render_config). An existing `out` made from
+    look its images were drawn with (observe.recorded_render_config). An existing `out` made from
     the same dataset and config is reused. -> a record of the build."""
     import mujoco
 
-    from gsrl_jax.data.observe import batched_observer, dataset_render_config, observe_states
+    from gsrl_jax.data.observe import batched_observer, observe_states, recorded_render_config
+    from gsrl_jax.sim.render import RenderConfig
     from gsrl_jax.data.robomimic_io import TASK_OF_ENV, camera_of_key
 
     out = Path(out)
@@ -172,7 +173,8 @@ def build_replacements(dataset_path: str | os.PathLike, out: str | os.PathLike,
         d = mujoco.MjData(m)
         joints = free_joints(m, placed_qpos(env))
         robot, objects = robot_geoms(m), object_geoms(m, joints)
-        observe = batched_observer(env, cams, size, size, depth, dataset_render_config(dataset_path))
+        look = recorded_render_config(src.data_attrs) or RenderConfig()
+        observe = batched_observer(env, cams, size, size, depth, look)
         place = jax.jit(env.task_logic.place)
         base = jax.random.PRNGKey(config.seed)
         record = {"demos": 0, "frames": 0, "eligible": 0, "rejected_draws": 0, "unplaced": 0}

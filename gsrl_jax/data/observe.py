@@ -56,21 +56,28 @@ def render_scene(env, render: RenderConfig = RenderConfig()):
     m = env.mj_model
     key = (env.task, m.ngeom, m.nmesh, m.nmat, m.ntex, m.nlight, render.shading, render.meshes)
     if key not in _SCENES:
-        _SCENES[key] = (env, build_render_scene(env.mj_model, shading=render.shading,
-                                                meshes=render.meshes == "triangles"))
-    return _SCENES[key][1]
+        _SCENES[key] = build_render_scene(m, shading=render.shading, meshes=render.meshes == "triangles")
+    return _SCENES[key]
+
+
+def recorded_render_config(data_attrs) -> RenderConfig | None:
+    """The RenderConfig whose look drew a dataset's images, from the `render_look` attribute the
+    generator writes among a file's data attributes; None where the file records none
+    (robomimic's own files, or older ones)."""
+    from gsrl_jax.sim.render import config_from_look
+
+    raw = data_attrs.get("render_look")
+    return config_from_look(json.loads(raw)) if raw else None
 
 
 def dataset_render_config(path) -> RenderConfig:
-    """The RenderConfig whose look drew a dataset's images, from the `render_look` attribute the
-    generator writes; files without it (robomimic's own, or older ones) get the default. Whatever
-    renders a file's states again (training views, re-placed objects) draws them this way."""
+    """The look a dataset's images were drawn with (`recorded_render_config`), the default where
+    the file records none. Whatever renders a file's states again (training views, re-placed
+    objects) draws them this way."""
     from gsrl_jax.data.robomimic_io import RobomimicDataset
-    from gsrl_jax.sim.render import config_from_look
 
     with RobomimicDataset(path) as ds:
-        raw = ds.data_attrs.get("render_look")
-    return config_from_look(json.loads(raw) if raw else None)
+        return recorded_render_config(ds.data_attrs) or RenderConfig()
 
 
 def make_observer(env, camera_names: Sequence[str] | None = None, height: int = 84,

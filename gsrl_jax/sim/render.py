@@ -157,7 +157,7 @@ def renderer_tag(config: "RenderConfig") -> str:
     """A short file-name tag of the pixels a config makes: "r2" for the default look, else the
     version with the shading, the colour samples and the mesh mode, e.g. "r4-mujoco4-triangles"."""
     version, _ = renderer_id(config)
-    if config.meshes == "proxies" and config.shading == "flat" and config.num_samples == 1:
+    if version == RENDER_VERSION:  # renderer_id gives the default's version to the default look only
         return f"r{version}"
     return f"r{version}-{config.shading}{config.num_samples}-{config.meshes}"
 
