@@ -16,7 +16,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from gsrl_jax.data.encoded_dataset import apply_in_chunks, demo_steps
+from gsrl_jax.data.encoded_dataset import apply_packed, demo_steps
 from gsrl_jax.data.robomimic_io import DatasetWriter, RobomimicDataset, dataset_fingerprint, derived_record
 from gsrl_jax.rl import iris
 
@@ -46,10 +46,11 @@ def write_frozen_features(dataset: Path, out: Path, state: iris.State, obs_keys:
     features = jax.jit(lambda obs: iris.raw_features(state, jax.vmap(transform)(obs)))
     with RobomimicDataset(dataset) as src, DatasetWriter(out, src.env_args, attrs={
             "source": str(dataset), "frozen_features": json.dumps(made_from)}) as dst:
-        for name in src.demo_names():
-            demo = src.read_demo(name)
-            feats = apply_in_chunks(lambda part, start: features(part), demo_steps(demo, obs_keys),
-                                    chunk).astype(np.float32)
+        names = src.demo_names()
+        demos = ((name, src.read_demo(name)) for name in names)
+        steps = (((name, demo), demo_steps(demo, obs_keys)) for name, demo in demos)
+        for (name, demo), feats in apply_packed(features, steps, chunk):
+            feats = feats.astype(np.float32)
             kept = {k: demo["obs"][k] for k in kept_keys}
             next_kept = {k: demo["next_obs"][k] for k in kept_keys}
             dst.add_demo({**{k: demo[k] for k in ("states", "actions", "rewards", "dones") if k in demo},

@@ -390,7 +390,8 @@ def _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler
             obs_spec, config.encoder, config.actor_lr, preset.object_pretrain_steps, key,
             set_key=state.obs_info.modality if state.obs_info.modality in ("points", "gaussians") else None,
             shift=(layout_for(task), preset.object_pretrain_shift) if preset.object_pretrain_shift > 0 else None,
-            replaced=None if replaced is None else (replaced, preset.object_pretrain_replaced_share))
+            replaced=None if replaced is None else (replaced, preset.object_pretrain_replaced_share),
+            batch=preset.object_pretrain_batch)
     return algo.load_encoder(state, params), record
 
 

@@ -23,20 +23,23 @@ REPLACED_SEED_OFFSET = 7920
 def pretrain_encoder(dataset, keys: tuple[str, ...], sampler_config: SamplerConfig, batch_transform,
                      obs_spec, encoder_config, learning_rate: float, steps: int, key: jax.Array,
                      set_key: str | None = None, shift: tuple[ObjectLayout, float] | None = None,
-                     replaced: tuple[object, float] | None = None, log_every: int = 50):
+                     replaced: tuple[object, float] | None = None, batch: int = 0, log_every: int = 50):
     """-> (the encoder's parameters, a record of the stage). Each step reads as many
     observations as a learner's batch of `sampler_config` holds (batch x sequence), but drawn
     one by one, so that a batch holds that many independent states rather than a few runs of
-    consecutive ones. `batch_transform` maps a raw batch of single steps to observations
-    carrying object_targets.OBJECT_TARGET; `keys` must include the dataset's object key.
+    consecutive ones; `batch` > 0 reads that many instead. `batch_transform` maps a raw batch
+    of single steps to observations carrying object_targets.OBJECT_TARGET; `keys` must include
+    the dataset's object key.
     `shift` = (layout, max_shift) moves each sample's object in its set `set_key` and in its
     label (gsrl_jax.data.object_shift), so that the encoder sees placements the demos lack.
     `replaced` = (dataset, share) draws that share of every batch from a dataset of re-placed
     views (gsrl_jax.data.object_replacement) with the same keys, the rest from `dataset`."""
+    if batch < 0:
+        raise ValueError(f"object pretraining batch must be >= 0 (0: the learner's batch x sequence), got {batch}")
     if object_targets.DATASET_KEY not in keys:
         raise ValueError(f"object pretraining reads obs/{object_targets.DATASET_KEY}; the sampler's keys are {keys}")
     sampler, draw, n_replaced = pretraining_batches(
-        dataset, keys, sampler_config.batch_size * sampler_config.seq_length, sampler_config.seed, replaced)
+        dataset, keys, batch or sampler_config.batch_size * sampler_config.seq_length, sampler_config.seed, replaced)
     if shift is not None and set_key is None:
         raise ValueError("object shifts need the observation's set key (points or gaussians)")
 

@@ -98,6 +98,9 @@ class Preset:
     # dataset's object state (rl.object_pretraining: a training label only, never an input to the
     # policy); 0: the paper's learners, whose encoder starts at random. IRIS only.
     object_pretrain_steps: int
+    # Observations per pretraining step, each an independent draw; 0: as many as a learner's
+    # batch holds (batch x sequence).
+    object_pretrain_batch: int
     # The learner keeps that pretrained encoder as it is (iris.Config.freeze_encoder), which also
     # spares every update the gradient through the set encoder; False: its losses go on training it.
     freeze_pretrained_encoder: bool
@@ -171,6 +174,7 @@ GPU = Preset(
     policy_average_decay=0.0,  # robomimic rolls out the last parameters
     aux_object_weight=0.0,  # the paper's learners
     object_pretrain_steps=0,  # the paper's learners
+    object_pretrain_batch=0,
     freeze_pretrained_encoder=False,
     object_pretrain_shift=0.0,
     object_pretrain_replacements=0,
@@ -270,6 +274,7 @@ CPU = Preset(
     # 400 steps took 2.1 minutes off the run and scored 17/24 on seed 0 against 19/24 here
     # (BENCHMARKS, "The cpu preset on an AMD EPYC machine").
     object_pretrain_steps=750,
+    object_pretrain_batch=0,  # 320: the learner's 32 x 10
     freeze_pretrained_encoder=True,
     object_pretrain_shift=0.0,  # +-3 cm shifts of the recorded Gaussians: no gain over two seeds
     # Without the re-placed views (94.5 s of the budget) seed 0 scored 19/24 against 20/24 with
@@ -362,7 +367,7 @@ RECORD_DEFAULTS = {"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_wi
                    "object_pretrain_steps": 0, "freeze_pretrained_encoder": False, "object_pretrain_shift": 0.0,
                    "object_pretrain_replacements": 0, "object_pretrain_replaced_share": 0.5,
                    "set_keypoint_scores": "features", "compile_eval_ahead": False, "render_look": "flat",
-                   "replacements_ahead": False}
+                   "replacements_ahead": False, "object_pretrain_batch": 0}
 
 
 def preset_from_record(fields: dict) -> Preset:
