@@ -24,6 +24,8 @@ from pathlib import Path
 import gsrl_jax  # noqa: E402,F401  (sets XLA flags before jax starts)
 
 REPORT_NAME = "robosuite_eval.json"
+# --images port: robosuite's physics with the port's renders, a report of its own
+PORT_IMAGES_REPORT_NAME = "robosuite_eval_port_images.json"
 
 
 class RunFolderError(ValueError):
@@ -88,7 +90,7 @@ def evaluation_key(seed: int, step: int):
 
 
 def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None, horizon: int | None = None,
-            workers: int = 2):
+            workers: int = 2, images: str = "robosuite"):
     """Everything both backends need for one run at one checkpoint step: the MJX rollout as the
     run's evaluation builds it (observer, transform, make_rollout), the restored learner, the
     evaluation key, and the robosuite side's picklable configs."""
@@ -148,15 +150,18 @@ def prepare(run_dir: Path, results: dict, step: int, rollouts: int | None = None
                                  action_dim=env.action_dim, checkpoint_dir=str(ckpt_dir), step=step,
                                  modality=mod, encoder_dir=encoder_dir, encoder_is_hand=is_hand)
     backend = rse.BackendConfig(task=task, image_size=size, depth=rse.needs_depth(mod), horizon=horizon,
-                                camera_names=cams, compilation_cache_dir=rse.default_compilation_cache())
+                                camera_names=cams, compilation_cache_dir=rse.default_compilation_cache(),
+                                images=images, port_look=preset.render_look)
     return types.SimpleNamespace(preset=preset, task=task, algo=algo_name, modality=modality, seed=seed, n=n,
                                  horizon=horizon, env=env, cams=cams, size=size, state=state, rollout=rollout,
                                  key=evaluation_key(seed, step), spec=spec, backend=backend, step=step)
 
 
 def evaluate_run(run_dir: Path, rollouts: int | None = None, workers: int = 2, checkpoint: str = "final",
-                 horizon: int | None = None, write: bool = True) -> dict:
-    """Both backends on one finished run; returns (and writes) the report."""
+                 horizon: int | None = None, write: bool = True, images: str = "robosuite") -> dict:
+    """Both backends on one finished run; returns (and writes) the report. `images="port"` feeds
+    the robosuite rollouts the port's renders of robosuite's state (the run's look), so that
+    only the physics differs from the MJX side."""
     import threading
 
     import numpy as np
@@ -171,10 +176,10 @@ def evaluate_run(run_dir: Path, rollouts: int | None = None, workers: int = 2, c
     results = read_run(run_dir)
     ckpt_dir = run_dir / "learner" / "ckpt"
     step = choose_step(results, checkpoint_steps(ckpt_dir), checkpoint, ckpt_dir)
-    ctx = prepare(run_dir, results, step, rollouts, horizon, workers)
+    ctx = prepare(run_dir, results, step, rollouts, horizon, workers, images)
     n, horizon = ctx.n, ctx.horizon
-    print(f"[eval_robosuite] {run_dir.name}: step {step}, {n} rollouts of {horizon} steps, {workers} workers",
-          flush=True)
+    print(f"[eval_robosuite] {run_dir.name}: step {step}, {n} rollouts of {horizon} steps, {workers} workers, "
+          f"images drawn by {images}", flush=True)
 
     # robosuite, from the MJX evaluation's initial states and per-step keys; its workers start
     # (build, compile) while this process compiles and runs the MJX rollout
@@ -216,6 +221,7 @@ def evaluate_run(run_dir: Path, rollouts: int | None = None, workers: int = 2, c
         "run_dir": str(run_dir.resolve()), "task": ctx.task, "algo": ctx.algo, "modality": ctx.modality,
         "seed": ctx.seed, "preset": ctx.preset.name, "checkpoint_step": step, "num_rollouts": n, "horizon": horizon,
         "image_size": ctx.size, "cameras": list(ctx.cams), "evaluation_key": np.asarray(ctx.key).tolist(),
+        "robosuite_images": images, "render_look": ctx.preset.render_look,
         "mjx": {**evaluate.summarize(mjx), "seconds_incl_compile": mjx_s,
                 "recorded_success_rate_at_step": recorded["success_rate"] if recorded else None,
                 "reproduces_recorded": reproduces},
@@ -229,8 +235,9 @@ def evaluate_run(run_dir: Path, rollouts: int | None = None, workers: int = 2, c
           f"{rs_summary['success_rate']:.3f}; {rs_summary['seconds_per_rollout']:.1f} s per robosuite rollout",
           flush=True)
     if write:
-        atomic_write_text(run_dir / REPORT_NAME, json.dumps(report, indent=2, default=str))
-        print(f"[eval_robosuite] -> {run_dir / REPORT_NAME}", flush=True)
+        out = run_dir / (PORT_IMAGES_REPORT_NAME if images == "port" else REPORT_NAME)
+        atomic_write_text(out, json.dumps(report, indent=2, default=str))
+        print(f"[eval_robosuite] -> {out}", flush=True)
     return report
 
 
@@ -242,6 +249,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="robosuite worker processes (0: this process)")
     p.add_argument("--checkpoint", default="final", help="final, best (if its checkpoint is kept) or a step")
     p.add_argument("--horizon", type=int, default=None, help="control steps (default: the run's evaluation horizon)")
+    p.add_argument("--images", choices=("robosuite", "port"), default="robosuite",
+                   help="who draws the robosuite rollouts' camera images: robosuite's renderer, or the port's "
+                        "from robosuite's state (then only the physics differs from the MJX side; the report "
+                        f"goes to {PORT_IMAGES_REPORT_NAME})")
     return p
 
 
@@ -268,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_compilation_cache_dir", str(cache_dir("xla")))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
     try:
-        evaluate_run(args.run_dir, args.rollouts, args.workers, args.checkpoint, args.horizon)
+        evaluate_run(args.run_dir, args.rollouts, args.workers, args.checkpoint, args.horizon, images=args.images)
     except RunFolderError as err:
         print(f"eval_robosuite.py: error: {err}", file=sys.stderr)
         return 2

@@ -191,13 +191,9 @@ GPU = Preset(
 CPU = Preset(
     name="cpu",
     render_look="flat",  # RenderConfig's default
-    # IRIS on the true Lift state scores 53% over seeds 0-2 with 10 demos and 86% with 40 (step
-    # 750), but on Gaussians 40 demos did not beat 10: 6/24 at best over 1500 steps, and 9-11/24
-    # after 2700 steps at 320 compact slots (seeds 0 and 1), against 11-12/24 here. They cost the
-    # expert rollouts and the dataset encoding about 4x (BENCHMARKS, "More demos" and "The
-    # true-state ceiling over three seeds"): the 20-minute budget keeps 10.
     # 40: IRIS on the true state scores 86% best over seeds 0-2 with them, 53% with 10
-    # (BENCHMARKS, "The ceiling"); the object pretraining below needs their placements too
+    # (BENCHMARKS, "The ceiling"); on Gaussians they pay off once the set encoder is pretrained
+    # on the object state below, which needs their placements too
     num_demos=40,
     demo_batch_size=44,  # the experts succeed >= 95%: one batch usually suffices
     demo_horizon=120,  # the evaluation horizon below
@@ -246,10 +242,11 @@ CPU = Preset(
     # With the frozen pretrained encoder an update runs on precomputed features (~40 steps/s);
     # over seeds 0-2 the same training scored 59.7 / 62.5 / 65.3% at steps 1500 / 2250 / 3000
     # (BENCHMARKS, "Re-placed objects"), and with keypoints that follow the cube 69.4% at 3000
-    # and 83.3% at 4500 (the 1500 steps cost ~10 s). One evaluation, at the end: each costs
-    # ~4 minutes.
-    learner_steps=4500,
-    eval_every=4500,
+    # and 83.3% at 4500 (the 1500 steps cost ~10 s). On the AMD machine the same runs resumed
+    # from step 4500 scored 72.2 / 81.9 / 80.6 / 72.2% at 4500 / 6000 / 7500 / 9000 over seeds
+    # 0-2 (BENCHMARKS, "More learner steps"). One evaluation, at the end: each costs ~3 minutes.
+    learner_steps=6000,
+    eval_every=6000,
     batch_size=32,
     voxel_batch_size=8,
     sample_on_device=False,  # where host and device are one CPU, numpy batches cost no copy
@@ -274,7 +271,9 @@ CPU = Preset(
     # 400 steps took 2.1 minutes off the run and scored 17/24 on seed 0 against 19/24 here
     # (BENCHMARKS, "The cpu preset on an AMD EPYC machine").
     object_pretrain_steps=750,
-    object_pretrain_batch=0,  # 320: the learner's 32 x 10
+    # 160 observations a step instead of the learner's 32 x 10 halve the stage's ~300 s, which
+    # pays for the learner's extra steps (BENCHMARKS, "The cpu preset at 6000 learner steps")
+    object_pretrain_batch=160,
     freeze_pretrained_encoder=True,
     object_pretrain_shift=0.0,  # +-3 cm shifts of the recorded Gaussians: no gain over two seeds
     # Without the re-placed views (94.5 s of the budget) seed 0 scored 19/24 against 20/24 with
@@ -295,7 +294,7 @@ CPU = Preset(
     # idle core (same results, 1226.8 s against 1200.5 s idle; BENCHMARKS, "The cpu preset on an
     # AMD EPYC machine")
     replacements_ahead=False,
-    checkpoint_every=250,
+    checkpoint_every=1500,  # each save costs ~0.8 s; a resumed run repeats at most 1500 steps (~14 s)
 )
 
 # One H100, empty caches, <= 9 minutes wall for a whole Lift cell: the paper's data, cameras,

@@ -71,6 +71,9 @@ def initial_states(env, key: jax.Array, num_rollouts: int) -> tuple[np.ndarray, 
 
 
 # ------------------------------------------------------------------------------------ robosuite env
+IMAGE_SOURCES = ("robosuite", "port")
+
+
 @dataclasses.dataclass(frozen=True)
 class BackendConfig:
     """What the robosuite side needs to know about the run (all picklable, sent to workers)."""
@@ -84,10 +87,18 @@ class BackendConfig:
     # persistent XLA compilation cache for the workers (None: none); the policy compiles once
     # per worker otherwise
     compilation_cache_dir: str | None = None
+    # Who draws the policy's camera images (and depth): "robosuite", its own OpenGL renderer, or
+    # "port", the port's renderer from robosuite's state at each step, in the look `port_look`
+    # (a render.config_from_spec string). With "port" robosuite supplies the physics only, so the
+    # port's and robosuite's success rates then differ by the physics alone.
+    images: str = "robosuite"
+    port_look: str = "flat"
 
     def __post_init__(self):
         if self.image_size < 1 or self.horizon < 1:
             raise ValueError(f"image_size and horizon must be >= 1, got {self.image_size}, {self.horizon}")
+        if self.images not in IMAGE_SOURCES:
+            raise ValueError(f"images must be one of {IMAGE_SOURCES}, got {self.images!r}")
 
 
 def make_env(config: BackendConfig, port_env):
@@ -150,11 +161,18 @@ class Observer:
     (`observe.make_observer`): every low-dim observable (float32), and per camera rgb (H, W, 3)
     uint8 and depth (H, W) float32 metres with row 0 at the top, intrinsics and OpenCV extrinsics."""
 
-    def __init__(self, rs, port_env, camera_names: Sequence[str], size: int, depth: bool):
+    def __init__(self, rs, port_env, camera_names: Sequence[str], size: int, depth: bool, port_render=None):
+        """`port_render` (a RenderConfig): the images and depth are the port's renders of robosuite's
+        state instead of robosuite's own."""
         from robosuite import macros
         from robosuite.utils.camera_utils import get_real_depth_map
 
         self.rs, self.cams, self.depth = rs, tuple(camera_names), depth
+        self._port = None
+        if port_render is not None:
+            from gsrl_jax.data.observe import make_observer
+
+            self._port = jax.jit(make_observer(port_env, self.cams, size, size, depth=depth, render=port_render))
         # robosuite's "opengl" convention keeps OpenGL's bottom-to-top rows; robomimic flips them
         self.flip = macros.IMAGE_CONVENTION == "opengl"
         self._real_depth = functools.partial(get_real_depth_map, rs.sim)
@@ -167,8 +185,15 @@ class Observer:
         if "object-state" in out:  # robomimic's EnvRobosuite names it "object", as the port does
             out["object"] = out["object-state"]
         rows = slice(None, None, -1) if self.flip else slice(None)
+        if self._port is not None:
+            drawn = self._port(jnp.asarray(self.rs.sim.get_state().flatten(), jnp.float32))
         for cam in self.cams:
             keys = camera_keys(cam)
+            if self._port is not None:
+                out[keys["image"]] = np.asarray(drawn[keys["image"]])
+                if self.depth:
+                    out[keys["depth"]] = np.asarray(drawn[keys["depth"]], np.float32)
+                continue
             out[keys["image"]] = np.ascontiguousarray(obs[f"{cam}_image"][rows])
             if self.depth:
                 out[keys["depth"]] = np.ascontiguousarray(
@@ -355,7 +380,12 @@ class Runner:
         port_env = make_port_env(config.task, EnvConfig(horizon=config.horizon))
         cams = tuple(config.camera_names or port_env.camera_names)
         self.rs = make_env(config, port_env)
-        self.observer = Observer(self.rs, port_env, cams, config.image_size, config.depth)
+        port_render = None
+        if config.images == "port":
+            from gsrl_jax.sim.render import config_from_spec
+
+            port_render = config_from_spec(config.port_look)
+        self.observer = Observer(self.rs, port_env, cams, config.image_size, config.depth, port_render)
         self.policy = policy_spec.build(port_env)
         self.port_env = port_env
         self.setup_s = time.perf_counter() - t0

@@ -183,6 +183,27 @@ def test_images_have_the_port_layout_and_depth_is_metres_top_first(observations)
             assert flipped > 3 * err, (cam, err, flipped)  # row order matters at this pose
 
 
+def test_port_images_are_the_ports_renders_of_robosuites_state(port, mjx_expert, runner, observations):
+    """BackendConfig(images="port"): robosuite steps the physics, the port draws the cameras."""
+    from gsrl_jax.sim.render import RenderConfig
+
+    port_observer = rse.Observer(runner.rs, port, CAMS, SIZE, True, port_render=RenderConfig())
+    _, _, traj, _, _ = mjx_expert
+    for flat, (rs_obs, mjx_obs, _) in zip([traj[0, 0], traj[30, 0]], observations):
+        mixed = port_observer(rse.set_sim_state(runner.rs, flat))
+        for cam in CAMS:
+            keys = camera_keys(cam)
+            np.testing.assert_array_equal(mixed[keys["image"]], mjx_obs[keys["image"]])
+            np.testing.assert_allclose(mixed[keys["depth"]], mjx_obs[keys["depth"]], atol=1e-5)
+            assert mixed[keys["image"]].dtype == np.uint8
+            # robosuite's own frame of the same state differs (its lighting): the images were swapped
+            assert np.abs(mixed[keys["image"]].astype(int) - rs_obs[keys["image"]]).mean() > 1.0
+        for k in ("robot0_eef_pos", "cube_pos"):  # the low-dim observations stay robosuite's
+            np.testing.assert_array_equal(mixed[k], rs_obs[k])
+    with pytest.raises(ValueError, match="images must be one of"):
+        rse.BackendConfig("lift", SIZE, depth=False, horizon=2, images="mujoco")
+
+
 # ------------------------------------------------------------------------------------ rollouts
 def test_expert_succeeds_in_both_backends_from_the_same_states(mjx_expert):
     flats, keys, _, _, success = mjx_expert
