@@ -134,29 +134,8 @@ def learner_updates():
 
 def evaluator_rollouts():
     """gsrl_jax.evaluate.make_rollout on a small pure-JAX env: sharded == unsharded, same keys."""
-    from flax import struct
-
     from gsrl_jax import evaluate
-
-    @struct.dataclass
-    class S:
-        pos: jax.Array
-        success: jax.Array
-        info: dict
-
-    class Reach:  # the Env protocol the evaluator uses: reset, step, horizon, success, info
-        horizon = 12
-
-        def reset(self, key):
-            return S(jax.random.uniform(key, (2,), minval=-1, maxval=1), jnp.zeros((), bool),
-                     {"unstable": jnp.zeros((), bool)})
-
-        def step(self, s, action):
-            pos = s.pos + 0.2 * action[:2]
-            return S(pos, jnp.linalg.norm(pos) < 0.15, s.info)
-
-    def observe(s, key):
-        return {"pos": s.pos + 0.01 * jax.random.normal(key, (2,))}
+    from reach_env import Reach, observe
 
     def policy_step(gain, obs, carry, key):
         return jnp.concatenate([-gain * obs["pos"], jnp.zeros(5)]), carry

@@ -7,35 +7,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from gsrl_jax import evaluate
 from gsrl_jax.compile_clock import CompileClock
-
-
-@struct.dataclass
-class _State:
-    pos: jax.Array
-    success: jax.Array
-    info: dict
-
-
-class _Reach:
-    """A point that the policy steers to the origin: the Env protocol the evaluator uses."""
-
-    horizon = 12
-
-    def reset(self, key):
-        return _State(jax.random.uniform(key, (2,), minval=-1, maxval=1), jnp.zeros((), bool),
-                      {"unstable": jnp.zeros((), bool)})
-
-    def step(self, s, action):
-        pos = s.pos + 0.2 * action[:2]
-        return _State(pos, jnp.linalg.norm(pos) < 0.15, s.info)
-
-
-def _observe(s, key):
-    return {"pos": s.pos + 0.01 * jax.random.normal(key, (2,))}
+from reach_env import Reach, observe
 
 
 def _policy_step(learner, obs, carry, key):
@@ -43,7 +18,7 @@ def _policy_step(learner, obs, carry, key):
 
 
 def _rollout():
-    return evaluate.make_rollout(_Reach(), _observe, _policy_step, lambda p: (), evaluate.EvalConfig(num_rollouts=16))
+    return evaluate.make_rollout(Reach(), observe, _policy_step, lambda p: (), evaluate.EvalConfig(num_rollouts=16))
 
 
 def test_compiled_ahead_matches_a_plain_call_and_is_used():
