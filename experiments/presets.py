@@ -271,8 +271,9 @@ CPU = Preset(
     # 400 steps took 2.1 minutes off the run and scored 17/24 on seed 0 against 19/24 here
     # (BENCHMARKS, "The cpu preset on an AMD EPYC machine").
     object_pretrain_steps=750,
-    # 160 observations a step instead of the learner's 32 x 10 halve the stage's ~300 s, which
-    # pays for the learner's extra steps (BENCHMARKS, "The cpu preset at 6000 learner steps")
+    # 160 observations a step instead of the learner's 32 x 10: the stage took 146.6 s against
+    # 296.9 s, and the preset scored 83.3% over seeds 0-2 in 16.1 minutes on seed 0 (BENCHMARKS,
+    # "The cpu preset at 6000 learner steps")
     object_pretrain_batch=160,
     freeze_pretrained_encoder=True,
     object_pretrain_shift=0.0,  # +-3 cm shifts of the recorded Gaussians: no gain over two seeds
