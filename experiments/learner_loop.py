@@ -224,6 +224,10 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         state, pretraining = _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler_config,
                                        seq_len, preset, obs_spec, jax.random.fold_in(init_key, 1), timer, args.task,
                                        replaced)
+    elif resume is not None:
+        # the pretraining ran in an earlier process, before its first checkpoint; its record
+        # travels in the progress records so that results.json still reports it
+        pretraining = records[resume].get("object_pretraining")
 
     if precomputes_features(preset, args.modality, config):
         with timer.stage("frozen_features"):
@@ -289,7 +293,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
             # the record first, then the checkpoint: every checkpoint on disk has its record
             records = {s: r for s, r in records.items() if s in set(checkpoint.all_steps(ckpt_dir))}
             records[step] = {"step": step, "sampler_rng": None if preset.sample_on_device else sampler.rng_state(),
-                             "evaluations": list(evaluations),
+                             "evaluations": list(evaluations), "object_pretraining": pretraining,
                              "timings_s": timer.totals({"learner_train": learner_seconds()})}
             atomic_write_text(progress_path, json.dumps(
                 {"step": step, "run_key": key, "records": {str(s): r for s, r in sorted(records.items())}}))
