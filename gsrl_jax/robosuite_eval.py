@@ -102,12 +102,15 @@ class BackendConfig:
 
 
 def make_env(config: BackendConfig, port_env):
-    """robosuite's environment for the task with its cameras on, checked against the port's model."""
+    """robosuite's environment for the task, checked against the port's model. Its cameras render
+    only where robosuite draws the policy's images: with the port's images its frames would be
+    drawn at every step and thrown away."""
     from gsrl_jax.sim import build
 
     cams = list(config.camera_names or port_env.camera_names)
+    own_images = config.images == "robosuite"
     rs = build.make_robosuite_env(
-        config.task, seed=config.model_seed, has_offscreen_renderer=True, use_camera_obs=True,
+        config.task, seed=config.model_seed, has_offscreen_renderer=own_images, use_camera_obs=own_images,
         camera_names=cams, camera_heights=config.image_size, camera_widths=config.image_size,
         camera_depths=config.depth)
     check_same_model(rs, port_env)
