@@ -1,6 +1,7 @@
 """A learner's config at a preset's sizes: robomimic's crop ratio, the set encoder's fields,
-the learning-rate floor and decay, the policy's parameter average, the auxiliary object loss and IRIS's
-planner KL and subgoal, over each learner's own (or small) config."""
+the learning-rate floor and decay, the policy's parameter average, the auxiliary object loss, the
+frozen pretrained encoder (shared by BCQ's and IQL's networks) and IRIS's planner KL and subgoal,
+over each learner's own (or small) config."""
 
 from __future__ import annotations
 
@@ -65,6 +66,10 @@ def learner_config(algo: str, preset: Preset):
                    "freeze_encoder": preset.freeze_pretrained_encoder,
                    "lr_decay_steps": preset.learner_steps if preset.learner_lr_decay else 0}
     config = _rewrite_fields(config, lambda name, value: from_preset.get(name, value))
+    if algo in ("bcq", "iql") and preset.object_pretrain_steps > 0 and preset.freeze_pretrained_encoder:
+        # one frozen pretrained encoder serves every network: the per-network copies robomimic
+        # keeps would compute the same function, once per network at every rollout step
+        config = dataclasses.replace(config, share_encoder=True)
     if algo == "iris":
         config = dataclasses.replace(config, planner_vae=dataclasses.replace(
             config.planner_vae, kl_weight=preset.planner_kl_weight), subgoal=preset.iris_subgoal)

@@ -212,11 +212,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
             timer.clock.thread_labels[evaluate.COMPILE_THREAD] = "evaluate"
         rollout.compile_ahead(state)
     pretraining = None
-    if preset.object_pretrain_steps > 0 and not hasattr(algo, "load_encoder"):
-        # a preset's pretraining serves IRIS; the other learners train their encoders as the paper's
-        pretraining = {"skipped": f"{args.algo} has no pretrained-encoder start (IRIS has)"}
-        print(f"[run] object pretraining skipped: {pretraining['skipped']}", flush=True)
-    elif resume is None and preset.object_pretrain_steps > 0:
+    if resume is None and preset.object_pretrain_steps > 0:
         replaced = None
         if preset.object_pretrain_replacements > 0:
             replaced = replaced_views(raw_dataset, workdir, preset, args.seed, mod_config, encode_fn, timer,
@@ -312,7 +308,7 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
 
 def precomputes_features(preset: Preset, modality: str, config) -> bool:
     """Does the learner train on its frozen encoder's features computed once
-    (experiments/frozen_features.py)? For IRIS with a frozen pretrained encoder over
+    (experiments/frozen_features.py)? For a learner with a frozen pretrained encoder over
     pre-encoded Gaussians, whose batches no transform changes (no scene shift)."""
     return (getattr(config, "freeze_encoder", False) and preset.object_pretrain_steps > 0
             and modality == "gaussians" and preset.scene_shift == 0)
@@ -323,25 +319,24 @@ def frozen_feature_sampler(dataset: Path, workdir: Path, state, sampler: Offline
     """-> (a sampler over the dataset's frozen features that continues `sampler`'s random
     stream, so that it draws the same steps, and its batch transform)."""
     from experiments.frozen_features import write_frozen_features
-    from gsrl_jax.rl import iris
+    from gsrl_jax.rl.common import FROZEN_FEATURES_KEY
 
     kept = tuple(k for k in train_keys if k == object_targets.DATASET_KEY)
     inputs = tuple(k for k in train_keys if k not in kept)
     path = write_frozen_features(dataset, workdir / "frozen_features.hdf5", state, inputs, kept)
-    keys = (iris.FROZEN_FEATURES_KEY,) + kept
+    keys = (FROZEN_FEATURES_KEY,) + kept
     features = OfflineSampler(path, keys, sampler_config)
     features.set_rng_state(sampler.rng_state())
-    transform = select_keys((iris.FROZEN_FEATURES_KEY,))
+    transform = select_keys((FROZEN_FEATURES_KEY,))
     if kept:
         transform = with_object_target(transform)
     return features, make_batch_transform(transform, seq_len > 1)
 
 
-def pretrains_on_replacements(algo_name: str, preset: Preset) -> bool:
-    """Does this run's object pretraining read re-placed views? IRIS's does where the preset asks
-    for them; the other learners skip the pretraining."""
-    return (preset.object_pretrain_steps > 0 and preset.object_pretrain_replacements > 0
-            and hasattr(learner(algo_name), "load_encoder"))
+def pretrains_on_replacements(preset: Preset) -> bool:
+    """Does this run's object pretraining read re-placed views? Every learner's does where the
+    preset asks for them."""
+    return preset.object_pretrain_steps > 0 and preset.object_pretrain_replacements > 0
 
 
 def replacements_path(workdir: Path) -> Path:
@@ -391,7 +386,7 @@ def _pretrain(algo, state, config, dataset, train_keys, train_transform, sampler
     with timer.stage("object_pretrain"):
         params, record = pretrain_encoder(
             dataset, keys, sampler_config, make_batch_transform(transform, False),  # object positions do not shift
-            obs_spec, config.encoder, config.actor_lr, preset.object_pretrain_steps, key,
+            obs_spec, config.encoder, config.encoder_lr, preset.object_pretrain_steps, key,
             set_key=state.obs_info.modality if state.obs_info.modality in ("points", "gaussians") else None,
             shift=(layout_for(task), preset.object_pretrain_shift) if preset.object_pretrain_shift > 0 else None,
             replaced=None if replaced is None else (replaced, preset.object_pretrain_replaced_share),

@@ -240,7 +240,7 @@ def _run(args, preset: Preset, workdir: Path, timer: Timer) -> int:
         dataset = ensure_dataset(args, preset, size)
     crash_point("dataset")
     ahead = None
-    if (preset.replacements_ahead and pretrains_on_replacements(args.algo, preset)
+    if (preset.replacements_ahead and pretrains_on_replacements(preset)
             and not (workdir / "progress.json").exists()):  # a resumed run may be past the pretraining
         if timer.clock is not None:
             timer.clock.thread_labels[REPLACEMENTS_THREAD] = "object_replacements"

@@ -47,6 +47,15 @@ class Config:
     # Every learning rate follows a cosine from its value down to 0 over this many updates
     # (common.adam); 0: constant, as in robomimic's configs for these learners
     lr_decay_steps: int = 0
+    # The observation encoders keep the parameters they start from (`load_encoder`, e.g. those of
+    # object_pretraining): no loss trains them, and an update computes no gradient through them.
+    # False: robomimic's BCQ, whose losses train its encoders.
+    freeze_encoder: bool = False
+
+    @property
+    def encoder_lr(self) -> float:
+        """The rate of the network that owns the (shared) encoder: the critic."""
+        return self.critic_lr
 
     def small(self) -> "Config":
         """Narrow networks for CPU runs and tests: the small observation encoder, 64-wide critics
@@ -103,7 +112,8 @@ def _critic_features(state: State, params, obs, train, key):
     """(features, stacked): (n, ..., F) per-critic features, or shared (..., F)."""
     encoder, _, _ = _nets(state.config, state.obs_info, state.action_dim)
     n = None if state.config.share_encoder else state.config.num_critics
-    return common.encode(encoder, params["encoder"], obs, train, key, n), n is not None
+    feats = common.encode(encoder, params["encoder"], obs, train, key, n)
+    return (jax.lax.stop_gradient(feats) if state.config.freeze_encoder else feats), n is not None
 
 
 def _vae_features(state: State, vae_params, critic_params, obs, train, key):
@@ -111,7 +121,8 @@ def _vae_features(state: State, vae_params, critic_params, obs, train, key):
     if state.config.share_encoder:
         feats = common.encode(encoder, critic_params["encoder"], obs, train, key, None)
         return jax.lax.stop_gradient(feats)
-    return common.encode(encoder, vae_params["encoder"], obs, train, key, None)
+    feats = common.encode(encoder, vae_params["encoder"], obs, train, key, None)
+    return jax.lax.stop_gradient(feats) if state.config.freeze_encoder else feats
 
 
 def _q_values(state: State, params, feats, stacked, actions):
@@ -144,6 +155,7 @@ def update_step(state: State, batch: Batch):
     """One gradient step -> (state, metrics), un-jitted: callers that compile it their own way
     (parallel.data_parallel_update) take this; `update` is it under jax.jit."""
     c = state.config
+    common.check_frozen_features(batch.obs, c.freeze_encoder)
     rng, k_vae_feat, k_vae, k_target, k_critic = jax.random.split(state.rng, 5)
     _, _, vae = _nets(c, state.obs_info, state.action_dim)
     actions = batch.actions.astype(jnp.float32)
@@ -166,7 +178,7 @@ def update_step(state: State, batch: Batch):
 
     (loss_q, q), grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic.params)
     critic_state = state.critic.apply_gradients(grads=grads)
-    critic_target = common.soft_update(state.critic_target, critic_state.params, c.target_tau)
+    critic_target = common.soft_update(state.critic_target, critic_state.params, c.target_tau, c.freeze_encoder)
     new_state = state.replace(critic=critic_state, critic_target=critic_target, vae=vae_state, rng=rng)
     metrics = {"vae/loss": loss_vae, "vae/recon": recon, "vae/kl": kl,
                "critic/loss": loss_q / c.num_critics, "critic/q": jnp.mean(q),
@@ -175,6 +187,34 @@ def update_step(state: State, batch: Batch):
 
 
 update = jax.jit(update_step)  # update_step, compiled: what a single-device training loop calls
+
+
+def load_encoder(state: State, encoder_params) -> State:
+    """`state` with every observation encoder (each critic's, its targets', the VAE's unless
+    shared) starting from `encoder_params`, e.g. an encoder pretrained on the objects' state
+    (object_pretraining)."""
+    n = None if state.config.share_encoder else state.config.num_critics
+    critic = common.load_encoder_params(state.critic.params, encoder_params, n, "BCQ")
+    vae = state.vae.params
+    if not state.config.share_encoder:
+        vae = common.load_encoder_params(vae, encoder_params, None, "BCQ")
+    return state.replace(critic=common.replace_params(state.critic, critic),
+                         critic_target={**state.critic_target, "encoder": critic["encoder"]},
+                         vae=common.replace_params(state.vae, vae))
+
+
+def encoder_params(state: State):
+    """The first critic's observation encoder's parameters (what `raw_features` runs)."""
+    params = state.critic.params["encoder"]
+    return params if state.config.share_encoder else jax.tree.map(lambda p: p[0], params)
+
+
+def raw_features(state: State, obs) -> jax.Array:
+    """The first critic's encoder features in evaluation mode, (..., F): with a frozen encoder
+    loaded into every network (`load_encoder`), what a batch may carry precomputed as
+    common.FROZEN_FEATURES_KEY."""
+    encoder, _, _ = _nets(state.config, state.obs_info, state.action_dim)
+    return common.encode(encoder, encoder_params(state), obs, False, jax.random.PRNGKey(0), None)
 
 
 def q_value(state: State, obs, actions) -> jax.Array:

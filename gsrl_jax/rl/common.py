@@ -25,6 +25,10 @@ from gsrl_jax.rl import object_targets, policy_average
 
 Params = Any
 
+# A frozen encoder's output never changes, so a training batch may carry it precomputed under
+# this key, in place of the observations it comes from: an update then runs no encoder.
+FROZEN_FEATURES_KEY = "frozen_features"
+
 
 @dataclasses.dataclass(frozen=True)
 class ObsInfo:
@@ -96,9 +100,20 @@ def make_train_state(params: Params, learning_rate: float, average_decay: float 
     return policy_average.create(params, adam(learning_rate, decay_steps), average_decay)
 
 
-def soft_update(target: Params, online: Params, tau: float) -> Params:
-    """Polyak averaging target <- tau * online + (1 - tau) * target (robomimic soft_update)."""
-    return optax.incremental_update(online, target, tau)
+def replace_params(train_state: TrainState, params: Params) -> TrainState:
+    """`train_state` holding `params` (same structure), its moving average too where it keeps
+    one; the optimizer's moments stay."""
+    new = train_state.replace(params=params)
+    if getattr(new, "averaged_params", None) is not None:
+        new = new.replace(averaged_params=params)
+    return new
+
+
+def soft_update(target: Params, online: Params, tau: float, frozen_encoder: bool = False) -> Params:
+    """Polyak averaging target <- tau * online + (1 - tau) * target (robomimic soft_update). A
+    frozen encoder's target stays as it is: averaging two equal arrays rounds them apart."""
+    new = optax.incremental_update(online, target, tau)
+    return {**new, "encoder": target["encoder"]} if frozen_encoder else new
 
 
 def init_encoder(encoder: ObsEncoder, key: jax.Array, obs_info: ObsInfo, ensemble: int | None):
@@ -111,11 +126,38 @@ def init_encoder(encoder: ObsEncoder, key: jax.Array, obs_info: ObsInfo, ensembl
 
 def encode(encoder: ObsEncoder, params: Params, obs, train: bool, key: jax.Array,
            ensemble: int | None) -> jax.Array:
-    """Features (..., F), or (n, ..., F) for an ensemble of n encoders (independent crops)."""
+    """Features (..., F), or (n, ..., F) for an ensemble of n encoders (independent crops). An
+    observation that carries FROZEN_FEATURES_KEY is a frozen encoder's output already (the same
+    for every member of an ensemble loaded from one encoder, `load_encoder_params`)."""
+    if FROZEN_FEATURES_KEY in obs:
+        feats = obs[FROZEN_FEATURES_KEY].astype(jnp.float32)
+        return feats if ensemble is None else jnp.broadcast_to(feats, (ensemble,) + feats.shape)
     apply = lambda p, k: encoder.apply({"params": p}, obs, train=train, rngs={"crop": k})  # noqa: E731
     if ensemble is None:
         return apply(params, key)
     return jax.vmap(apply)(params, jax.random.split(key, ensemble))
+
+
+def load_encoder_params(network_params: Params, encoder_params: Params, ensemble: int | None,
+                        owner: str) -> Params:
+    """`network_params` ({"encoder", "head", ...}) with the encoder's parameters replaced by
+    `encoder_params`, copied to each of an ensemble's n stacked encoders. A ValueError naming
+    `owner` when they do not fit (another ObsEncoderConfig or observation spec)."""
+    old = network_params["encoder"]
+    new = encoder_params if ensemble is None else jax.tree.map(
+        lambda p: jnp.broadcast_to(p, (ensemble,) + p.shape), encoder_params)
+    if jax.tree.structure(old) != jax.tree.structure(new) or any(
+            a.shape != b.shape for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(new))):
+        raise ValueError(f"load_encoder: the parameters do not fit {owner}'s observation encoder "
+                         "(a different ObsEncoderConfig or observation spec?)")
+    return {**network_params, "encoder": jax.tree.map(jnp.asarray, new)}
+
+
+def check_frozen_features(obs, frozen: bool) -> None:
+    """Only a frozen encoder's output may stand in for the observations of a training batch."""
+    if FROZEN_FEATURES_KEY in obs and not frozen:
+        raise ValueError(f"the batch carries precomputed {FROZEN_FEATURES_KEY!r}, which only a frozen "
+                         "encoder (Config.freeze_encoder) may stand in for")
 
 
 def init_head(module: nn.Module, key: jax.Array, *example_inputs, ensemble: int | None = None,

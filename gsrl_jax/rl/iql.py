@@ -55,6 +55,15 @@ class Config:
     # Every learning rate follows a cosine from its value down to 0 over this many updates
     # (common.adam); 0: constant, as in robomimic's configs for these learners
     lr_decay_steps: int = 0
+    # The observation encoders keep the parameters they start from (`load_encoder`, e.g. those of
+    # object_pretraining): no loss trains them, and an update computes no gradient through them.
+    # False: robomimic's IQL, whose losses train its encoders.
+    freeze_encoder: bool = False
+
+    @property
+    def encoder_lr(self) -> float:
+        """The rate of the network that owns the (shared) encoder: the critic."""
+        return self.critic_lr
 
     def small(self) -> "Config":
         """Narrow networks for CPU runs and tests: the small observation encoder and 64-wide
@@ -144,6 +153,8 @@ def _q(state: State, params, obs, actions, train, key):
     encoder, q_head, _, _ = _nets(state)
     n = None if state.config.share_encoder else state.config.num_critics
     feats = common.encode(encoder, params["encoder"], obs, train, key, n)
+    if state.config.freeze_encoder:
+        feats = jax.lax.stop_gradient(feats)
     return common.apply_ensemble(q_head, params["head"], feats, actions, features_stacked=n is not None)
 
 
@@ -153,7 +164,8 @@ def _features(state: State, own_params, obs, train, key):
     if state.config.share_encoder:
         feats = common.encode(encoder, state.critic.params["encoder"], obs, train, key, None)
         return jax.lax.stop_gradient(feats)
-    return common.encode(encoder, own_params["encoder"], obs, train, key, None)
+    feats = common.encode(encoder, own_params["encoder"], obs, train, key, None)
+    return jax.lax.stop_gradient(feats) if state.config.freeze_encoder else feats
 
 
 def _value(state: State, vf_params, obs, train, key):
@@ -164,6 +176,7 @@ def update_step(state: State, batch: Batch):
     """One gradient step -> (state, metrics), un-jitted: callers that compile it their own way
     (parallel.data_parallel_update) take this; `update` is it under jax.jit."""
     c = state.config
+    common.check_frozen_features(batch.obs, c.freeze_encoder)
     rng, k_next, k_q, k_target, k_v, k_pi = jax.random.split(state.rng, 6)
     actions = batch.actions.astype(jnp.float32)
     rewards = batch.rewards.astype(jnp.float32)
@@ -202,7 +215,7 @@ def update_step(state: State, batch: Batch):
 
     new_state = state.replace(
         critic=critic_state, vf=vf_state, actor=actor_state, rng=rng,
-        critic_target=common.soft_update(state.critic_target, critic_state.params, c.target_tau),
+        critic_target=common.soft_update(state.critic_target, critic_state.params, c.target_tau, c.freeze_encoder),
     )
     metrics = {"critic/loss": loss_q / c.num_critics, "critic/q": jnp.mean(q), "vf/loss": loss_v,
                "vf/v": jnp.mean(v), "actor/loss": loss_pi, "actor/log_prob": jnp.mean(log_prob),
@@ -211,6 +224,34 @@ def update_step(state: State, batch: Batch):
 
 
 update = jax.jit(update_step)  # update_step, compiled: what a single-device training loop calls
+
+
+def load_encoder(state: State, encoder_params) -> State:
+    """`state` with every observation encoder (each critic's, its targets', V's and the actor's
+    unless shared) starting from `encoder_params`, e.g. an encoder pretrained on the objects'
+    state (object_pretraining)."""
+    n = None if state.config.share_encoder else state.config.num_critics
+    critic = common.load_encoder_params(state.critic.params, encoder_params, n, "IQL")
+    vf, actor = state.vf.params, state.actor.params
+    if not state.config.share_encoder:
+        vf = common.load_encoder_params(vf, encoder_params, None, "IQL")
+        actor = common.load_encoder_params(actor, encoder_params, None, "IQL")
+    return state.replace(critic=common.replace_params(state.critic, critic),
+                         critic_target={**state.critic_target, "encoder": critic["encoder"]},
+                         vf=common.replace_params(state.vf, vf), actor=common.replace_params(state.actor, actor))
+
+
+def encoder_params(state: State):
+    """The first critic's observation encoder's parameters (what `raw_features` runs)."""
+    params = state.critic.params["encoder"]
+    return params if state.config.share_encoder else jax.tree.map(lambda p: p[0], params)
+
+
+def raw_features(state: State, obs) -> jax.Array:
+    """The first critic's encoder features in evaluation mode, (..., F): with a frozen encoder
+    loaded into every network (`load_encoder`), what a batch may carry precomputed as
+    common.FROZEN_FEATURES_KEY."""
+    return common.encode(_nets(state)[0], encoder_params(state), obs, False, jax.random.PRNGKey(0), None)
 
 
 def q_value(state: State, obs, actions) -> jax.Array:

@@ -103,6 +103,11 @@ class Config:
     # False: the paper's IRIS, whose losses train the encoder.
     freeze_encoder: bool = False
 
+    @property
+    def encoder_lr(self) -> float:
+        """The rate of the network that owns the observation encoder: the actor."""
+        return self.actor_lr
+
     def small(self) -> "Config":
         """Narrow networks for CPU runs and tests: the small observation encoder (here and in the
         value BCQ), a 64-wide LSTM and actor, 128-wide cVAEs; every other setting as here."""
@@ -136,9 +141,7 @@ class RNNActor(nn.Module):
 
 
 FEATURES_KEY = "low_dim"  # the value BCQ's observation: subgoal features, passed through unencoded
-# A frozen encoder's output never changes, so a training batch may carry it precomputed under
-# this key, in place of the observations it comes from: an update then runs no set encoder.
-FROZEN_FEATURES_KEY = "frozen_features"
+FROZEN_FEATURES_KEY = common.FROZEN_FEATURES_KEY
 
 
 @struct.dataclass
@@ -234,15 +237,13 @@ def load_encoder(state: State, encoder_params) -> State:
     """`state` with its observation encoder's parameters replaced (same structure), e.g. by an
     encoder pretrained on the objects' state (object_pretraining). The feature moments restart,
     since they describe the old encoder's features."""
-    old = state.actor.params["encoder"]
-    if jax.tree.structure(old) != jax.tree.structure(encoder_params) or any(
-            a.shape != b.shape for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(encoder_params))):
-        raise ValueError("load_encoder: the parameters do not fit IRIS's observation encoder "
-                         "(a different ObsEncoderConfig or observation spec?)")
-    actor = state.actor.replace(params={**state.actor.params, "encoder": encoder_params})
-    if actor.averaged_params is not None:
-        actor = actor.replace(averaged_params={**actor.averaged_params, "encoder": encoder_params})
-    return state.replace(actor=actor, moments=moments_lib.init(state.feature_dim))
+    params = common.load_encoder_params(state.actor.params, encoder_params, None, "IRIS")
+    return state.replace(actor=common.replace_params(state.actor, params), moments=moments_lib.init(state.feature_dim))
+
+
+def encoder_params(state: State):
+    """The parameters of IRIS's one observation encoder (what `raw_features` runs)."""
+    return state.actor.params["encoder"]
 
 
 def _at(tree, t):
@@ -256,9 +257,7 @@ def update_step(state: State, batch: Batch):
     h = c.subgoal_horizon
     if batch.actions.ndim != 3 or batch.actions.shape[1] < h:
         raise ValueError(f"IRIS needs sequence batches (B, T >= {h}, A), got actions {batch.actions.shape}")
-    if FROZEN_FEATURES_KEY in batch.obs and not c.freeze_encoder:
-        raise ValueError(f"the batch carries precomputed {FROZEN_FEATURES_KEY!r}, which only a frozen "
-                         "encoder (Config.freeze_encoder) may stand in for")
+    common.check_frozen_features(batch.obs, c.freeze_encoder)
     rng, k_plan, k_actor = jax.random.split(state.rng, 3)
     gdim = state.subgoal_dim
     encoder, planner, actor = _nets(c, state.obs_info, state.action_dim, gdim)
@@ -277,10 +276,8 @@ def update_step(state: State, batch: Batch):
     # p(g(s_H) | z(s_0)), g the subgoal part of z. One loss, so that the planner's gradient can
     # reach the encoder.
     def losses(params, planner_params):
-        if FROZEN_FEATURES_KEY in every_obs:  # a frozen encoder's output, computed beforehand
-            raw = every_obs[FROZEN_FEATURES_KEY].astype(jnp.float32)
-        else:
-            raw = common.encode(encoder, params["encoder"], every_obs, True, k_actor, None)  # (B, T + 2, F)
+        # (B, T + 2, F); or a frozen encoder's output computed beforehand (FROZEN_FEATURES_KEY)
+        raw = common.encode(encoder, params["encoder"], every_obs, True, k_actor, None)
         if c.freeze_encoder:
             raw = jax.lax.stop_gradient(raw)
         feats = _standardize(state, raw)

@@ -56,3 +56,11 @@ def learner(name: str) -> Learner:
     if name not in LEARNERS:
         raise ValueError(f"unknown learner {name!r}; expected one of {tuple(LEARNERS)}")
     return LEARNERS[name]
+
+
+def learner_of(state: LearnerState) -> Learner:
+    """The learner whose State `state` is; a TypeError for any other object."""
+    for module in LEARNERS.values():
+        if isinstance(state, module.State):
+            return module
+    raise TypeError(f"{type(state).__name__} is no learner's State (known: {tuple(LEARNERS)})")
