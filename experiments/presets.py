@@ -96,12 +96,13 @@ class Preset:
     aux_object_weight: float
     # Steps of training the learner's observation encoder, before the learner starts, to read the
     # dataset's object state (rl.object_pretraining: a training label only, never an input to the
-    # policy); 0: the paper's learners, whose encoder starts at random. IRIS only.
+    # policy); 0: the paper's learners, whose encoder starts at random. Every learner starts from
+    # it (its `load_encoder`); BCQ's and IQL's networks then share it where it stays frozen.
     object_pretrain_steps: int
     # Observations per pretraining step, each an independent draw; 0: as many as a learner's
     # batch holds (batch x sequence).
     object_pretrain_batch: int
-    # The learner keeps that pretrained encoder as it is (iris.Config.freeze_encoder), which also
+    # The learner keeps that pretrained encoder as it is (each learner's Config.freeze_encoder), which also
     # spares every update the gradient through the set encoder; False: its losses go on training it.
     freeze_pretrained_encoder: bool
     # During that pretraining each sample's object moves, in its set and in its label, by up to
