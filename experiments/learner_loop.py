@@ -226,9 +226,12 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
         pretraining = records[resume].get("object_pretraining")
 
     if precomputes_features(preset, args.modality, config):
+        # the encoder's inputs from a file's step: Gaussians are stored encoded, voxels are made
+        # from the step's images and depth (a deterministic transform: its key is unused)
+        inputs = None if args.modality == "gaussians" else (lambda obs: transform(obs, jax.random.PRNGKey(0)))
         with timer.stage("frozen_features"):
             sampler, batch_transform = frozen_feature_sampler(dataset, workdir, state, sampler, train_keys,
-                                                              sampler_config, seq_len, preset)
+                                                              sampler_config, seq_len, preset, inputs)
         next_batch = batch_source(sampler, batch_transform, preset.sample_on_device)
 
     video_path = workdir / "rollouts.gif"
@@ -308,22 +311,26 @@ def train_and_evaluate(args, preset: Preset, dataset: Path, size: int, encode_fn
 
 def precomputes_features(preset: Preset, modality: str, config) -> bool:
     """Does the learner train on its frozen encoder's features computed once
-    (experiments/frozen_features.py)? For a learner with a frozen pretrained encoder over
-    pre-encoded Gaussians, whose batches no transform changes (no scene shift)."""
+    (experiments/frozen_features.py)? For a learner with a frozen pretrained encoder whose
+    inputs are the same at every draw of a step, and whose batches no transform changes (no
+    scene shift): pre-encoded Gaussians, and voxels (a fixed function of the step's images and
+    depth). Point clouds are a fresh random sample of the step's points at every draw, and
+    images are randomly cropped in training, so theirs are computed per batch."""
     return (getattr(config, "freeze_encoder", False) and preset.object_pretrain_steps > 0
-            and modality == "gaussians" and preset.scene_shift == 0)
+            and modality in ("gaussians", "voxels") and preset.scene_shift == 0)
 
 
 def frozen_feature_sampler(dataset: Path, workdir: Path, state, sampler: OfflineSampler, train_keys,
-                           sampler_config: SamplerConfig, seq_len: int, preset: Preset):
+                           sampler_config: SamplerConfig, seq_len: int, preset: Preset, inputs=None):
     """-> (a sampler over the dataset's frozen features that continues `sampler`'s random
-    stream, so that it draws the same steps, and its batch transform)."""
+    stream, so that it draws the same steps, and its batch transform). `inputs(obs of one step)
+    -> the encoder's inputs` (default: the file's keys as they are, as float32)."""
     from experiments.frozen_features import write_frozen_features
     from gsrl_jax.rl.common import FROZEN_FEATURES_KEY
 
     kept = tuple(k for k in train_keys if k == object_targets.DATASET_KEY)
-    inputs = tuple(k for k in train_keys if k not in kept)
-    path = write_frozen_features(dataset, workdir / "frozen_features.hdf5", state, inputs, kept)
+    path = write_frozen_features(dataset, workdir / "frozen_features.hdf5", state,
+                                 tuple(k for k in train_keys if k not in kept), kept, obs_transform=inputs)
     keys = (FROZEN_FEATURES_KEY,) + kept
     features = OfflineSampler(path, keys, sampler_config)
     features.set_rng_state(sampler.rng_state())

@@ -1,7 +1,9 @@
 """run.py end to end on the tiny preset: every stage runs, artifacts appear, a rerun resumes.
 
 One module-scoped run (2 demos, 2 gradient steps, 2 rollouts of 3 steps) then a second call with
-more steps that must resume from the first's checkpoint instead of starting over.
+more steps that must resume from the first's checkpoint instead of starting over. BCQ on voxels:
+the tiny preset pretrains the encoder on the object state and freezes it, so BCQ trains on the
+voxel encoder's features computed once from the images and depth.
 """
 
 import json
@@ -13,7 +15,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-BASE = ["--task", "lift", "--algo", "bcq", "--modality", "points", "--preset", "tiny"]
+BASE = ["--task", "lift", "--algo", "bcq", "--modality", "voxels", "--preset", "tiny"]
 
 
 def _run(args, out: Path) -> subprocess.CompletedProcess:
@@ -35,7 +37,7 @@ def runs(tmp_path_factory):
 
 def test_artifacts(runs):
     out, first, _ = runs
-    workdir = out / "lift_bcq_points_seed0_tiny"
+    workdir = out / "lift_bcq_voxels_seed0_tiny"
     results = json.loads((workdir / "results.json").read_text())
     for key in ("task", "algo", "modality", "seed", "evaluations", "best_success_rate",
                 "final_success_rate", "config", "versions", "timings_s"):
@@ -56,12 +58,15 @@ def test_artifacts(runs):
         image = f["data/demo_0/obs/agentview_image"][:]
     assert np.mean(depth < 5.0) > 0.9 and image.mean() > 20
     assert "best success" in first.stdout
+    assert results["config"]["object_pretraining"]["steps"] == 2  # BCQ starts from the pretrained encoder
+    with h5py.File(workdir / "frozen_features.hdf5") as f:  # and trains on its features
+        assert list(f["data/demo_0/obs"]) == ["frozen_features"]
 
 
 def test_rerun_resumes_from_checkpoint(runs):
     out, _, second = runs
     assert "resumed learner at step 2" in second.stdout
-    results = json.loads((out / "lift_bcq_points_seed0_tiny" / "results.json").read_text())
+    results = json.loads((out / "lift_bcq_voxels_seed0_tiny" / "results.json").read_text())
     assert [e["step"] for e in results["evaluations"]] == [2, 4]
     assert "'reused': True" in second.stdout or '"reused": true' in second.stdout
 
@@ -69,7 +74,7 @@ def test_rerun_resumes_from_checkpoint(runs):
 def test_resumed_run_keeps_timings_and_video(runs):
     """A process that resumes sums the earlier processes' stage times into results.json."""
     out, _, _ = runs
-    results = json.loads((out / "lift_bcq_points_seed0_tiny" / "results.json").read_text())
+    results = json.loads((out / "lift_bcq_voxels_seed0_tiny" / "results.json").read_text())
     timings = results["timings_s"]
     assert timings["processes"] == 2
     assert timings["total"] >= timings["dataset"] + timings["learner_train"] > 0
@@ -81,7 +86,7 @@ def test_table_reads_the_results(runs):
     table = subprocess.run([sys.executable, str(ROOT / "experiments" / "table.py"), str(out), "--table", "1"],
                            capture_output=True, text=True, check=True)
     assert "1 runs under" in table.stdout
-    assert "(n=1)" in table.stdout  # the lift/bcq/points cell is filled
+    assert "(n=1)" in table.stdout  # the lift/bcq/voxels cell is filled
 
 
 def test_dataset_that_is_not_robomimic(tmp_path):
@@ -101,7 +106,7 @@ def test_process_resuming_after_the_last_evaluation(runs):
     """Killed after its final checkpoint but before results.json: the next process evaluates
     nothing, yet reports every evaluation, the video of the last one and all the time spent."""
     out, _, _ = runs
-    workdir = out / "lift_bcq_points_seed0_tiny"
+    workdir = out / "lift_bcq_voxels_seed0_tiny"
     before = json.loads((workdir / "results.json").read_text())
     (workdir / "results.json").unlink()
     third = _run(BASE + ["--set", "learner_steps=4"], out)
