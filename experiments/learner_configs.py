@@ -70,6 +70,8 @@ def learner_config(algo: str, preset: Preset):
         # one frozen pretrained encoder serves every network: the per-network copies robomimic
         # keeps would compute the same function, once per network at every rollout step
         config = dataclasses.replace(config, share_encoder=True)
+    if algo in ("bcq", "iql"):
+        config = dataclasses.replace(config, standardize_features=preset.bcq_iql_standardize_features)
     if algo == "iris":
         config = dataclasses.replace(config, planner_vae=dataclasses.replace(
             config.planner_vae, kl_weight=preset.planner_kl_weight), subgoal=preset.iris_subgoal)

@@ -87,6 +87,9 @@ class Preset:
     # What IRIS's planner predicts and its actor is conditioned on (iris.Config.subgoal):
     # "features", all of the observation encoder's output, or "proprio", the hands' part of it.
     iris_subgoal: str
+    # BCQ's and IQL's networks read their shared encoder's features standardized by running
+    # moments, as IRIS's always do (bcq/iql.Config.standardize_features); False: robomimic's, raw.
+    bcq_iql_standardize_features: bool
     # Rollouts act with an exponential moving average of the networks' parameters of this decay
     # (rl.policy_average); 0: with the last parameters, as robomimic does.
     policy_average_decay: float
@@ -172,6 +175,7 @@ GPU = Preset(
     learner_lr_decay=False,  # robomimic's constant rates
     planner_kl_weight=5e-4,  # the paper (= gsrl_jax.rl.iris.Config)
     iris_subgoal="features",  # iris.Config's
+    bcq_iql_standardize_features=False,  # robomimic feeds its networks raw features
     policy_average_decay=0.0,  # robomimic rolls out the last parameters
     aux_object_weight=0.0,  # the paper's learners
     object_pretrain_steps=0,  # the paper's learners
@@ -260,6 +264,7 @@ CPU = Preset(
     # The last parameters: acting with a 0.995 average of the same training runs scored 19.4% best
     # and 6.9% final over seeds 0-2, against 45.8% and 36.1% (BENCHMARKS, "A parameter average")
     iris_subgoal="features",
+    bcq_iql_standardize_features=False,  # measured at the preset: BENCHMARKS, "Every learner starts from the pretrained encoder"
     policy_average_decay=0.0,
     # The auxiliary object loss at weight 1 scored 40.3% best over seeds 0-2 with 40 demos and 320
     # compact slots, and 7/24 then 6/24 on seed 0 with this preset's 10 (BENCHMARKS, "An auxiliary
@@ -368,7 +373,8 @@ RECORD_DEFAULTS = {"gaussian_crop_fill": "resample", "set_keypoints": 0, "set_wi
                    "object_pretrain_steps": 0, "freeze_pretrained_encoder": False, "object_pretrain_shift": 0.0,
                    "object_pretrain_replacements": 0, "object_pretrain_replaced_share": 0.5,
                    "set_keypoint_scores": "features", "compile_eval_ahead": False, "render_look": "flat",
-                   "replacements_ahead": False, "object_pretrain_batch": 0}
+                   "replacements_ahead": False, "object_pretrain_batch": 0,
+                   "bcq_iql_standardize_features": False}
 
 
 def preset_from_record(fields: dict) -> Preset:

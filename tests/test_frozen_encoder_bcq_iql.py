@@ -82,10 +82,11 @@ def _same(a, b):
 
 
 @pytest.mark.parametrize("module", [bcq, iql], ids=["bcq", "iql"])
-@pytest.mark.parametrize("share", [False, True], ids=["own_encoders", "shared"])
-def test_loaded_frozen_encoder_stays_and_precomputed_features_give_the_same_update(module, share,
+@pytest.mark.parametrize("share, standardize", [(False, False), (True, False), (True, True)],
+                         ids=["own_encoders", "shared", "shared_standardized"])
+def test_loaded_frozen_encoder_stays_and_precomputed_features_give_the_same_update(module, share, standardize,
                                                                                    pretrained_encoder):
-    config = _config(module, share_encoder=share, freeze_encoder=True)
+    config = _config(module, share_encoder=share, freeze_encoder=True, standardize_features=standardize)
     state = module.load_encoder(module.init(jax.random.PRNGKey(0), SPEC, 3, config), pretrained_encoder)
     stacked = set() if share else {"critic", "critic_target"}  # an ensemble's n encoders
     for name, params in _encoders(state).items():  # every network starts from the loaded encoder
@@ -138,3 +139,27 @@ def test_the_cpu_preset_gives_bcq_and_iql_one_frozen_shared_encoder():
         assert cpu.freeze_encoder and cpu.share_encoder
         gpu = learner_config(algo, presets.GPU)  # the paper's learners: robomimic's own encoders
         assert not gpu.freeze_encoder and not gpu.share_encoder
+
+
+@pytest.mark.parametrize("module", [bcq, iql], ids=["bcq", "iql"])
+def test_standardized_features_follow_the_batches_statistics(module, pretrained_encoder):
+    """The moments are the features' own: after 150 batches their mean and std match those of
+    the features themselves (float64 statistics of the same draws), and the heads read features
+    of unit scale; standardizing per-network encoders is refused."""
+    config = _config(module, share_encoder=True, freeze_encoder=True, standardize_features=True)
+    state = module.load_encoder(module.init(jax.random.PRNGKey(0), SPEC, 3, config), pretrained_encoder)
+    update = jax.jit(module.update)
+    seen = []
+    for step in range(150):
+        batch = _with_features(state, _batch(jax.random.PRNGKey(100 + step)))
+        seen.append(np.asarray(batch.obs[common.FROZEN_FEATURES_KEY], np.float64))
+        state, _ = update(state, batch)
+    recent = np.concatenate(seen[-60:])  # the EMA weighs the last ~1 / 0.01 batches, all alike here
+    np.testing.assert_allclose(np.asarray(state.moments.mean), recent.mean(0), atol=0.15 * recent.std(0).max())
+    np.testing.assert_allclose(np.sqrt(np.asarray(state.moments.var)), recent.std(0), rtol=0.25)
+    z = np.asarray(common.standardized(state.moments, jnp.asarray(recent, jnp.float32)))
+    varying = recent.std(0) > 1e-6  # the fixed quaternion and gripper of these scenes stay 0
+    assert varying.sum() >= 16
+    np.testing.assert_allclose(z.std(0)[varying], 1.0, rtol=0.3)
+    with pytest.raises(ValueError, match="share_encoder"):
+        module.init(jax.random.PRNGKey(0), SPEC, 3, _config(module, standardize_features=True))

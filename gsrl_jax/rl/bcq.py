@@ -20,6 +20,7 @@ from flax.training.train_state import TrainState
 
 from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
 from gsrl_jax.rl import common
+from gsrl_jax.rl import moments as moments_lib
 from gsrl_jax.rl.vae import ConditionalVAE, VAEConfig
 from gsrl_jax.types import Batch
 
@@ -51,6 +52,11 @@ class Config:
     # object_pretraining): no loss trains them, and an update computes no gradient through them.
     # False: robomimic's BCQ, whose losses train its encoders.
     freeze_encoder: bool = False
+    # The networks read the shared encoder's features standardized by running moments (moments.py),
+    # as IRIS's do: a pretrained encoder's features mix the hand's position in metres (a few cm of
+    # spread) with learned features of unit scale. False: robomimic's BCQ, raw. Needs share_encoder.
+    standardize_features: bool = False
+    feature_momentum: float = 0.01  # the moments' EMA weight once past the first 100 updates
 
     @property
     def encoder_lr(self) -> float:
@@ -69,6 +75,8 @@ class State:
     critic: TrainState  # params {"encoder", "head"}, stacked over the ensemble axis
     critic_target: Any
     vae: TrainState  # params {"head"} (+ "encoder" unless shared)
+    # of the shared encoder's features where Config.standardize_features, else None
+    moments: moments_lib.Moments | None
     rng: jax.Array
     config: Config = struct.field(pytree_node=False)
     obs_info: common.ObsInfo = struct.field(pytree_node=False)
@@ -85,6 +93,7 @@ def _nets(config: Config, obs_info: common.ObsInfo, action_dim: int):
 def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -> State:
     if action_dim <= 0:
         raise ValueError(f"action_dim must be positive, got {action_dim}")
+    common.check_standardizable(config)
     obs_info = common.ObsInfo.from_spec(obs_spec)
     encoder, q_head, vae = _nets(config, obs_info, action_dim)
     k_enc, k_q, k_venc, k_vae, rng = jax.random.split(key, 5)
@@ -104,6 +113,7 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
         critic_target=critic_params,
         vae=common.make_train_state(vae_params, config.vae_lr, config.policy_average_decay,
                                         config.lr_decay_steps),
+        moments=moments_lib.init(feats.shape[-1]) if config.standardize_features else None,
         rng=rng, config=config, obs_info=obs_info, action_dim=action_dim,
     )
 
@@ -113,6 +123,7 @@ def _critic_features(state: State, params, obs, train, key):
     encoder, _, _ = _nets(state.config, state.obs_info, state.action_dim)
     n = None if state.config.share_encoder else state.config.num_critics
     feats = common.encode(encoder, params["encoder"], obs, train, key, n)
+    feats = common.standardized(state.moments, feats)
     return (jax.lax.stop_gradient(feats) if state.config.freeze_encoder else feats), n is not None
 
 
@@ -120,7 +131,7 @@ def _vae_features(state: State, vae_params, critic_params, obs, train, key):
     encoder, _, _ = _nets(state.config, state.obs_info, state.action_dim)
     if state.config.share_encoder:
         feats = common.encode(encoder, critic_params["encoder"], obs, train, key, None)
-        return jax.lax.stop_gradient(feats)
+        return jax.lax.stop_gradient(common.standardized(state.moments, feats))
     feats = common.encode(encoder, vae_params["encoder"], obs, train, key, None)
     return jax.lax.stop_gradient(feats) if state.config.freeze_encoder else feats
 
@@ -156,6 +167,9 @@ def update_step(state: State, batch: Batch):
     (parallel.data_parallel_update) take this; `update` is it under jax.jit."""
     c = state.config
     common.check_frozen_features(batch.obs, c.freeze_encoder)
+    if state.moments is not None:  # this batch's features join the statistics before they are used
+        state = state.replace(moments=moments_lib.update(state.moments, raw_features(state, batch.obs),
+                                                         c.feature_momentum))
     rng, k_vae_feat, k_vae, k_target, k_critic = jax.random.split(state.rng, 5)
     _, _, vae = _nets(c, state.obs_info, state.action_dim)
     actions = batch.actions.astype(jnp.float32)
@@ -210,9 +224,9 @@ def encoder_params(state: State):
 
 
 def raw_features(state: State, obs) -> jax.Array:
-    """The first critic's encoder features in evaluation mode, (..., F): with a frozen encoder
-    loaded into every network (`load_encoder`), what a batch may carry precomputed as
-    common.FROZEN_FEATURES_KEY."""
+    """The first critic's encoder features in evaluation mode, before any standardization,
+    (..., F): with a frozen encoder loaded into every network (`load_encoder`), what a batch may
+    carry precomputed as common.FROZEN_FEATURES_KEY."""
     encoder, _, _ = _nets(state.config, state.obs_info, state.action_dim)
     return common.encode(encoder, encoder_params(state), obs, False, jax.random.PRNGKey(0), None)
 

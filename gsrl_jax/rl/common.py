@@ -21,6 +21,7 @@ from flax.training.train_state import TrainState
 
 from gsrl_jax.nets.mlp import MLP
 from gsrl_jax.nets.obs_encoder import ObsEncoderConfig, ObsEncoder, example_obs, parse_obs_spec
+from gsrl_jax.rl import moments as moments_lib
 from gsrl_jax.rl import object_targets, policy_average
 
 Params = Any
@@ -151,6 +152,18 @@ def load_encoder_params(network_params: Params, encoder_params: Params, ensemble
         raise ValueError(f"load_encoder: the parameters do not fit {owner}'s observation encoder "
                          "(a different ObsEncoderConfig or observation spec?)")
     return {**network_params, "encoder": jax.tree.map(jnp.asarray, new)}
+
+
+def check_standardizable(config) -> None:
+    """Standardized features need one feature space: the shared encoder's."""
+    if config.standardize_features and not config.share_encoder:
+        raise ValueError("standardize_features needs share_encoder=True: the networks' own encoders "
+                         "would each need their own statistics")
+
+
+def standardized(moments: "moments_lib.Moments | None", feats: jax.Array) -> jax.Array:
+    """`feats` standardized by `moments`, or as they are where there are none."""
+    return feats if moments is None else moments_lib.standardize(moments, feats)
 
 
 def check_frozen_features(obs, frozen: bool) -> None:

@@ -26,6 +26,7 @@ from flax.training.train_state import TrainState
 from gsrl_jax.nets.mlp import MLP
 from gsrl_jax.nets.obs_encoder import ObsEncoderConfig
 from gsrl_jax.rl import common
+from gsrl_jax.rl import moments as moments_lib
 from gsrl_jax.types import Batch
 
 
@@ -59,6 +60,11 @@ class Config:
     # object_pretraining): no loss trains them, and an update computes no gradient through them.
     # False: robomimic's IQL, whose losses train its encoders.
     freeze_encoder: bool = False
+    # The networks read the shared encoder's features standardized by running moments (moments.py),
+    # as IRIS's do: a pretrained encoder's features mix the hand's position in metres (a few cm of
+    # spread) with learned features of unit scale. False: robomimic's IQL, raw. Needs share_encoder.
+    standardize_features: bool = False
+    feature_momentum: float = 0.01  # the moments' EMA weight once past the first 100 updates
 
     @property
     def encoder_lr(self) -> float:
@@ -106,6 +112,8 @@ class State:
     critic_target: Any
     vf: TrainState  # {"head"} (+ "encoder" unless shared)
     actor: TrainState  # {"head"} (+ "encoder" unless shared)
+    # of the shared encoder's features where Config.standardize_features, else None
+    moments: moments_lib.Moments | None
     rng: jax.Array
     config: Config = struct.field(pytree_node=False)
     obs_info: common.ObsInfo = struct.field(pytree_node=False)
@@ -124,6 +132,7 @@ def _nets(state_or_config, obs_info=None, action_dim=None):
 def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -> State:
     if action_dim <= 0:
         raise ValueError(f"action_dim must be positive, got {action_dim}")
+    common.check_standardizable(config)
     obs_info = common.ObsInfo.from_spec(obs_spec)
     encoder, q_head, v_head, actor = _nets(config, obs_info, action_dim)
     keys = jax.random.split(key, 7)
@@ -145,6 +154,7 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
                                         config.lr_decay_steps),
         actor=common.make_train_state(pi, config.actor_lr, config.policy_average_decay,
                                         config.lr_decay_steps),
+        moments=moments_lib.init(feats.shape[-1]) if config.standardize_features else None,
         rng=keys[6], config=config, obs_info=obs_info, action_dim=action_dim,
     )
 
@@ -152,7 +162,7 @@ def init(key: jax.Array, obs_spec, action_dim: int, config: Config = Config()) -
 def _q(state: State, params, obs, actions, train, key):
     encoder, q_head, _, _ = _nets(state)
     n = None if state.config.share_encoder else state.config.num_critics
-    feats = common.encode(encoder, params["encoder"], obs, train, key, n)
+    feats = common.standardized(state.moments, common.encode(encoder, params["encoder"], obs, train, key, n))
     if state.config.freeze_encoder:
         feats = jax.lax.stop_gradient(feats)
     return common.apply_ensemble(q_head, params["head"], feats, actions, features_stacked=n is not None)
@@ -163,7 +173,7 @@ def _features(state: State, own_params, obs, train, key):
     encoder = _nets(state)[0]
     if state.config.share_encoder:
         feats = common.encode(encoder, state.critic.params["encoder"], obs, train, key, None)
-        return jax.lax.stop_gradient(feats)
+        return jax.lax.stop_gradient(common.standardized(state.moments, feats))
     feats = common.encode(encoder, own_params["encoder"], obs, train, key, None)
     return jax.lax.stop_gradient(feats) if state.config.freeze_encoder else feats
 
@@ -177,6 +187,9 @@ def update_step(state: State, batch: Batch):
     (parallel.data_parallel_update) take this; `update` is it under jax.jit."""
     c = state.config
     common.check_frozen_features(batch.obs, c.freeze_encoder)
+    if state.moments is not None:  # this batch's features join the statistics before they are used
+        state = state.replace(moments=moments_lib.update(state.moments, raw_features(state, batch.obs),
+                                                         c.feature_momentum))
     rng, k_next, k_q, k_target, k_v, k_pi = jax.random.split(state.rng, 6)
     actions = batch.actions.astype(jnp.float32)
     rewards = batch.rewards.astype(jnp.float32)
@@ -248,7 +261,8 @@ def encoder_params(state: State):
 
 
 def raw_features(state: State, obs) -> jax.Array:
-    """The first critic's encoder features in evaluation mode, (..., F): with a frozen encoder
+    """The first critic's encoder features in evaluation mode, before any standardization,
+    (..., F): with a frozen encoder
     loaded into every network (`load_encoder`), what a batch may carry precomputed as
     common.FROZEN_FEATURES_KEY."""
     return common.encode(_nets(state)[0], encoder_params(state), obs, False, jax.random.PRNGKey(0), None)
