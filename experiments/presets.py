@@ -264,7 +264,9 @@ CPU = Preset(
     # The last parameters: acting with a 0.995 average of the same training runs scored 19.4% best
     # and 6.9% final over seeds 0-2, against 45.8% and 36.1% (BENCHMARKS, "A parameter average")
     iris_subgoal="features",
-    bcq_iql_standardize_features=False,  # measured at the preset: BENCHMARKS, "Every learner starts from the pretrained encoder"
+    # Standardized, BCQ / IQL on Gaussians scored 4/24 / 9/24 against 0/24 / 8/24 raw (seed 0, one
+    # run each; BENCHMARKS, "Every learner starts from the pretrained encoder"): not adopted
+    bcq_iql_standardize_features=False,
     policy_average_decay=0.0,
     # The auxiliary object loss at weight 1 scored 40.3% best over seeds 0-2 with 40 demos and 320
     # compact slots, and 7/24 then 6/24 on seed 0 with this preset's 10 (BENCHMARKS, "An auxiliary
