@@ -167,9 +167,9 @@ def update_step(state: State, batch: Batch):
     (parallel.data_parallel_update) take this; `update` is it under jax.jit."""
     c = state.config
     common.check_frozen_features(batch.obs, c.freeze_encoder)
-    if state.moments is not None:  # this batch's features join the statistics before they are used
-        state = state.replace(moments=moments_lib.update(state.moments, raw_features(state, batch.obs),
-                                                         c.feature_momentum))
+    # this batch's features join the statistics before they are used
+    state = state.replace(moments=common.folded_moments(state.moments, lambda obs: raw_features(state, obs),
+                                                        batch.obs, c.feature_momentum))
     rng, k_vae_feat, k_vae, k_target, k_critic = jax.random.split(state.rng, 5)
     _, _, vae = _nets(c, state.obs_info, state.action_dim)
     actions = batch.actions.astype(jnp.float32)
@@ -219,8 +219,7 @@ def load_encoder(state: State, encoder_params) -> State:
 
 def encoder_params(state: State):
     """The first critic's observation encoder's parameters (what `raw_features` runs)."""
-    params = state.critic.params["encoder"]
-    return params if state.config.share_encoder else jax.tree.map(lambda p: p[0], params)
+    return common.first_encoder_params(state.critic.params, state.config.share_encoder)
 
 
 def raw_features(state: State, obs) -> jax.Array:

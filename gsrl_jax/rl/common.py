@@ -154,6 +154,20 @@ def load_encoder_params(network_params: Params, encoder_params: Params, ensemble
     return {**network_params, "encoder": jax.tree.map(jnp.asarray, new)}
 
 
+def first_encoder_params(network_params: Params, shared: bool) -> Params:
+    """The encoder parameters of a network's first ensemble member (or the shared encoder's)."""
+    params = network_params["encoder"]
+    return params if shared else jax.tree.map(lambda p: p[0], params)
+
+
+def folded_moments(moments: "moments_lib.Moments | None", raw_features, obs, momentum: float):
+    """`moments` with the batch's raw features `raw_features(obs)` folded in, or None where the
+    networks read raw features (no moments kept)."""
+    if moments is None:
+        return None
+    return moments_lib.update(moments, raw_features(obs), momentum)
+
+
 def check_standardizable(config) -> None:
     """Standardized features need one feature space: the shared encoder's."""
     if config.standardize_features and not config.share_encoder:

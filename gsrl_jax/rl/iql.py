@@ -187,9 +187,9 @@ def update_step(state: State, batch: Batch):
     (parallel.data_parallel_update) take this; `update` is it under jax.jit."""
     c = state.config
     common.check_frozen_features(batch.obs, c.freeze_encoder)
-    if state.moments is not None:  # this batch's features join the statistics before they are used
-        state = state.replace(moments=moments_lib.update(state.moments, raw_features(state, batch.obs),
-                                                         c.feature_momentum))
+    # this batch's features join the statistics before they are used
+    state = state.replace(moments=common.folded_moments(state.moments, lambda obs: raw_features(state, obs),
+                                                        batch.obs, c.feature_momentum))
     rng, k_next, k_q, k_target, k_v, k_pi = jax.random.split(state.rng, 6)
     actions = batch.actions.astype(jnp.float32)
     rewards = batch.rewards.astype(jnp.float32)
@@ -256,15 +256,13 @@ def load_encoder(state: State, encoder_params) -> State:
 
 def encoder_params(state: State):
     """The first critic's observation encoder's parameters (what `raw_features` runs)."""
-    params = state.critic.params["encoder"]
-    return params if state.config.share_encoder else jax.tree.map(lambda p: p[0], params)
+    return common.first_encoder_params(state.critic.params, state.config.share_encoder)
 
 
 def raw_features(state: State, obs) -> jax.Array:
     """The first critic's encoder features in evaluation mode, before any standardization,
-    (..., F): with a frozen encoder
-    loaded into every network (`load_encoder`), what a batch may carry precomputed as
-    common.FROZEN_FEATURES_KEY."""
+    (..., F): with a frozen encoder loaded into every network (`load_encoder`), what a batch may
+    carry precomputed as common.FROZEN_FEATURES_KEY."""
     return common.encode(_nets(state)[0], encoder_params(state), obs, False, jax.random.PRNGKey(0), None)
 
 
