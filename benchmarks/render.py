@@ -127,7 +127,7 @@ def _bench(scene, poses_np, cameras, batch, size, config, iters):
 
 def _settings(config):
     keys = ("cull", "tile", "step_tests") if config.cull == "tiles" else ("cull", "planes_per_step", "pixel_chunk")
-    keys += ("shading", "num_samples", "meshes")
+    keys += ("shading", "num_samples", "meshes", "mesh_error")
     return {k: getattr(config, k) for k in keys}
 
 
@@ -224,13 +224,26 @@ def main(argv=None):
             result["robosuite"] = {"error": repr(e)}
     result["scene"] = {"polytopes": scene.num_polytopes, "planes": scene.num_planes,
                        "groups": [list(map(int, g.planes.shape)) for g in scene.groups]}
+    # One triangle scene per decimation the looks name (the proxies' part is shared).
+    scenes = {}
+    if not args.scene_file:
+        from gsrl_jax.sim.render import scene_mesh_config, with_mesh_triangles
+
+        for look in looks:
+            if look.meshes == "triangles" and look.mesh_error and look.mesh_error not in scenes:
+                t0 = time.perf_counter()
+                scenes[look.mesh_error] = with_mesh_triangles(scene, env.sim.model._model, scene_mesh_config(look))
+                result["scene"][f"triangles_{look.mesh_error}"] = {
+                    "triangles": scenes[look.mesh_error].meshes.num_triangles, "build_s": time.perf_counter() - t0}
+        if scene.meshes is not None:
+            result["scene"]["triangles_0.0"] = {"triangles": scene.meshes.num_triangles}
     runs = []
     result["settings"] = [_settings(c) for c in configs]
     for size in sizes:
         for batch in batches:
             for cfg in configs:
                 try:
-                    r = _bench(scene, poses, cameras, batch, size, cfg, iters)
+                    r = _bench(scenes.get(cfg.mesh_error, scene), poses, cameras, batch, size, cfg, iters)
                 except Exception as e:  # e.g. out of memory: record and go on
                     r = {"batch": batch, "size": size, **_settings(cfg), "error": repr(e)[:500]}
                 print(json.dumps(r), flush=True)

@@ -43,7 +43,7 @@ from gsrl_jax.sim.build import make_robosuite_env  # noqa: E402
 from gsrl_jax.sim.specs import TASK_SPECS  # noqa: E402
 from gsrl_jax.sim.random_states import random_states  # noqa: E402
 from gsrl_jax.sim.render import (RENDERER, RenderConfig, build_render_scene, config_from_spec,  # noqa: E402
-                                 poses_from_mjdata, render_cameras)
+                                 poses_from_mjdata, render_cameras, scene_mesh_config, with_mesh_triangles)
 
 DEFAULT_OUT = os.path.join(os.path.dirname(__file__), "results", "render_rgb_fidelity_20261224.json")
 
@@ -95,8 +95,23 @@ def shading_config(name: str) -> RenderConfig:
     return config_from_spec(name)
 
 
-def needs_triangles(shadings) -> bool:
-    return any(shading_config(name).meshes == "triangles" for name in shadings)
+def scenes_for(m, shadings) -> dict:
+    """{mesh_error: scene} for the looks `shadings` name: MuJoCo's lighting tables are built
+    once, and the meshes' triangles once per decimation."""
+    configs = [shading_config(name) for name in shadings]
+    triangles = [c for c in configs if c.meshes == "triangles"]
+    # A triangle scene carries the meshes the proxies leave out (its mesh_only group); it renders
+    # the proxy looks unchanged.
+    base = build_render_scene(m, shading="mujoco", meshes=bool(triangles))
+    out = {}
+    for cfg in triangles:
+        if cfg.mesh_error not in out:
+            out[cfg.mesh_error] = with_mesh_triangles(base, m, scene_mesh_config(cfg))
+    return out or {0.0: base}
+
+
+def scene_of(scenes: dict, cfg: RenderConfig):
+    return scenes[cfg.mesh_error] if cfg.meshes == "triangles" else next(iter(scenes.values()))
 
 
 def speed(shadings, envs=24, size=32, reps=3) -> list[dict]:
@@ -106,7 +121,7 @@ def speed(shadings, envs=24, size=32, reps=3) -> list[dict]:
     m, _ = load_model("lift")
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
-    scene = build_render_scene(m, shading="mujoco", meshes=needs_triangles(shadings))
+    scenes = scenes_for(m, shadings)
     states = random_states(m, d, envs, seed=1)
     poses = []
     for q in states:
@@ -118,6 +133,7 @@ def speed(shadings, envs=24, size=32, reps=3) -> list[dict]:
     rows = []
     for name in shadings:
         cfg = shading_config(name)
+        scene = scene_of(scenes, cfg)
         fn = jax.jit(jax.vmap(lambda p: render_cameras(scene, p, cams, size, size, cfg)))
         t0 = time.perf_counter()
         jax.block_until_ready(fn(batch))
@@ -171,9 +187,10 @@ def main(argv=None):
 
     rows = []
     for task, (m, cams, poses, refs) in cases.items():
-        scene = build_render_scene(m, shading="mujoco", meshes=needs_triangles(shadings))
+        scenes = scenes_for(m, shadings)
         for name in shadings:
             cfg = shading_config(name)
+            scene = scene_of(scenes, cfg)
             for s in sizes:
                 t0 = time.perf_counter()
                 ours = port_frames(scene, poses, cams, s, cfg)

@@ -27,8 +27,11 @@ def test_specs_parse_to_configs_and_refuse_what_the_renderer_refuses():
     assert config_from_spec("mujoco:1") == RenderConfig(shading="mujoco", samples=1)
     assert config_from_spec("mujoco:4:triangles") == RenderConfig(shading="mujoco", samples=4, meshes="triangles")
     assert config_from_spec("flat::triangles") == RenderConfig(meshes="triangles")
+    assert config_from_spec("mujoco:4:triangles@1.5") == RenderConfig(shading="mujoco", samples=4, meshes="triangles",
+                                                                      mesh_error=1.5e-3)
     for bad, words in (("", "SHADING"), ("glossy", "shading"), ("flat:2", "samples"), ("flat:x", "number"),
-                       ("flat:1:wire", "meshes"), ("a:1:b:c", "SHADING")):
+                       ("flat:1:wire", "meshes"), ("a:1:b:c", "SHADING"), ("flat:1:triangles@x", "millimetres"),
+                       ("flat:1:proxies@1", "triangles"), ("flat:1:triangles@-1", "mesh_error")):
         with pytest.raises(ValueError, match=words):
             config_from_spec(bad)
 
@@ -38,12 +41,17 @@ def test_the_default_keeps_its_tag_and_other_looks_name_theirs():
     assert renderer_tag(LOOK) == "r3-flat4-proxies"
     assert renderer_tag(config_from_spec("mujoco:4:triangles")) == "r4-mujoco4-triangles"
     tags = {renderer_tag(config_from_spec(s)) for s in ("flat", "flat:4", "mujoco", "mujoco:1", "flat::triangles",
-                                                        "mujoco::triangles", "mujoco:1:triangles")}
-    assert len(tags) == 7
+                                                        "mujoco::triangles", "mujoco:1:triangles",
+                                                        "mujoco:1:triangles@1", "mujoco:1:triangles@2")}
+    assert len(tags) == 9
+    assert renderer_tag(config_from_spec("mujoco:4:triangles@1")) == "r4-mujoco4-triangles1mm"
+    assert "decimated within 0.5 mm" in renderer_id(config_from_spec("mujoco:4:triangles@0.5"))[1]
 
 
 def test_a_look_survives_its_json_record():
-    for config in (RenderConfig(), LOOK, config_from_spec("mujoco:1:triangles"),
+    # A look without decimation records no mesh_error, as records made before the field did.
+    assert "mesh_error" not in look_record(config_from_spec("mujoco:4:triangles"))
+    for config in (RenderConfig(), LOOK, config_from_spec("mujoco:1:triangles"), config_from_spec("flat::triangles@2"),
                    RenderConfig(light_dir=(0.0, 1.0, 1.0), background_rgb=(9, 9, 9))):
         assert config_from_look(json.loads(json.dumps(look_record(config)))) == config
     assert config_from_look(None) == RenderConfig()

@@ -187,3 +187,26 @@ def test_triangle_config_checks():
         MeshConfig(cluster_size=0)
     assert renderer_id(RenderConfig(meshes="triangles"))[0] == 4
     assert renderer_id(RenderConfig(shading="mujoco", meshes="triangles"))[0] == 4
+
+
+def test_decimated_meshes_keep_the_picture_with_fewer_triangles(lift_triangles):
+    """Decimated within 1 mm (gsrl_jax.sim.decimate), the meshes keep their outline: the labels
+    agree on nearly every pixel and the depth stays within millimetres, with a fraction of the
+    triangles; a scene decimated otherwise than its config says is refused."""
+    from gsrl_jax.sim.render import scene_mesh_config, with_mesh_triangles
+
+    m, d, scene, rgb, depth, seg = lift_triangles
+    look = RenderConfig(meshes="triangles", mesh_error=1e-3)
+    coarse = with_mesh_triangles(scene, m, scene_mesh_config(look))
+    assert coarse.meshes.max_error == 1e-3
+    assert coarse.meshes.num_triangles < 0.5 * scene.meshes.num_triangles
+    fn = jax.jit(lambda p: render_cameras(coarse, p, CAMERAS, SIZE, SIZE, look))
+    _, depth1, seg1 = (np.asarray(a) for a in fn(poses_from_mjdata(d)))
+    same = seg1 == seg
+    assert same.mean() > 0.97
+    hit = same & (seg >= 0) & np.isfinite(depth) & (depth < 5)
+    assert np.median(np.abs(depth1[hit] - depth[hit])) < 1e-3
+    with pytest.raises(ValueError, match="mesh_error"):
+        render_cameras(scene, poses_from_mjdata(d), CAMERAS, SIZE, SIZE, look)
+    with pytest.raises(ValueError, match="max_error"):
+        MeshConfig(max_error=-1.0)

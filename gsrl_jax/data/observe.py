@@ -48,15 +48,16 @@ _SCENES: dict = {}
 
 def render_scene(env, render: RenderConfig = RenderConfig()):
     """The env model's render scene for `render`'s look, built once per (task, model size,
-    shading, meshes) in this process: MuJoCo's lighting tables take minutes to build on a CPU, and
+    shading, meshes, decimation) in this process: MuJoCo's lighting tables take minutes to build on a CPU, and
     a run renders its demos, training views, re-placed objects and evaluations with one look, from
     envs of one task (the re-placed views are built by an env of their own)."""
-    from gsrl_jax.sim.render import build_render_scene
+    from gsrl_jax.sim.render import build_render_scene, scene_mesh_config
 
     m = env.mj_model
-    key = (env.task, m.ngeom, m.nmesh, m.nmat, m.ntex, m.nlight, render.shading, render.meshes)
+    key = (env.task, m.ngeom, m.nmesh, m.nmat, m.ntex, m.nlight, render.shading, render.meshes, render.mesh_error)
     if key not in _SCENES:
-        _SCENES[key] = build_render_scene(m, shading=render.shading, meshes=render.meshes == "triangles")
+        _SCENES[key] = build_render_scene(m, shading=render.shading, meshes=render.meshes == "triangles",
+                                          mesh_config=scene_mesh_config(render))
     return _SCENES[key]
 
 

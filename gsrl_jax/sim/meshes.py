@@ -35,6 +35,8 @@ import mujoco
 import numpy as np
 from flax import struct
 
+from gsrl_jax.sim import decimate
+
 _MESH = 7  # mjtGeom mjGEOM_MESH
 
 
@@ -45,10 +47,15 @@ class MeshConfig:
     # Triangles per cluster. Smaller clusters cull tighter but cost more pairs (each pair pays
     # its gathers and a scatter into its tile); 64, an 8 x 8 tile's pixel count, is not tuned.
     cluster_size: int = 64
+    # Metres a mesh's surface may move when it is decimated (gsrl_jax.sim.decimate) before its
+    # triangles are clustered; 0 keeps every triangle. RenderConfig.mesh_error names it per look.
+    max_error: float = 0.0
 
     def __post_init__(self):
         if int(self.cluster_size) < 1:
             raise ValueError(f"MeshConfig.cluster_size must be >= 1, got {self.cluster_size}")
+        if not float(self.max_error) >= 0.0:
+            raise ValueError(f"MeshConfig.max_error must be >= 0 (metres), got {self.max_error}")
 
 
 @struct.dataclass
@@ -63,6 +70,7 @@ class MeshClusters:
     half: jax.Array  # (N, 3) float32 bounding-box half-extents, geom axes
     radius: jax.Array  # (N,) float32 bounding-sphere radius about `center`
     replaced: jax.Array  # (Gtot,) bool: polytopes whose geom the triangles draw (left out of the cast)
+    max_error: float = struct.field(pytree_node=False, default=0.0)  # MeshConfig.max_error they were built with
 
     @property
     def num_triangles(self) -> int:
@@ -137,9 +145,13 @@ def build_mesh_clusters(m: mujoco.MjModel, groups, config: MeshConfig = MeshConf
     for g, p in first.items():
         corners, corner_n = mesh_triangles(m, g)
         corner_n = render_normals(m, g, corners, corner_n)
+        if config.max_error > 0:
+            corners, corner_n = decimated_triangles(corners, corner_n, config.max_error)
         area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
         keep = area > 0
         corners, corner_n = corners[keep], corner_n[keep]
+        if len(corners) == 0:
+            continue
         for idx in _clusters(corners.mean(1), k):
             c = corners[idx]
             rows = np.zeros((k, 3, 3))
@@ -161,8 +173,24 @@ def build_mesh_clusters(m: mujoco.MjModel, groups, config: MeshConfig = MeshConf
     return MeshClusters(
         tri=f32(np.stack(tri)), normals=f32(np.stack(nrm)), geom=jnp.asarray(geom, jnp.int32),
         poly=jnp.asarray(poly, jnp.int32), center=f32(center), half=f32(half), radius=f32(radius),
-        replaced=jnp.asarray(np.asarray(replaced, bool)),
+        replaced=jnp.asarray(np.asarray(replaced, bool)), max_error=float(config.max_error),
     )
+
+
+def decimated_triangles(corners: np.ndarray, corner_n: np.ndarray, max_error: float):
+    """A mesh's (corners, corner normals), both (T, 3, 3), decimated within `max_error` metres
+    (gsrl_jax.sim.decimate). A mesh no collapse shortens keeps MuJoCo's own normals; a shortened
+    one gets crease-angle normals of its new faces, with the crease at the same 0.8 cosine by
+    which MuJoCo's renderer keeps hard edges (`render_normals`)."""
+    flat = corners.reshape(-1, 3)
+    faces = np.arange(len(flat)).reshape(-1, 3)
+    verts, kept = decimate.decimate(flat, faces, max_error)
+    welded = decimate.weld(flat, faces)[1]
+    # A mesh smaller than the bound collapses to nothing; it keeps its triangles instead.
+    if len(kept) >= len(welded) or len(kept) == 0:
+        return corners, corner_n
+    tri = verts[kept]
+    return tri, decimate.crease_normals(verts, kept)
 
 
 def ray_triangle(tri, origin, direction):

@@ -109,6 +109,10 @@ class RenderConfig:
     # visual meshes' own triangles with MuJoCo's smooth normals (gsrl_jax.sim.meshes), needing a
     # scene built with build_render_scene(..., meshes=True) and cull "tiles".
     meshes: str = "proxies"
+    # meshes="triangles": metres each mesh's surface may move when it is decimated first
+    # (gsrl_jax.sim.decimate); 0 keeps every triangle. The scene must be built with the same
+    # value (build_render_scene(..., mesh_config=MeshConfig(max_error=...))).
+    mesh_error: float = 0.0
 
     def __post_init__(self):
         if self.shading not in SHADINGS:
@@ -120,6 +124,11 @@ class RenderConfig:
         if self.meshes == "triangles" and self.cull != "tiles":
             raise ValueError('RenderConfig(meshes="triangles") casts through the "tiles" cull only, '
                              f"got cull={self.cull!r}")
+        if not float(self.mesh_error) >= 0.0:
+            raise ValueError(f"RenderConfig.mesh_error must be >= 0 (metres), got {self.mesh_error}")
+        if self.mesh_error and self.meshes != "triangles":
+            raise ValueError(f'RenderConfig.mesh_error decimates the meshes\' triangles: it needs meshes="triangles", '
+                             f"got meshes={self.meshes!r}")
         if self.samples not in (None, 1, 4):
             raise ValueError(f"RenderConfig.samples must be None, 1 or 4, got {self.samples}")
         for name in ("tile", "step_tests", "planes_per_step"):
@@ -137,11 +146,16 @@ class RenderConfig:
 def renderer_id(config: "RenderConfig") -> tuple[int, str]:
     """(RENDER_VERSION, RENDERER) of the pixels a config makes; datasets and caches store them."""
     if config.meshes == "triangles":
-        return 4, (f"gsrl_jax.sim.render v4 (ray-cast convex proxies and mesh triangles, {config.shading} shading, "
-                   f"{config.num_samples} samples)")
+        decimated = f", decimated within {_mm(config.mesh_error)} mm" if config.mesh_error else ""
+        return 4, (f"gsrl_jax.sim.render v4 (ray-cast convex proxies and mesh triangles{decimated}, "
+                   f"{config.shading} shading, {config.num_samples} samples)")
     if config.shading == "flat" and config.num_samples == 1:
         return 2, "gsrl_jax.sim.render v2 (ray-cast convex proxies)"
     return 3, f"gsrl_jax.sim.render v3 (ray-cast convex proxies, {config.shading} shading, {config.num_samples} samples)"
+
+
+def _mm(metres: float) -> str:
+    return f"{1e3 * float(metres):g}"
 
 
 # What the default RenderConfig renders, which is what the data pipeline uses unless a preset
@@ -150,38 +164,49 @@ RENDER_VERSION, RENDERER = renderer_id(RenderConfig())
 
 # The fields that change a frame's pixels; the rest (culling, chunking) only change the cost.
 LOOK_FIELDS = ("shading", "samples", "meshes", "light_dir", "ambient", "diffuse", "headlight",
-               "background_rgb", "opengl_rows")
+               "background_rgb", "opengl_rows", "mesh_error")
+# Fields a record leaves out at their default, so that the records of looks that existed before
+# the field (and the run keys made of them) stay what they were.
+_OMITTED_AT_DEFAULT = {"mesh_error": 0.0}
 
 
 def renderer_tag(config: "RenderConfig") -> str:
     """A short file-name tag of the pixels a config makes: "r2" for the default look, else the
-    version with the shading, the colour samples and the mesh mode, e.g. "r4-mujoco4-triangles"."""
+    version with the shading, the colour samples and the mesh mode, e.g. "r4-mujoco4-triangles"
+    (and the decimation, "r4-mujoco4-triangles1mm")."""
     version, _ = renderer_id(config)
     if version == RENDER_VERSION:  # renderer_id gives the default's version to the default look only
         return f"r{version}"
-    return f"r{version}-{config.shading}{config.num_samples}-{config.meshes}"
+    decimated = f"{_mm(config.mesh_error)}mm" if config.mesh_error else ""
+    return f"r{version}-{config.shading}{config.num_samples}-{config.meshes}{decimated}"
 
 
 def config_from_spec(spec: str) -> "RenderConfig":
     """A look written as "SHADING[:SAMPLES[:MESHES]]", e.g. "flat" (the default), "mujoco"
-    (MuJoCo's lighting, 4 samples), "mujoco:1" or "mujoco:4:triangles" (the meshes' own
-    triangles); an empty SAMPLES keeps the shading's own count. Raises ValueError naming the part
-    RenderConfig refuses."""
+    (MuJoCo's lighting, 4 samples), "mujoco:1", "mujoco:4:triangles" (the meshes' own
+    triangles) or "mujoco:4:triangles@1" (decimated within 1 mm, RenderConfig.mesh_error); an
+    empty SAMPLES keeps the shading's own count. Raises ValueError naming the part RenderConfig
+    refuses."""
     parts = spec.split(":")
     if not spec or len(parts) > 3:
         raise ValueError(f"render look {spec!r}: expected SHADING[:SAMPLES[:MESHES]], e.g. 'mujoco:4:triangles'")
     samples = parts[1] if len(parts) > 1 else ""
     if samples and not samples.isdigit():
         raise ValueError(f"render look {spec!r}: SAMPLES must be a number, got {samples!r}")
-    return RenderConfig(shading=parts[0], samples=int(samples) if samples else None,
-                        meshes=parts[2] if len(parts) > 2 else "proxies")
+    meshes, _, error_mm = (parts[2] if len(parts) > 2 else "proxies").partition("@")
+    try:
+        error = float(error_mm) * 1e-3 if error_mm else 0.0
+    except ValueError:
+        raise ValueError(f"render look {spec!r}: the decimation after '@' must be millimetres, got {error_mm!r}") from None
+    return RenderConfig(shading=parts[0], samples=int(samples) if samples else None, meshes=meshes, mesh_error=error)
 
 
 def look_record(config: "RenderConfig") -> dict:
     """The config's look fields as JSON-ready values (datasets store them, so that whatever
     renders a file's states again draws them the same way)."""
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in
-            ((k, getattr(config, k)) for k in LOOK_FIELDS)}
+            ((k, getattr(config, k)) for k in LOOK_FIELDS)
+            if k not in _OMITTED_AT_DEFAULT or v != _OMITTED_AT_DEFAULT[k]}
 
 
 def config_from_look(record: dict | None) -> "RenderConfig":
@@ -194,6 +219,11 @@ def config_from_look(record: dict | None) -> "RenderConfig":
         raise ValueError(f"render look record has fields RenderConfig's look does not: {unknown}")
     values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in record.items()}
     return RenderConfig(**values)
+
+
+def scene_mesh_config(config: RenderConfig, base: MeshConfig = MeshConfig()) -> MeshConfig:
+    """The MeshConfig whose scene a RenderConfig renders: `base` with the look's decimation."""
+    return dataclasses.replace(base, max_error=float(config.mesh_error))
 
 
 def build_render_scene(mj_model: mujoco.MjModel, config: ProxyConfig = ProxyConfig(),
@@ -740,6 +770,10 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
     if triangles and scene.meshes is None:
         raise ValueError('RenderConfig(meshes="triangles") needs a scene built with '
                          'gsrl_jax.sim.render.build_render_scene(model, meshes=True) (or with_mesh_triangles)')
+    if triangles and scene.meshes.max_error != float(config.mesh_error):
+        raise ValueError(f"RenderConfig.mesh_error={config.mesh_error} but the scene's meshes were decimated with "
+                         f"MeshConfig.max_error={scene.meshes.max_error}: build the scene with "
+                         f"build_render_scene(..., mesh_config=scene_mesh_config(config))")
     trans = cams.world_to_cam[:, :3, 3].astype(jnp.float32)
     mesh_geo = _mesh_geometry(scene.meshes, data, rot, trans) if triangles else None
     if config.cull == "tiles":
