@@ -70,6 +70,8 @@ class MeshClusters:
     half: jax.Array  # (N, 3) float32 bounding-box half-extents, geom axes
     radius: jax.Array  # (N,) float32 bounding-sphere radius about `center`
     replaced: jax.Array  # (Gtot,) bool: polytopes whose geom the triangles draw (left out of the cast)
+    uv: jax.Array  # (N, K, 3, 2) float32 texture coordinates at v0, v1, v2 (zeros: the mesh has none)
+    uv_density: jax.Array  # (N, K) float32 texture units per metre of surface (0: no coordinates)
     max_error: float = struct.field(pytree_node=False, default=0.0)  # MeshConfig.max_error they were built with
 
     @property
@@ -111,6 +113,28 @@ def mesh_triangles(m: mujoco.MjModel, geom: int) -> tuple[np.ndarray, np.ndarray
     return corners, corner_n
 
 
+def mesh_texcoords(m: mujoco.MjModel, geom: int) -> np.ndarray | None:
+    """(T, 3, 2) texture coordinates of a mesh geom's triangle corners, as MuJoCo stores them
+    (`mesh_texcoord` addressed by `mesh_facetexcoord`); None for a mesh without them."""
+    mesh = int(m.geom_dataid[geom])
+    tadr = int(m.mesh_texcoordadr[mesh])
+    if tadr < 0:
+        return None
+    fadr, fnum = int(m.mesh_faceadr[mesh]), int(m.mesh_facenum[mesh])
+    tnum = int(m.mesh_texcoordnum[mesh])
+    coords = np.asarray(m.mesh_texcoord[tadr : tadr + tnum], np.float64)
+    return coords[np.asarray(m.mesh_facetexcoord[fadr : fadr + fnum], np.int64)]
+
+
+def textured_mesh(m: mujoco.MjModel, geom: int) -> bool:
+    """Whether MuJoCo's renderer maps a 2D texture onto this mesh by its texture coordinates:
+    the mesh has them and the geom's material has a 2D colour texture that the geom's own rgba
+    does not override (gsrl_jax.sim.textures.build_textures applies the same rule)."""
+    from gsrl_jax.sim.textures import uv_texture
+
+    return uv_texture(m, geom) >= 0
+
+
 # mjr_uploadMesh's test: a corner normal this far from its face's (dot product below) is replaced.
 _CORNER_NORMAL_MIN_DOT = 0.8
 
@@ -130,7 +154,7 @@ def build_mesh_clusters(m: mujoco.MjModel, groups, config: MeshConfig = MeshConf
     """Triangle clusters of the opaque mesh geoms among the polytopes of `groups`
     (RenderScene.groups, concatenated in order); None when there are none."""
     k = int(config.cluster_size)
-    tri, nrm, geom, poly, center, half, radius = [], [], [], [], [], [], []
+    tri, nrm, geom, poly, center, half, radius, uvs, dens = [], [], [], [], [], [], [], [], []
     replaced = []
     first: dict[int, int] = {}
     offset = 0
@@ -145,11 +169,18 @@ def build_mesh_clusters(m: mujoco.MjModel, groups, config: MeshConfig = MeshConf
     for g, p in first.items():
         corners, corner_n = mesh_triangles(m, g)
         corner_n = render_normals(m, g, corners, corner_n)
-        if config.max_error > 0:
+        uv = mesh_texcoords(m, g) if textured_mesh(m, g) else None
+        # A textured mesh keeps its triangles: decimation would lose its texture coordinates.
+        if config.max_error > 0 and uv is None:
             corners, corner_n = decimated_triangles(corners, corner_n, config.max_error)
+        if uv is None:
+            uv = np.zeros(corners.shape[:2] + (2,))
         area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+        du, dv = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+        uv_area = 0.5 * np.abs(du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0])
+        density = np.sqrt(uv_area / np.maximum(area, 1e-30))
         keep = area > 0
-        corners, corner_n = corners[keep], corner_n[keep]
+        corners, corner_n, uv, density = corners[keep], corner_n[keep], uv[keep], density[keep]
         if len(corners) == 0:
             continue
         for idx in _clusters(corners.mean(1), k):
@@ -160,6 +191,11 @@ def build_mesh_clusters(m: mujoco.MjModel, groups, config: MeshConfig = MeshConf
             rows[: len(idx), 2] = c[:, 2] - c[:, 0]
             n = np.zeros((k, 3, 3))
             n[: len(idx)] = corner_n[idx]
+            tc = np.zeros((k, 3, 2))
+            tc[: len(idx)] = uv[idx]
+            dn = np.zeros(k)
+            dn[: len(idx)] = density[idx]
+            uvs.append(tc), dens.append(dn)
             pts = c.reshape(-1, 3)
             lo, hi = pts.min(0), pts.max(0)
             mid = 0.5 * (lo + hi)
@@ -173,7 +209,8 @@ def build_mesh_clusters(m: mujoco.MjModel, groups, config: MeshConfig = MeshConf
     return MeshClusters(
         tri=f32(np.stack(tri)), normals=f32(np.stack(nrm)), geom=jnp.asarray(geom, jnp.int32),
         poly=jnp.asarray(poly, jnp.int32), center=f32(center), half=f32(half), radius=f32(radius),
-        replaced=jnp.asarray(np.asarray(replaced, bool)), max_error=float(config.max_error),
+        replaced=jnp.asarray(np.asarray(replaced, bool)), uv=f32(np.stack(uvs)), uv_density=f32(np.stack(dens)),
+        max_error=float(config.max_error),
     )
 
 

@@ -792,6 +792,14 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
         ti = jnp.maximum(-1 - f, 0)
         return (scene.meshes.tri.reshape(-1, 3, 3)[ti], scene.meshes.normals.reshape(-1, 3, 3)[ti])
 
+    def triangle_uv(f):
+        """Corner texture coordinates (..., 3, 2) and texture units per metre (...,) of the hit
+        triangles; zeros where f is no triangle."""
+        ti = jnp.maximum(-1 - f, 0)
+        ok = f < 0
+        uv = jnp.where(ok[..., None, None], scene.meshes.uv.reshape(-1, 3, 2)[ti], 0.0)
+        return uv, jnp.where(ok, scene.meshes.uv_density.reshape(-1)[ti], 0.0)
+
     def face_normal(g, f):
         """World-frame outward normal of the hit face: a polytope's plane, or a triangle's."""
         gi = jnp.maximum(g, 0)
@@ -855,7 +863,12 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
 
             depth_t = jnp.where(jnp.isfinite(t), t, 0.0)
             footprint = depth_t / focal[:, None] * jnp.maximum(pixel_step(0), pixel_step(1))
-            tex = sample_texture(scene.shade.textures, gi, p_l, footprint, scene.shade.surfaces.tex_mean[gi])
+            uv = uv_density = None
+            if triangles:
+                tri_uv, uv_density = triangle_uv(f)
+                uv = jnp.einsum("cpj,cpjk->cpk", barycentric(triangle(f)[0], p_l), tri_uv)
+            tex = sample_texture(scene.shade.textures, gi, p_l, footprint, scene.shade.surfaces.tex_mean[gi],
+                                 uv, uv_density)
             lit = light_surface(scene.shade.lights, scene.shade.surfaces, gi, p_w, n_w,
                                 eye_v[:, None], forward[:, None], tex, rgb_scale=rgb_scale)
             if not triangles:

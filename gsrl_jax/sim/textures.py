@@ -9,7 +9,11 @@ encodes its own coordinates, in geom-frame coordinates (x, y, z) and geom size (
   OpenGL cube map whose six faces hold the image (a single image file is used for every face;
   an image six times as tall as wide holds the faces +x, -x, +y, -y, +z, -z from the top), so
   each box face shows one whole face image; texuniform="true" looks up (x, y, z) unscaled.
-Other geoms (meshes, cylinders, spheres) keep their texture's mean colour (Surfaces.tex_mean).
+- a "2d" texture on a mesh with texture coordinates, drawn by its triangles
+  (RenderConfig(meshes="triangles")): (u, v) interpolated over the triangle, repeated, with v
+  counting image rows from the top; texrepeat does not apply (a quad textured at texrepeat 1
+  and 2 renders the same pixels in MuJoCo) (`UV`).
+Other geoms (mesh proxies, cylinders, spheres) keep their texture's mean colour (Surfaces.tex_mean).
 
 Lookups are bilinear in a mip pyramid, between the two levels around log2(texels per pixel),
 as OpenGL's trilinear filtering picks the level from the longer of the surface steps of one
@@ -42,8 +46,9 @@ _PLANE, _BOX = 0, 6  # mjtGeom
 _TEX_2D, _TEX_CUBE = 0, 1  # mjtTexture
 _TEXROLE_RGB = 1
 _DEFAULT_GEOM_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)
+_MESH = 7
 # Per-polytope mapping mode.
-NONE, PLANAR, CUBE = 0, 1, 2
+NONE, PLANAR, CUBE, UV = 0, 1, 2, 3
 
 
 @struct.dataclass
@@ -53,7 +58,7 @@ class Textures:
     levels: tuple  # per level l: (T, 6, s_l, s_l, 3) float32 face images (2D textures: 6 copies)
     slot: jax.Array  # (G,) int32 texture row (0 where mode is NONE)
     mode: jax.Array  # (G,) int32 NONE, PLANAR or CUBE
-    scale: jax.Array  # (G, 3) PLANAR: (r_u, r_v, 0); CUBE: 1 / size or 1 (texuniform)
+    scale: jax.Array  # (G, 3) PLANAR: (r_u, r_v, 0); CUBE: 1 / size or 1 (texuniform); UV: unused
     texels: jax.Array  # (G, 3) texels per metre at the finest level along each geom axis, for the level choice
 
 
@@ -69,6 +74,18 @@ def texture_image(m: mujoco.MjModel, tex: int) -> np.ndarray:
     if int(m.tex_colorspace[tex]) == int(mujoco.mjtColorSpace.mjCOLORSPACE_SRGB):
         data = np.where(data <= 0.04045, data / 12.92, ((data + 0.055) / 1.055) ** 2.4)
     return data
+
+
+def uv_texture(m: mujoco.MjModel, geom: int) -> int:
+    """The 2D colour texture a mesh geom maps by its texture coordinates, or -1 (the rule of
+    `build_textures`: a material texture shows where the geom's rgba is MuJoCo's default)."""
+    mat = int(m.geom_matid[geom])
+    if int(m.geom_type[geom]) != _MESH or mat < 0 or not np.allclose(m.geom_rgba[geom], _DEFAULT_GEOM_RGBA):
+        return -1
+    if int(m.mesh_texcoordadr[int(m.geom_dataid[geom])]) < 0:
+        return -1
+    tex = int(np.asarray(m.mat_texid).reshape(m.nmat, -1)[mat, _TEXROLE_RGB])
+    return tex if tex >= 0 and int(m.tex_type[tex]) == _TEX_2D else -1
 
 
 def _gl_downsample(img: np.ndarray) -> np.ndarray:
@@ -151,7 +168,13 @@ def build_textures(m: mujoco.MjModel, groups, base: int = 128) -> Textures:
                 tex = int(np.asarray(m.mat_texid).reshape(m.nmat, -1)[mat, _TEXROLE_RGB])
             gtype = int(m.geom_type[g])
             mode, scale, texels = NONE, np.zeros(3), np.ones(3)
-            if tex >= 0 and gtype in (_PLANE, _BOX) and int(m.tex_type[tex]) in (_TEX_2D, _TEX_CUBE):
+            if tex >= 0 and uv_texture(m, g) == tex:
+                if tex not in slots:
+                    slots[tex] = len(images)
+                    images.append(tex)
+                # texels: level-0 texels per texture unit (times the triangle's units per metre)
+                mode, scale, texels = UV, np.zeros(3), np.ones(3)
+            elif tex >= 0 and gtype in (_PLANE, _BOX) and int(m.tex_type[tex]) in (_TEX_2D, _TEX_CUBE):
                 size = np.asarray(m.geom_size[g], np.float64).copy()
                 if gtype == _PLANE:
                     size[:2] = np.where(size[:2] > 0, size[:2], 50.0)  # an infinite plane: the proxy's half-size
@@ -227,10 +250,17 @@ def _bilinear(level, slot, face, s, t, wrap):
     return top * (1 - fy) + bot * fy
 
 
-def sample(tex: Textures, gi, p_local, footprint, fallback):
+def sample(tex: Textures, gi, p_local, footprint, fallback, uv=None, uv_density=None):
     """Texture colour (..., 3) at geom-frame points p_local of polytopes gi; `footprint` (...,)
-    metres of surface per pixel; `fallback` (..., 3) where the polytope maps no texture."""
+    metres of surface per pixel; `fallback` (..., 3) where the polytope maps no texture. uv
+    (..., 2) and uv_density (...,): texture coordinates and texture units per metre of the
+    mesh triangles hit (density 0 where the hit is no textured triangle); without them a UV
+    geom shows the fallback."""
     mode = tex.mode[gi]
+    if uv is None:
+        mode = jnp.where(mode == UV, NONE, mode)
+    else:
+        mode = jnp.where((mode == UV) & ~(uv_density > 0), NONE, mode)
     scale = tex.scale[gi]
     slot = tex.slot[gi]
     planar_s = jnp.mod(0.5 + 0.5 * scale[..., 0] * p_local[..., 0], 1.0)
@@ -239,11 +269,18 @@ def sample(tex: Textures, gi, p_local, footprint, fallback):
     planar = mode == PLANAR
     s = jnp.where(planar, planar_s, cube_s)
     t = jnp.where(planar, planar_t, cube_t)
+    if uv is not None:
+        by_uv = mode == UV
+        s = jnp.where(by_uv, jnp.mod(uv[..., 0], 1.0), s)
+        t = jnp.where(by_uv, jnp.mod(uv[..., 1], 1.0), t)
+        planar = planar | by_uv  # repeated, one image
     face = jnp.where(planar, 4, face)
     # Texels per metre: a cube face's two in-plane axes (face // 2 is the axis it faces).
     axis_texels = tex.texels[gi]
     normal_axis = (face // 2)[..., None] == jnp.arange(3)
     texels = jnp.where(planar, axis_texels[..., 0], jnp.max(jnp.where(normal_axis, 0.0, axis_texels), -1))
+    if uv is not None:
+        texels = jnp.where(mode == UV, axis_texels[..., 0] * uv_density, texels)
     lod = jnp.clip(jnp.log2(jnp.maximum(footprint * texels, 1e-6)), 0.0, len(tex.levels) - 1.0)
     color = jnp.zeros(s.shape + (3,), jnp.float32)
     for i, level in enumerate(tex.levels):
