@@ -126,9 +126,9 @@ def _bench(scene, poses_np, cameras, batch, size, config, iters):
 
 
 def _settings(config):
-    keys = ("cull", "tile", "step_tests") if config.cull == "tiles" else ("cull", "planes_per_step", "pixel_chunk")
+    keys = ("cull", "tile_size", "step_tests") if config.cull == "tiles" else ("cull", "planes_per_step", "pixel_chunk")
     keys += ("shading", "num_samples", "meshes", "mesh_error")
-    return {k: getattr(config, k) for k in keys}
+    return {("tile" if k == "tile_size" else k): getattr(config, k) for k in keys}
 
 
 def _cull_work(scene, poses, cameras, size, config):
@@ -157,7 +157,7 @@ def main(argv=None):
     ap.add_argument("--sizes", default="84,128")
     ap.add_argument("--batches", default="64,256,1024")
     ap.add_argument("--cull", default="tiles", help="comma list of RenderConfig.cull: tiles (default), view")
-    ap.add_argument("--tile", type=int, default=RenderConfig.tile, help="RenderConfig.tile (tiles cull)")
+    ap.add_argument("--tile", default="", help="comma list of RenderConfig.tile values (tiles cull); empty: the config's own")
     ap.add_argument("--step-tests", type=int, default=RenderConfig.step_tests, help="RenderConfig.step_tests (tiles)")
     ap.add_argument("--planes-per-step", default="192", help="comma list of RenderConfig.planes_per_step (view cull)")
     ap.add_argument("--pixel-chunk", type=int, default=None, help="RenderConfig.pixel_chunk (view cull)")
@@ -185,7 +185,8 @@ def main(argv=None):
     for look in looks:
         for cull in culls:
             if cull == "tiles":
-                configs.append(dataclasses.replace(look, cull="tiles", tile=args.tile, step_tests=args.step_tests))
+                for tile in ([int(t) for t in args.tile.split(",")] if args.tile else [look.tile]):
+                    configs.append(dataclasses.replace(look, cull="tiles", tile=tile, step_tests=args.step_tests))
             elif cull == "view":
                 if look.meshes == "triangles":
                     ap.error("--shadings with triangles casts through the tiles cull only")

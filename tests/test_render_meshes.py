@@ -210,3 +210,19 @@ def test_decimated_meshes_keep_the_picture_with_fewer_triangles(lift_triangles):
         render_cameras(scene, poses_from_mjdata(d), CAMERAS, SIZE, SIZE, look)
     with pytest.raises(ValueError, match="max_error"):
         MeshConfig(max_error=-1.0)
+
+
+
+def test_the_tile_size_changes_the_cost_not_the_pixels(lift_triangles):
+    """8-pixel tiles (an accelerator's default; 4 on a CPU, RenderConfig.tile_size) cast the
+    same rays against the same triangles as the CPU's 4."""
+    m, d, scene, rgb, depth, seg = lift_triangles
+    assert RenderConfig().tile_size == (4 if jax.default_backend() == "cpu" else 8)
+    other = 8 if RenderConfig().tile_size == 4 else 4
+    fn = jax.jit(lambda p: render_cameras(scene, p, CAMERAS, SIZE, SIZE, RenderConfig(meshes="triangles", tile=other)))
+    rgb4, depth4, seg4 = (np.asarray(a) for a in fn(poses_from_mjdata(d)))
+    np.testing.assert_array_equal(seg4, seg)
+    np.testing.assert_array_equal(rgb4, rgb)
+    np.testing.assert_allclose(depth4, depth, rtol=1e-6)
+    with pytest.raises(ValueError, match="tile"):
+        RenderConfig(tile=0)

@@ -91,7 +91,12 @@ class RenderConfig:
     # pyramid of rays (exact: the same depth and labels as "view"). "view": every ray tests
     # every polytope, masked by whether the whole view may see it (the mask skips no arithmetic).
     cull: str = "tiles"
-    tile: int = 8  # "tiles": tile side in pixels (CPU, Lift 84x84: 8 and 12 alike, 16 slower)
+    # "tiles": tile side in pixels, a cost that never changes the pixels. None: 4 on a CPU, 8 on
+    # an accelerator (`tile_size`). Lift, 2 cameras: on the CPU 4 beats 8 (32 px, 24 envs: flat
+    # 4.4 against 5.1 ms a frame, mujoco:4:triangles@1 137 against 253; 84 px flat 11.8 against
+    # 14.1); on an H200 at 84 px, B=1024, 8 beats 4 (flat alike, 61k frames/s; the triangles
+    # 1,949 against 624 with mujoco:4, 16,456 against 7,607 flat). 16 was slower on the CPU.
+    tile: int | None = None
     # "tiles": ray-plane tests per loop step and group; bounds memory, and the last step of a
     # group is padded to it (CPU, Lift 84x84: 2**17-2**18 alike, 2**21 2x slower).
     step_tests: int = 1 << 18
@@ -131,10 +136,19 @@ class RenderConfig:
                              f"got meshes={self.meshes!r}")
         if self.samples not in (None, 1, 4):
             raise ValueError(f"RenderConfig.samples must be None, 1 or 4, got {self.samples}")
-        for name in ("tile", "step_tests", "planes_per_step"):
+        if self.tile is not None and int(self.tile) < 1:
+            raise ValueError(f"RenderConfig.tile must be >= 1 or None, got {self.tile}")
+        for name in ("step_tests", "planes_per_step"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"RenderConfig.{name} must be >= 1, got {getattr(self, name)}")
 
+
+    @property
+    def tile_size(self) -> int:
+        """`tile`, or where it is None the faster side on the default backend (comment above)."""
+        if self.tile is not None:
+            return int(self.tile)
+        return 4 if jax.default_backend() == "cpu" else 8
 
     @property
     def num_samples(self) -> int:
@@ -663,7 +677,7 @@ def _cast_tiles(scene, n_all, rays, H, W, config, offsets, near=None, opaque_onl
     scene.meshes: the polytopes of those meshes are left out and their triangles cast instead;
     a triangle hit's face is -1 - its index in scene.meshes.tri flattened to (N * K, 3, 3)."""
     C, P = rays.shape[:2]
-    layout, rays_t, lo, hi = _tiles(rays, H, W, config.tile)
+    layout, rays_t, lo, hi = _tiles(rays, H, W, config.tile_size)
     if near is None:
         near_px = near_tile = scene.near_depth
     else:
@@ -982,7 +996,7 @@ def cull_stats(scene: RenderScene, data, cams: Camera, config: RenderConfig = Re
     polytopes, what the "view" cull tests}.
     """
     rays, _, n_all = _camera_geometry(scene, data, cams)
-    _, rays_t, lo, hi = _tiles(rays, cams.height, cams.width, config.tile)
+    _, rays_t, lo, hi = _tiles(rays, cams.height, cams.width, config.tile_size)
     C, T, Q = rays_t.shape[:3]
     out = {"planes": [], "polytopes": [], "pairs_per_step": [], "pairs": [], "steps": [], "all_pairs": []}
     for (n_c, _, c_cam, box_axes, _), grp in zip(n_all, scene.groups):
