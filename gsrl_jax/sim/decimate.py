@@ -140,7 +140,13 @@ def decimate(verts: np.ndarray, faces: np.ndarray, max_error: float,
     """(vertices (V', 3), faces (F', 3)) of the mesh with edges collapsed while no original face
     plane is more than `max_error` metres from the vertices merged from it (module docstring).
     Face winding is kept. max_error <= 0 only welds coincident vertices."""
-    v, f = weld(verts, faces)
+    return decimate_welded(*weld(verts, faces), max_error, max_rounds)
+
+
+def decimate_welded(v: np.ndarray, f: np.ndarray, max_error: float,
+                    max_rounds: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """`decimate` of a mesh `weld` has already welded (v float64, f int64, no repeated corner)."""
+    v = np.array(v, np.float64)  # moved in place below
     if max_error <= 0 or len(f) == 0:
         return v, f
     q = _quadrics(v, f)

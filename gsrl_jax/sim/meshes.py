@@ -36,6 +36,7 @@ import numpy as np
 from flax import struct
 
 from gsrl_jax.sim import decimate
+from gsrl_jax.sim.textures import uv_texture
 
 _MESH = 7  # mjtGeom mjGEOM_MESH
 
@@ -126,15 +127,6 @@ def mesh_texcoords(m: mujoco.MjModel, geom: int) -> np.ndarray | None:
     return coords[np.asarray(m.mesh_facetexcoord[fadr : fadr + fnum], np.int64)]
 
 
-def textured_mesh(m: mujoco.MjModel, geom: int) -> bool:
-    """Whether MuJoCo's renderer maps a 2D texture onto this mesh by its texture coordinates:
-    the mesh has them and the geom's material has a 2D colour texture that the geom's own rgba
-    does not override (gsrl_jax.sim.textures.build_textures applies the same rule)."""
-    from gsrl_jax.sim.textures import uv_texture
-
-    return uv_texture(m, geom) >= 0
-
-
 # mjr_uploadMesh's test: a corner normal this far from its face's (dot product below) is replaced.
 _CORNER_NORMAL_MIN_DOT = 0.8
 
@@ -169,7 +161,8 @@ def build_mesh_clusters(m: mujoco.MjModel, groups, config: MeshConfig = MeshConf
     for g, p in first.items():
         corners, corner_n = mesh_triangles(m, g)
         corner_n = render_normals(m, g, corners, corner_n)
-        uv = mesh_texcoords(m, g) if textured_mesh(m, g) else None
+        # Textured where MuJoCo maps a 2D texture by the mesh's coordinates (textures.UV).
+        uv = mesh_texcoords(m, g) if uv_texture(m, g) >= 0 else None
         # A textured mesh keeps its triangles: decimation would lose its texture coordinates.
         if config.max_error > 0 and uv is None:
             corners, corner_n = decimated_triangles(corners, corner_n, config.max_error)
@@ -220,11 +213,10 @@ def decimated_triangles(corners: np.ndarray, corner_n: np.ndarray, max_error: fl
     one gets crease-angle normals of its new faces, with the crease at the same 0.8 cosine by
     which MuJoCo's renderer keeps hard edges (`render_normals`)."""
     flat = corners.reshape(-1, 3)
-    faces = np.arange(len(flat)).reshape(-1, 3)
-    verts, kept = decimate.decimate(flat, faces, max_error)
-    welded = decimate.weld(flat, faces)[1]
+    welded_v, welded_f = decimate.weld(flat, np.arange(len(flat)).reshape(-1, 3))
+    verts, kept = decimate.decimate_welded(welded_v, welded_f, max_error)
     # A mesh smaller than the bound collapses to nothing; it keeps its triangles instead.
-    if len(kept) >= len(welded) or len(kept) == 0:
+    if len(kept) >= len(welded_f) or len(kept) == 0:
         return corners, corner_n
     tri = verts[kept]
     return tri, decimate.crease_normals(verts, kept)

@@ -879,8 +879,10 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
             footprint = depth_t / focal[:, None] * jnp.maximum(pixel_step(0), pixel_step(1))
             uv = uv_density = None
             if triangles:
+                tri, corner_n = triangle(f)
+                bary = barycentric(tri, p_l)  # (C, P, 3)
                 tri_uv, uv_density = triangle_uv(f)
-                uv = jnp.einsum("cpj,cpjk->cpk", barycentric(triangle(f)[0], p_l), tri_uv)
+                uv = jnp.einsum("cpj,cpjk->cpk", bary, tri_uv)
             tex = sample_texture(scene.shade.textures, gi, p_l, footprint, scene.shade.surfaces.tex_mean[gi],
                                  uv, uv_density)
             lit = light_surface(scene.shade.lights, scene.shade.surfaces, gi, p_w, n_w,
@@ -891,8 +893,6 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
             # over it (OpenGL's fixed-function Gouraud shading; the texture modulates per pixel).
             # Measured on Lift at 84 px (4 states): the hand camera 1.10/255 and 31.0 dB this way,
             # 1.29/255 and 29.9 dB lit per pixel with the interpolated normal.
-            tri, corner_n = triangle(f)
-            bary = barycentric(tri, p_l)  # (C, P, 3)
             corners = tri[..., 0:1, :] + jnp.concatenate([jnp.zeros_like(tri[..., :1, :]), tri[..., 1:, :]], -2)
             gouraud = 0.0
             for j in range(3):

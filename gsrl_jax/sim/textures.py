@@ -76,15 +76,20 @@ def texture_image(m: mujoco.MjModel, tex: int) -> np.ndarray:
     return data
 
 
-def uv_texture(m: mujoco.MjModel, geom: int) -> int:
-    """The 2D colour texture a mesh geom maps by its texture coordinates, or -1 (the rule of
-    `build_textures`: a material texture shows where the geom's rgba is MuJoCo's default)."""
+def material_texture(m: mujoco.MjModel, geom: int) -> int:
+    """The colour texture a geom's material gives it, or -1: MuJoCo shows a material's texture
+    where the geom's own rgba is left at its default."""
     mat = int(m.geom_matid[geom])
-    if int(m.geom_type[geom]) != _MESH or mat < 0 or not np.allclose(m.geom_rgba[geom], _DEFAULT_GEOM_RGBA):
+    if mat < 0 or not np.allclose(m.geom_rgba[geom], _DEFAULT_GEOM_RGBA):
         return -1
-    if int(m.mesh_texcoordadr[int(m.geom_dataid[geom])]) < 0:
+    return int(np.asarray(m.mat_texid).reshape(m.nmat, -1)[mat, _TEXROLE_RGB])
+
+
+def uv_texture(m: mujoco.MjModel, geom: int) -> int:
+    """The 2D colour texture a mesh geom maps by its texture coordinates, or -1."""
+    if int(m.geom_type[geom]) != _MESH or int(m.mesh_texcoordadr[int(m.geom_dataid[geom])]) < 0:
         return -1
-    tex = int(np.asarray(m.mat_texid).reshape(m.nmat, -1)[mat, _TEXROLE_RGB])
+    tex = material_texture(m, geom)
     return tex if tex >= 0 and int(m.tex_type[tex]) == _TEX_2D else -1
 
 
@@ -163,9 +168,7 @@ def build_textures(m: mujoco.MjModel, groups, base: int = 128) -> Textures:
         for g in np.asarray(grp.geom):
             g = int(g)
             mat = int(m.geom_matid[g])
-            tex = -1
-            if mat >= 0 and np.allclose(m.geom_rgba[g], _DEFAULT_GEOM_RGBA):
-                tex = int(np.asarray(m.mat_texid).reshape(m.nmat, -1)[mat, _TEXROLE_RGB])
+            tex = material_texture(m, g)
             gtype = int(m.geom_type[g])
             mode, scale, texels = NONE, np.zeros(3), np.ones(3)
             if tex >= 0 and uv_texture(m, g) == tex:
