@@ -14,9 +14,14 @@
 #   5. sim.py: Can, Square and Transport env steps at 4096;
 #   6. sim.py: Lift's env step at 1024 and 4096 with agentview and robot0_eye_in_hand rendered
 #      (RGB-D, 84x84) inside the same jit, the render alone, and the env step alone beside them;
-#   7. sim.py: Lift's env step with extra XLA GPU flags (SIM_FLAGS_VARIANT), if time is left.
+#   7. sim.py: Lift's env step with extra XLA GPU flags (SIM_FLAGS_VARIANT), if time is left;
+#   8. ls: Lift's env step, the model's elliptic cone and the pyramidal one, at each line-search
+#      count of SIM_LS_LIST (default "10 4 2"; 10 solver iterations), one process per count;
+#   9. cmdbuf: the same at SIM_LS_CMDBUF (default 4) line-search iterations with XLA's command
+#      buffers extended to loops and conditionals (SIM_CMDBUF_FLAGS), so that a solver
+#      iteration's small kernels replay as one CUDA graph.
 # PARTS (default "stages variants pyramidal iterations tasks camera flags") picks parts (run in
-# the order above; names: stages variants pyramidal iterations tasks camera flags), e.g.
+# the order above; names: stages variants pyramidal iterations tasks camera flags ls cmdbuf), e.g.
 # PARTS="tasks flags" for a second call that runs what a first one had no time left for.
 # First compiles take 30-45 s each on the H100, which is what the caps are made of. sim.py's
 # rollouts are SIM_STEPS (5) control steps: at 4096 envs one takes about 0.5 s.
@@ -69,5 +74,14 @@ if [ -n "$FLAGS" ]; then
   XLA_FLAGS="${XLA_FLAGS:-} $FLAGS" part flags "${FLAGS_CAP:-80}" $SIM --tasks lift --physics-batch-sizes "" \
      --out "$OUT/sim_lift_flags.json"
 fi
+# A line-search iteration costs three constraint-cost evaluations per env, and under vmap every
+# env runs all of them (MJX's scan of conds becomes selects), so the count is a kernel-count lever.
+for ls in ${SIM_LS_LIST:-10 4 2}; do
+  part ls "${LS_CAP:-120}" $SIM --tasks lift --physics-batch-sizes "" --cones pyramidal --ls-iterations "$ls" \
+     --out "$OUT/sim_lift_ls$ls.json"
+done
+CMDBUF=${SIM_CMDBUF_FLAGS---xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}
+XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" part cmdbuf "${CMDBUF_CAP:-120}" $SIM --tasks lift --physics-batch-sizes "" \
+     --cones pyramidal --ls-iterations "${SIM_LS_CMDBUF:-4}" --out "$OUT/sim_lift_cmdbuf.json"
 echo "total $(( $(date +%s) - T0 )) s" | tee -a "$LOG"
 grep -E "^===|^== |ms/call|env B=|env\+cameras B=|physics\[|sum of parts|^total|^setup" "$LOG" | tail -n 60

@@ -328,9 +328,10 @@ def _base_frame_actions(rs, a: np.ndarray) -> np.ndarray:
 
 
 def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: int | None = None,
-               cone: str | None = None) -> dict:
+               cone: str | None = None, ls_iterations: int | None = None) -> dict:
     rs = build.make_robosuite_env(task)
-    env = make_env(task, EnvConfig(solver_iterations=iterations, ls_iterations=iterations, cone=cone))
+    ls_iterations = iterations if ls_iterations is None else ls_iterations
+    env = make_env(task, EnvConfig(solver_iterations=iterations, ls_iterations=ls_iterations, cone=cone))
     step = jax.jit(env.step)
     from_flat = jax.jit(env.state_from_flat)
     per_episode = []
@@ -490,6 +491,8 @@ def main(argv=None):
     p.add_argument("--crosscheck-steps", type=int, default=100)
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--iterations", type=int, default=None, help="use this many solver (and line-search) iterations instead of the model's")
+    p.add_argument("--ls-iterations", type=int, default=None, help="use this many line-search iterations "
+                   "(default: --iterations if given, else the model's)")
     p.add_argument("--physics-batch-sizes", default="4096", help="physics-only timing at these B ('' = none)")
     p.add_argument("--physics-variants", default="", help="also time physics with parts of the pipeline off, "
                    f"at the physics batch sizes (comma list of {', '.join(PHYSICS_VARIANTS)})")
@@ -528,6 +531,7 @@ def main(argv=None):
         "mode": "replay" if args.replay else "crosscheck" if args.crosscheck else "rest" if args.rest else "speed",
         "tasks": {},
     }
+    ls_iterations = args.iterations if args.ls_iterations is None else args.ls_iterations
     runs = [(t, None) for t in tasks] + [(t, c) for t in tasks for c in args.cones.split(",") if c]
     for task, cone in runs:
         label = task if cone is None else f"{task}@{cone}"
@@ -543,11 +547,13 @@ def main(argv=None):
             write_results(args.out, results, indent=1)
             continue
         if args.crosscheck:
-            entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes, iterations=args.iterations, cone=cone)
-            entry["crosscheck"]["solver_iterations"] = args.iterations or build.SOLVER_ITERATIONS
+            entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes, iterations=args.iterations,
+                                             cone=cone, ls_iterations=ls_iterations)
+            entry["crosscheck"]["solver_iterations"] = [args.iterations or build.SOLVER_ITERATIONS,
+                                                        ls_iterations or build.LS_ITERATIONS]
             write_results(args.out, results, indent=1)
             continue
-        env = make_env(task, EnvConfig(cone=cone, solver_iterations=args.iterations, ls_iterations=args.iterations))
+        env = make_env(task, EnvConfig(cone=cone, solver_iterations=args.iterations, ls_iterations=ls_iterations))
         entry["cone"] = _cone_name(env.mj_model)
         entry["solver_iterations"] = [int(env.mj_model.opt.iterations), int(env.mj_model.opt.ls_iterations)]
         entry["horizon"] = env.horizon
