@@ -20,8 +20,12 @@
 #   9. cmdbuf: the same at SIM_LS_CMDBUF (default 4) line-search iterations with XLA's command
 #      buffers extended to loops and conditionals (SIM_CMDBUF_FLAGS), so that a solver
 #      iteration's small kernels replay as one CUDA graph.
+#  10. palm: Lift's env step with the pyramidal cone and 4 line-search iterations, the palms'
+#      full hulls and hulls within each of SIM_PALM_LIST mm (default "1 2") inside them
+#      (EnvConfig.palm_hull_error), one process each; then Can at PALM_CAN_BATCH (1024) envs,
+#      full and SIM_PALM_CAN mm (2) palms.
 # PARTS (default "stages variants pyramidal iterations tasks camera flags") picks parts (run in
-# the order above; names: stages variants pyramidal iterations tasks camera flags ls cmdbuf), e.g.
+# the order above; names: stages variants pyramidal iterations tasks camera flags ls cmdbuf palm), e.g.
 # PARTS="tasks flags" for a second call that runs what a first one had no time left for.
 # First compiles take 30-45 s each on the H100, which is what the caps are made of. sim.py's
 # rollouts are SIM_STEPS (5) control steps: at 4096 envs one takes about 0.5 s.
@@ -83,5 +87,15 @@ done
 CMDBUF=${SIM_CMDBUF_FLAGS---xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}
 XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" part cmdbuf "${CMDBUF_CAP:-120}" $SIM --tasks lift --physics-batch-sizes "" \
      --cones pyramidal --ls-iterations "${SIM_LS_CMDBUF:-4}" --out "$OUT/sim_lift_cmdbuf.json"
+for mm in full ${SIM_PALM_LIST:-1 2}; do
+  palm=(); [ "$mm" != full ] && palm=(--palm-hull-mm "$mm")
+  part palm "${PALM_CAP:-100}" $SIM --tasks lift --physics-batch-sizes "" --cones pyramidal --cones-only \
+     --ls-iterations 4 "${palm[@]}" --out "$OUT/sim_lift_palm_$mm.json"
+done
+for mm in full ${SIM_PALM_CAN:-2}; do
+  palm=(); [ "$mm" != full ] && palm=(--palm-hull-mm "$mm")
+  part palm "${PALM_CAN_CAP:-120}" $SIM --tasks can --batch-sizes "${PALM_CAN_BATCH:-1024}" --steps 2 \
+     --physics-batch-sizes "" --ls-iterations 4 "${palm[@]}" --out "$OUT/sim_can_palm_$mm.json"
+done
 echo "total $(( $(date +%s) - T0 )) s" | tee -a "$LOG"
 grep -E "^===|^== |ms/call|env B=|env\+cameras B=|physics\[|sum of parts|^total|^setup" "$LOG" | tail -n 60

@@ -328,10 +328,12 @@ def _base_frame_actions(rs, a: np.ndarray) -> np.ndarray:
 
 
 def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: int | None = None,
-               cone: str | None = None, ls_iterations: int | None = None) -> dict:
+               cone: str | None = None, ls_iterations: int | None = None,
+               palm_hull_error: float | None = None) -> dict:
     rs = build.make_robosuite_env(task)
     ls_iterations = iterations if ls_iterations is None else ls_iterations
-    env = make_env(task, EnvConfig(solver_iterations=iterations, ls_iterations=ls_iterations, cone=cone))
+    env = make_env(task, EnvConfig(solver_iterations=iterations, ls_iterations=ls_iterations, cone=cone,
+                                   palm_hull_error=palm_hull_error))
     step = jax.jit(env.step)
     from_flat = jax.jit(env.state_from_flat)
     per_episode = []
@@ -493,6 +495,9 @@ def main(argv=None):
     p.add_argument("--iterations", type=int, default=None, help="use this many solver (and line-search) iterations instead of the model's")
     p.add_argument("--ls-iterations", type=int, default=None, help="use this many line-search iterations "
                    "(default: --iterations if given, else the model's)")
+    p.add_argument("--palm-hull-mm", type=float, default=None, help="the palms collide as hulls within this many "
+                   "mm inside their full ones (EnvConfig.palm_hull_error; default: the full hulls)")
+    p.add_argument("--cones-only", action="store_true", help="with --cones: only those cones, not the model's own")
     p.add_argument("--physics-batch-sizes", default="4096", help="physics-only timing at these B ('' = none)")
     p.add_argument("--physics-variants", default="", help="also time physics with parts of the pipeline off, "
                    f"at the physics batch sizes (comma list of {', '.join(PHYSICS_VARIANTS)})")
@@ -532,7 +537,11 @@ def main(argv=None):
         "tasks": {},
     }
     ls_iterations = args.iterations if args.ls_iterations is None else args.ls_iterations
-    runs = [(t, None) for t in tasks] + [(t, c) for t in tasks for c in args.cones.split(",") if c]
+    palm = None if args.palm_hull_mm is None else 1e-3 * args.palm_hull_mm
+    cone_runs = [(t, c) for t in tasks for c in args.cones.split(",") if c]
+    if args.cones_only and not cone_runs:
+        p.error("--cones-only needs --cones")
+    runs = ([] if args.cones_only else [(t, None) for t in tasks]) + cone_runs
     for task, cone in runs:
         label = task if cone is None else f"{task}@{cone}"
         print(f"== {label}", flush=True)
@@ -548,12 +557,15 @@ def main(argv=None):
             continue
         if args.crosscheck:
             entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes, iterations=args.iterations,
-                                             cone=cone, ls_iterations=ls_iterations)
+                                             cone=cone, ls_iterations=ls_iterations, palm_hull_error=palm)
+            entry["crosscheck"]["palm_hull_mm"] = args.palm_hull_mm
             entry["crosscheck"]["solver_iterations"] = [args.iterations or build.SOLVER_ITERATIONS,
                                                         ls_iterations or build.LS_ITERATIONS]
             write_results(args.out, results, indent=1)
             continue
-        env = make_env(task, EnvConfig(cone=cone, solver_iterations=args.iterations, ls_iterations=ls_iterations))
+        env = make_env(task, EnvConfig(cone=cone, solver_iterations=args.iterations, ls_iterations=ls_iterations,
+                                       palm_hull_error=palm))
+        entry["palm_hull_mm"] = args.palm_hull_mm
         entry["cone"] = _cone_name(env.mj_model)
         entry["solver_iterations"] = [int(env.mj_model.opt.iterations), int(env.mj_model.opt.ls_iterations)]
         entry["horizon"] = env.horizon

@@ -273,9 +273,12 @@ def _robosuite_version() -> str:
         return ROBOSUITE_VERSION
 
 
-def _cache_paths(task: str, robosuite_version: str | None = None) -> tuple[Path, Path, Path]:
+def _cache_paths(task: str, robosuite_version: str | None = None,
+                 palm_hull_error: float | None = None) -> tuple[Path, Path, Path]:
     v = versions()
     key = f"{task}-rs{robosuite_version or v['robosuite']}-mj{v['mujoco']}-b{v['build']}"
+    if palm_hull_error is not None:
+        key += f"-palm{1e3 * palm_hull_error:g}mm"
     root = cache_dir("models")
     return root / f"{key}.mjb", root / f"{key}.robosuite.xml", root / f"{key}.json"
 
@@ -439,7 +442,33 @@ def _transport_meta(env) -> dict:
     }
 
 
-def _build(task: str) -> tuple[mujoco.MjModel, str, dict]:
+def reduce_palm_hulls(spec: mujoco.MjSpec, max_error: float) -> dict:
+    """Give each palm's collision mesh the vertices of `hulls.reduced_hull` (within max_error
+    metres inside its full hull) in place; return {mesh: [vertices before, after]}."""
+    import trimesh
+
+    from gsrl_jax.sim.hulls import reduced_hull
+
+    meshes = {mesh.name: mesh for mesh in spec.meshes}
+    done = {}
+    for body in spec.bodies:
+        for geom in body.geoms:
+            if not (geom.name and re.fullmatch(_PALM_GEOM, geom.name)) or geom.meshname in done:
+                continue
+            mesh = meshes[geom.meshname]
+            if not mesh.file:
+                raise ValueError(f"palm mesh {mesh.name!r} has no file to read its vertices from")
+            verts = np.asarray(trimesh.load(mesh.file, force="mesh").vertices, np.float64)
+            keep = verts[reduced_hull(verts, max_error)]
+            mesh.file = ""
+            mesh.uservert = keep.reshape(-1).tolist()
+            done[mesh.name] = [int(len(verts)), int(len(keep))]
+    if not done:
+        raise ValueError("no palm collision mesh found")
+    return done
+
+
+def _build(task: str, palm_hull_error: float | None = None) -> tuple[mujoco.MjModel, str, dict]:
     env = make_robosuite_env(task)
     xml = env.model.get_xml()
     meta = {
@@ -457,6 +486,9 @@ def _build(task: str) -> tuple[mujoco.MjModel, str, dict]:
     live = env.sim.model._model
     spec = mujoco.MjSpec.from_string(xml)
     meta["patches"] = patch_spec(spec, task)
+    if palm_hull_error is not None:
+        meta["patches"]["palm_hull"] = {"max_error": palm_hull_error,
+                                        "vertices": reduce_palm_hulls(spec, palm_hull_error)}
     model = spec.compile()
     # robosuite's reset moves some bodies in the compiled model (PickPlace's bins and visual
     # target objects); take those poses from its live model.
@@ -469,12 +501,17 @@ def _build(task: str) -> tuple[mujoco.MjModel, str, dict]:
     return model, xml, meta
 
 
-def load_model(task: str, rebuild: bool = False) -> tuple[mujoco.MjModel, dict]:
-    """The MJX-ready MjModel for `task` and its build record, from the cache or robosuite."""
+def load_model(task: str, rebuild: bool = False,
+               palm_hull_error: float | None = None) -> tuple[mujoco.MjModel, dict]:
+    """The MJX-ready MjModel for `task` and its build record, from the cache or robosuite.
+    palm_hull_error (metres): the palms collide as hulls of fewer vertices, within that distance
+    inside their full hulls (`reduce_palm_hulls`); None keeps robosuite's full hulls."""
     check_task(task)
-    mjb, xml_path, meta_path = _cache_paths(task)
+    if palm_hull_error is not None and not palm_hull_error >= 0:
+        raise ValueError(f"palm_hull_error must be None or >= 0 metres, got {palm_hull_error}")
+    mjb, xml_path, meta_path = _cache_paths(task, palm_hull_error=palm_hull_error)
     if rebuild or not (mjb.exists() and meta_path.exists()):
-        model, xml, meta = _build(task)
+        model, xml, meta = _build(task, palm_hull_error)
         atomic_write_text(xml_path, xml)
         atomic_write_text(meta_path, json.dumps(meta, indent=1))
         with atomic_path(mjb) as tmp:

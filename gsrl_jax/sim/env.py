@@ -46,6 +46,9 @@ class EnvConfig:
     # None: the built model's friction cone (robosuite's elliptic; Transport and Square pyramidal, see
     # build.PortPatch). "pyramidal" / "elliptic" override it, e.g. to time the cone's cost.
     cone: str | None = None
+    # None: the palms collide as robosuite's full hulls. Metres: as hulls of fewer vertices
+    # within that distance inside them (build.reduce_palm_hulls), a cheaper collision step.
+    palm_hull_error: float | None = None
 
 
 @struct.dataclass
@@ -69,7 +72,8 @@ class Env:
         self.horizon = self.config.horizon or spec.horizon
         self.camera_names = spec.camera_names
         self.env_name = spec.env_name
-        self.mj_model, self.meta = build.load_model(task, rebuild=self.config.rebuild_model)
+        self.mj_model, self.meta = build.load_model(task, rebuild=self.config.rebuild_model,
+                                                    palm_hull_error=self.config.palm_hull_error)
         if self.config.solver_iterations is not None:
             self.mj_model.opt.iterations = self.config.solver_iterations
         if self.config.ls_iterations is not None:
