@@ -39,12 +39,12 @@ def test_specs_parse_to_configs_and_refuse_what_the_renderer_refuses():
 def test_the_default_keeps_its_tag_and_other_looks_name_theirs():
     assert renderer_tag(RenderConfig()) == "r2"  # the cached datasets' names stay what they were
     assert renderer_tag(LOOK) == "r3-flat4-proxies"
-    assert renderer_tag(config_from_spec("mujoco:4:triangles")) == "r4-mujoco4-triangles"
+    assert renderer_tag(config_from_spec("mujoco:4:triangles")) == "r5-mujoco4-triangles"
     tags = {renderer_tag(config_from_spec(s)) for s in ("flat", "flat:4", "mujoco", "mujoco:1", "flat::triangles",
                                                         "mujoco::triangles", "mujoco:1:triangles",
                                                         "mujoco:1:triangles@1", "mujoco:1:triangles@2")}
     assert len(tags) == 9
-    assert renderer_tag(config_from_spec("mujoco:4:triangles@1")) == "r4-mujoco4-triangles1mm"
+    assert renderer_tag(config_from_spec("mujoco:4:triangles@1")) == "r5-mujoco4-triangles1mm"
     assert "decimated within 0.5 mm" in renderer_id(config_from_spec("mujoco:4:triangles@0.5"))[1]
 
 

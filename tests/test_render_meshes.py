@@ -186,7 +186,8 @@ def test_triangle_config_checks():
     with pytest.raises(ValueError, match="cluster_size"):
         MeshConfig(cluster_size=0)
     assert renderer_id(RenderConfig(meshes="triangles"))[0] == 4
-    assert renderer_id(RenderConfig(shading="mujoco", meshes="triangles"))[0] == 4
+    assert renderer_id(RenderConfig(shading="mujoco", meshes="triangles"))[0] == 5
+    assert renderer_id(RenderConfig(shading="mujoco", samples=1, meshes="triangles"))[0] == 4
 
 
 def test_decimated_meshes_keep_the_picture_with_fewer_triangles(lift_triangles):

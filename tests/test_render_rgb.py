@@ -115,4 +115,5 @@ def test_renderer_id_follows_the_default_config():
 
     assert renderer_id(RenderConfig()) == (RENDER_VERSION, RENDERER)
     assert renderer_id(RenderConfig(shading="flat")) == (2, "gsrl_jax.sim.render v2 (ray-cast convex proxies)")
-    assert renderer_id(RenderConfig(shading="mujoco"))[0] == 3
+    assert renderer_id(RenderConfig(shading="mujoco"))[0] == 5
+    assert renderer_id(RenderConfig(shading="mujoco", samples=1))[0] == 3

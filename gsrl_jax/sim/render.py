@@ -60,7 +60,8 @@ from gsrl_jax.types import Camera
 # the same state change (proxies, shading, culling), so that datasets and multi-view caches
 # rendered by an older renderer are told apart (they store RENDERER). 2: greedy hull
 # simplification, 192-plane hands, convex pieces, flat shading. 3: shading "mujoco".
-# 4: meshes "triangles" (either shading).
+# 4: meshes "triangles" (either shading). 5: shading "mujoco" with several samples, each shaded
+# at the pixel centre (either mesh mode).
 
 # OpenCV camera axes in MuJoCo's camera frame (x right, y up, looking down -z).
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
@@ -159,13 +160,18 @@ class RenderConfig:
 
 def renderer_id(config: "RenderConfig") -> tuple[int, str]:
     """(RENDER_VERSION, RENDERER) of the pixels a config makes; datasets and caches store them."""
+    # v5: MuJoCo's lighting with several samples shades each sample's hit at the pixel centre.
+    centred = config.shading == "mujoco" and config.num_samples > 1
+    samples = f"{config.num_samples} samples" + (" shaded at the pixel centre" if centred else "")
     if config.meshes == "triangles":
+        version = 5 if centred else 4
         decimated = f", decimated within {_mm(config.mesh_error)} mm" if config.mesh_error else ""
-        return 4, (f"gsrl_jax.sim.render v4 (ray-cast convex proxies and mesh triangles{decimated}, "
-                   f"{config.shading} shading, {config.num_samples} samples)")
+        return version, (f"gsrl_jax.sim.render v{version} (ray-cast convex proxies and mesh triangles{decimated}, "
+                         f"{config.shading} shading, {samples})")
     if config.shading == "flat" and config.num_samples == 1:
         return 2, "gsrl_jax.sim.render v2 (ray-cast convex proxies)"
-    return 3, f"gsrl_jax.sim.render v3 (ray-cast convex proxies, {config.shading} shading, {config.num_samples} samples)"
+    version = 5 if centred else 3
+    return version, f"gsrl_jax.sim.render v{version} (ray-cast convex proxies, {config.shading} shading, {samples})"
 
 
 def _mm(metres: float) -> str:
@@ -186,8 +192,8 @@ _OMITTED_AT_DEFAULT = {"mesh_error": 0.0}
 
 def renderer_tag(config: "RenderConfig") -> str:
     """A short file-name tag of the pixels a config makes: "r2" for the default look, else the
-    version with the shading, the colour samples and the mesh mode, e.g. "r4-mujoco4-triangles"
-    (and the decimation, "r4-mujoco4-triangles1mm")."""
+    version with the shading, the colour samples and the mesh mode, e.g. "r5-mujoco4-triangles"
+    (and the decimation, "r5-mujoco4-triangles1mm")."""
     version, _ = renderer_id(config)
     if version == RENDER_VERSION:  # renderer_id gives the default's version to the default look only
         return f"r{version}"
@@ -760,11 +766,15 @@ def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = 
         color, depth, seg = _render_views(scene, data, cams, config)
     else:
         color = 0.0
+        K0 = cams.K.astype(jnp.float32)
         for ox, oy in _MSAA4:
             # The pixel centre's ray moves to the sample: shift the principal point the other way.
-            K = cams.K.astype(jnp.float32).at[:, 0, 2].add(0.5 - ox).at[:, 1, 2].add(0.5 - oy)
+            K = K0.at[:, 0, 2].add(0.5 - ox).at[:, 1, 2].add(0.5 - oy)
             shifted = Camera(K=K, world_to_cam=cams.world_to_cam, height=cams.height, width=cams.width)
-            color = color + _render_views(scene, data, shifted, config)[0] / len(_MSAA4)
+            # Multisampling shades once per pixel and primitive, at the pixel centre: the sample
+            # finds the primitive, the centre's ray (this shift back) gives the shading point.
+            centre = jnp.stack([(0.5 - ox) / K0[:, 0, 0], (0.5 - oy) / K0[:, 1, 1]], -1)
+            color = color + _render_views(scene, data, shifted, config, centre)[0] / len(_MSAA4)
         _, depth, seg = _render_views(scene, data, cams, config)
     rgb = jnp.round(color * 255.0).astype(jnp.uint8)
     if config.opengl_rows:
@@ -772,8 +782,11 @@ def render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig = 
     return rgb, depth, seg
 
 
-def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
-    """render_views at one sample per pixel, colour as float in [0, 1], rows top-first."""
+def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig, centre_shift=None):
+    """render_views at one sample per pixel, colour as float in [0, 1], rows top-first.
+    centre_shift (C, 2): with shading "mujoco", a hit is shaded where the ray through
+    (x, y) + centre_shift (camera frame, z = 1) meets the plane of the face the ray (x, y) hit,
+    as a multisampled pixel is shaded at its centre (None: at the hit itself)."""
     H, W = cams.height, cams.width
     C = cams.K.shape[0]
     rays, rot, n_all = _camera_geometry(scene, data, cams)
@@ -856,12 +869,24 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
             stays along the view's `forward`."""
             gi = jnp.maximum(g, 0)
             ray_w = jnp.einsum("cji,cpj->cpi", rot_v, jnp.concatenate([rays, jnp.ones_like(rays[..., :1])], -1))
-            p_w = eye_v[:, None] + jnp.where(jnp.isfinite(t), t, 0.0)[..., None] * ray_w
+            depth_t = jnp.where(jnp.isfinite(t), t, 0.0)
+            p_w = eye_v[:, None] + depth_t[..., None] * ray_w
+            n_face = face_normal(g, f)
+            if centre_shift is not None:
+                ray_c = jnp.einsum("cji,cpj->cpi", rot_v, jnp.concatenate(
+                    [rays + centre_shift[:, None, :], jnp.ones_like(rays[..., :1])], -1))
+                den = jnp.sum(n_face * ray_c, -1)
+                t_c = jnp.sum(n_face * (p_w - eye_v[:, None]), -1) / jnp.where(jnp.abs(den) < 1e-9, 1e-9, den)
+                # A plane seen edge-on puts the centre's crossing far off; there the sample's own
+                # hit stands in (a quarter of a pixel away).
+                usable = (t_c > 0.5 * depth_t) & (t_c < 2.0 * depth_t)
+                depth_t = jnp.where(usable, t_c, depth_t)
+                ray_w = jnp.where(usable[..., None], ray_c, ray_w)
+                p_w = eye_v[:, None] + depth_t[..., None] * ray_w
             geom = geom_tab[gi]
             R = geom_xmat[geom]  # (C, P, 3, 3)
             x = geom_xpos[geom]
             p_l = jnp.einsum("cpji,cpj->cpi", R, p_w - x)
-            n_face = face_normal(g, f)
             face_l = jnp.einsum("cpji,cpj->cpi", R, n_face)
             n_l = shading_normals(scene.shade.surfaces, gi, p_l, face_l, jnp.einsum("cpji,cpj->cpi", R, ray_w))
             n_w = jnp.einsum("cpij,cpj->cpi", R, n_l)
@@ -875,7 +900,6 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig):
                 e = rot_v[:, axis][:, None]  # (C, 1, 3) camera axis, world frame
                 return jnp.linalg.norm(e - ray_w * jnp.sum(n_face * e, -1, keepdims=True) / n_ray, axis=-1)
 
-            depth_t = jnp.where(jnp.isfinite(t), t, 0.0)
             footprint = depth_t / focal[:, None] * jnp.maximum(pixel_step(0), pixel_step(1))
             uv = uv_density = None
             if triangles:
