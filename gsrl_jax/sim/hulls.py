@@ -37,8 +37,9 @@ def euclidean_outside(points: np.ndarray, hull_points: np.ndarray) -> np.ndarray
     a = np.vstack([((hp - centre) / scale).T, 1e4 * np.ones(len(hp))])
     out = np.zeros(len(pts))
     for i in np.nonzero(distance_outside(pts, hp) > 0.0)[0]:
-        w, _ = nnls(a, np.append((pts[i] - centre) / scale, 1e4))
-        out[i] = scale * np.linalg.norm((hp - centre).T @ w / scale - (pts[i] - centre) / scale)
+        target = (pts[i] - centre) / scale
+        w, _ = nnls(a, np.append(target, 1e4))
+        out[i] = scale * np.linalg.norm(a[:3] @ w - target)
     return out
 
 
