@@ -24,8 +24,13 @@
 #      full hulls and hulls within each of SIM_PALM_LIST mm (default "1 2") inside them
 #      (EnvConfig.palm_hull_error), one process each; then Can at PALM_CAN_BATCH (1024) envs,
 #      full and SIM_PALM_CAN mm (2) palms.
+#  11. fast: the levers together (SIM_FAST, default: the pyramidal cone, 4 line-search
+#      iterations, the palms' hulls within 2 mm): Lift's env step at 1024 and 4096 with
+#      agentview and robot0_eye_in_hand rendered (RGB-D, 84x84), the render alone and the env
+#      step alone; Lift's model as built at 4096 beside it (the same machine's baseline); then
+#      Square and Transport at 4096 and Can at FAST_CAN_BATCH (1024) with the levers.
 # PARTS (default "stages variants pyramidal iterations tasks camera flags") picks parts (run in
-# the order above; names: stages variants pyramidal iterations tasks camera flags ls cmdbuf palm), e.g.
+# the order above; names: stages variants pyramidal iterations tasks camera flags ls cmdbuf palm fast), e.g.
 # PARTS="tasks flags" for a second call that runs what a first one had no time left for.
 # First compiles take 30-45 s each on the H100, which is what the caps are made of. sim.py's
 # rollouts are SIM_STEPS (5) control steps: at 4096 envs one takes about 0.5 s.
@@ -97,5 +102,13 @@ for mm in full ${SIM_PALM_CAN:-2}; do
   part palm "${PALM_CAN_CAP:-120}" $SIM --tasks can --batch-sizes "${PALM_CAN_BATCH:-1024}" --steps 2 \
      --physics-batch-sizes "" --ls-iterations 4 "${palm[@]}" --out "$OUT/sim_can_palm_$mm.json"
 done
+FAST=${SIM_FAST:-"--cones pyramidal --cones-only --ls-iterations 4 --palm-hull-mm 2"}
+part fast "${FAST_CAMERA_CAP:-240}" $SIM --tasks lift --batch-sizes 1024,4096 --physics-batch-sizes "" $FAST \
+     --cameras agentview,robot0_eye_in_hand --image-size 84 --out "$OUT/sim_fast_lift_cameras.json"
+part fast "${FAST_BASE_CAP:-80}" $SIM --tasks lift --physics-batch-sizes "" --out "$OUT/sim_fast_lift_model.json"
+part fast "${FAST_TASKS_CAP:-220}" $SIM --tasks square,transport --physics-batch-sizes "" $FAST \
+     --out "$OUT/sim_fast_tasks.json"
+part fast "${FAST_CAN_CAP:-120}" $SIM --tasks can --batch-sizes "${FAST_CAN_BATCH:-1024}" --steps 2 \
+     --physics-batch-sizes "" $FAST --out "$OUT/sim_fast_can.json"
 echo "total $(( $(date +%s) - T0 )) s" | tee -a "$LOG"
 grep -E "^===|^== |ms/call|env B=|env\+cameras B=|physics\[|sum of parts|^total|^setup" "$LOG" | tail -n 60

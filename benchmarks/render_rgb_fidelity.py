@@ -42,8 +42,8 @@ from harness import write_results  # noqa: E402
 from gsrl_jax.sim.build import make_robosuite_env  # noqa: E402
 from gsrl_jax.sim.specs import TASK_SPECS  # noqa: E402
 from gsrl_jax.sim.random_states import random_states  # noqa: E402
-from gsrl_jax.sim.render import (RENDERER, RenderConfig, build_render_scene, config_from_spec,  # noqa: E402
-                                 poses_from_mjdata, render_cameras, scene_mesh_config, with_mesh_triangles)
+from gsrl_jax.sim.render import (RenderConfig, build_render_scene, config_from_spec,  # noqa: E402
+                                 poses_from_mjdata, renderer_id, render_cameras, scene_mesh_config, with_mesh_triangles)
 
 DEFAULT_OUT = os.path.join(os.path.dirname(__file__), "results", "render_rgb_fidelity_20261224.json")
 
@@ -204,7 +204,8 @@ def main(argv=None):
                 print(f"  ({time.perf_counter() - t0:.1f} s)", flush=True)
     meta = {"command": " ".join([os.path.basename(__file__)] + (argv if argv is not None else sys.argv[1:])),
             "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "states": args.states, "seed": args.seed, "renderer": RENDERER,
+            "states": args.states, "seed": args.seed,
+            "renderer": {name: renderer_id(shading_config(name))[1] for name in shadings},
             "mujoco": mujoco.__version__, "jax": jax.__version__, "backend": jax.default_backend(),
             "machine": platform.processor() or platform.machine(), "MUJOCO_GL": os.environ.get("MUJOCO_GL"),
             "reference": "robosuite env.sim.render (MjRenderContextOffscreen, model vis settings: 4x MSAA)",

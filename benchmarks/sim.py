@@ -329,8 +329,16 @@ def _base_frame_actions(rs, a: np.ndarray) -> np.ndarray:
 
 def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: int | None = None,
                cone: str | None = None, ls_iterations: int | None = None,
-               palm_hull_error: float | None = None) -> dict:
+               palm_hull_error: float | None = None, reference_cone: str | None = None) -> dict:
+    """reference_cone "pyramidal" / "elliptic": robosuite runs that friction cone (MuJoCo C,
+    robosuite's 100 / 50 iterations) instead of its own elliptic one, which tells what the
+    port's cone change costs (Square, Transport) from what the rest of the port costs."""
     rs = build.make_robosuite_env(task)
+    if reference_cone is not None:
+        cones = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
+        if reference_cone not in cones:
+            raise ValueError(f"reference_cone must be one of {sorted(cones)} or None, got {reference_cone!r}")
+        rs.sim.model.opt.cone = cones[reference_cone]  # hard_reset=False: the model outlives resets
     ls_iterations = iterations if ls_iterations is None else ls_iterations
     env = make_env(task, EnvConfig(solver_iterations=iterations, ls_iterations=ls_iterations, cone=cone,
                                    palm_hull_error=palm_hull_error))
@@ -378,6 +386,7 @@ def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: 
         "object_err_max_first50": float(obj[:, :50].max()),
         "object_keys": [OBJECT_KEY[task], *EXTRA_OBJECT_KEYS.get(task, ())],
         "success_agreement_mean": float(np.mean([e["success_agreement"] for e in per_episode])),
+        "reference_cone": reference_cone or "robosuite's",
     }
 
 
@@ -405,10 +414,11 @@ def record_robosuite_demos(task: str, episodes: int, seed: int = 0) -> list[dict
     return demos
 
 
-def replay_in_port(task: str, demos: list[dict], extra_steps: int = 10) -> dict:
+def replay_in_port(task: str, demos: list[dict], extra_steps: int = 10, config: EnvConfig | None = None) -> dict:
     """Open-loop replay of robosuite's demos in the port, all episodes in one vmapped scan; the
-    last action is held `extra_steps` more steps (robomimic counts success at any step)."""
-    env = make_env(task)
+    last action is held `extra_steps` more steps (robomimic counts success at any step).
+    `config`: the port's EnvConfig (a lever's solver or palm hulls); None: the model's own."""
+    env = make_env(task, config)
     length = max(len(d["actions"]) for d in demos) + extra_steps
     acts = np.stack([np.concatenate([d["actions"], np.repeat(d["actions"][-1:], length - len(d["actions"]), 0)])
                      for d in demos]).astype(np.float32)
@@ -498,6 +508,8 @@ def main(argv=None):
     p.add_argument("--palm-hull-mm", type=float, default=None, help="the palms collide as hulls within this many "
                    "mm inside their full ones (EnvConfig.palm_hull_error; default: the full hulls)")
     p.add_argument("--cones-only", action="store_true", help="with --cones: only those cones, not the model's own")
+    p.add_argument("--reference-cone", default=None, choices=("pyramidal", "elliptic"),
+                   help="--crosscheck: robosuite runs this friction cone instead of its own")
     p.add_argument("--physics-batch-sizes", default="4096", help="physics-only timing at these B ('' = none)")
     p.add_argument("--physics-variants", default="", help="also time physics with parts of the pipeline off, "
                    f"at the physics batch sizes (comma list of {', '.join(PHYSICS_VARIANTS)})")
@@ -547,9 +559,12 @@ def main(argv=None):
         print(f"== {label}", flush=True)
         entry = results["tasks"].setdefault(label, {})
         if args.replay:
-            if cone is None:
-                entry["replay"] = replay_in_port(task, record_robosuite_demos(task, args.replay))
-                write_results(args.out, results, indent=1)
+            config = EnvConfig(solver_iterations=args.iterations, ls_iterations=ls_iterations, cone=cone,
+                               palm_hull_error=palm)
+            entry["replay"] = replay_in_port(task, record_robosuite_demos(task, args.replay), config=config)
+            entry["replay"].update(palm_hull_mm=args.palm_hull_mm, cone=cone or "the model's", solver_iterations=[
+                args.iterations or build.SOLVER_ITERATIONS, ls_iterations or build.LS_ITERATIONS])
+            write_results(args.out, results, indent=1)
             continue
         if args.rest:
             entry["rest"] = rest_drift(task, args.rest, batches[0], cone)
@@ -557,7 +572,8 @@ def main(argv=None):
             continue
         if args.crosscheck:
             entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes, iterations=args.iterations,
-                                             cone=cone, ls_iterations=ls_iterations, palm_hull_error=palm)
+                                             cone=cone, ls_iterations=ls_iterations, palm_hull_error=palm,
+                                             reference_cone=args.reference_cone)
             entry["crosscheck"]["palm_hull_mm"] = args.palm_hull_mm
             entry["crosscheck"]["solver_iterations"] = [args.iterations or build.SOLVER_ITERATIONS,
                                                         ls_iterations or build.LS_ITERATIONS]

@@ -520,9 +520,36 @@ def load_model(task: str, rebuild: bool = False,
 
 
 def robosuite_xml(task: str) -> str:
-    """robosuite's unpatched MJCF the cached model was built from."""
+    """robosuite's unpatched MJCF the cached model was built from, its asset files named
+    inside this machine's robosuite (`relocate_robosuite_assets`)."""
     load_model(task)
-    return _cache_paths(task)[1].read_text()
+    return relocate_robosuite_assets(_cache_paths(task)[1].read_text())
+
+
+def relocate_robosuite_assets(xml: str, robosuite_dir: str | None = None) -> str:
+    """`xml` with every absolute asset path under another install's robosuite package that
+    does not exist here pointed into `robosuite_dir` (default: this machine's robosuite
+    package, found without importing it). robosuite's MJCF names its meshes and textures by
+    the absolute paths of the install that wrote it, so a model cache built elsewhere (another
+    checkout, a CI runner) names files that are not here. Paths that exist are kept, and
+    without a robosuite here the XML is returned as it is."""
+    if robosuite_dir is None:
+        import importlib.util
+
+        found = importlib.util.find_spec("robosuite")
+        if found is None or not found.submodule_search_locations:
+            return xml
+        robosuite_dir = list(found.submodule_search_locations)[0]
+    root = Path(robosuite_dir)
+
+    def move(match: re.Match) -> str:
+        path = match.group(2)
+        if not path.startswith("/") or Path(path).exists() or "/robosuite/" not in path:
+            return match.group(0)
+        inside = path.rsplit("/robosuite/", 1)[1]
+        return f'{match.group(1)}"{root / inside}"'
+
+    return re.sub(r'(\bfile=)"([^"]+)"', move, xml)
 
 
 # ----------------------------------------------------------------------------- shipping

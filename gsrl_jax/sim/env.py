@@ -50,6 +50,16 @@ class EnvConfig:
     # within that distance inside them (build.reduce_palm_hulls), a cheaper collision step.
     palm_hull_error: float | None = None
 
+    @classmethod
+    def fast(cls, **overrides) -> "EnvConfig":
+        """The GPU speed levers together: the pyramidal friction cone, 4 line-search iterations
+        and the palms' hulls within 2 mm. They change the physics by about what robosuite's own
+        switch to the pyramidal cone does: replaying robosuite's Lift demos, the port with them
+        and robosuite with that cone lose the same demo and end as far from the others' recorded
+        objects (BENCHMARKS.md, issue 25). `overrides` replace any field, e.g.
+        EnvConfig.fast(horizon=200)."""
+        return cls(**{"cone": "pyramidal", "ls_iterations": 4, "palm_hull_error": 2e-3, **overrides})
+
 
 @struct.dataclass
 class State:
