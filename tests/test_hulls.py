@@ -121,3 +121,22 @@ def test_a_build_with_reduced_palms_changes_only_the_palm_meshes():
     nearest = np.min(np.linalg.norm(vr[:, None] - vf[None], axis=-1), axis=1)
     assert nearest.max() < 1e-5
     assert euclidean_outside(vf, vr).max() <= 2e-3 + 1e-5
+
+
+def test_the_fast_env_config_builds_all_three_levers():
+    """EnvConfig.fast(): the env's model runs the pyramidal cone, 4 line-search steps and the
+    palm hull within 2 mm, keeps the build's solver iterations, and takes overrides."""
+    import mujoco
+
+    from gsrl_jax.sim import build
+    from gsrl_jax.sim.env import EnvConfig, make_env
+
+    env = make_env("lift", EnvConfig.fast(horizon=7))
+    m = env.mj_model
+    assert env.horizon == 7
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    assert (m.opt.iterations, m.opt.ls_iterations) == (build.SOLVER_ITERATIONS, 4)
+    palm = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "gripper0_right_hand_collision")
+    before, after = env.meta["patches"]["palm_hull"]["vertices"]["gripper0_right_hand"]
+    assert m.mesh_vertnum[m.geom_dataid[palm]] == after < before
+    assert EnvConfig.fast(palm_hull_error=None).palm_hull_error is None
