@@ -14,7 +14,11 @@ reference robosuite env and a variant run the same actions from the same reset:
   * port_cone: the port's friction cone where the build changes it (Square and Transport go
     pyramidal, build.PortPatch.pyramidal_cone), or the cone --cone names (a speed lever's,
     `EnvConfig(cone=...)`), robosuite's iterations kept;
-  * port_solver: both.
+  * port_solver: both;
+  * cube_min / cube_max (Lift, --cube-sizes): the cube at the smallest / largest size robosuite's
+    Lift draws at a hard reset (half-size 20 / 22 mm on every axis, density 1000, so its mass and
+    inertia follow), where the port and the reference keep the size drawn when the model was
+    built. This is what a demo recorded with another cube meets in the port.
 
 Two protocols:
   * scripted (default): sim.py's scripted reach-grasp-lift, its actions computed from the
@@ -43,12 +47,35 @@ from harness import write_results
 from sim import EXTRA_OBJECT_KEYS, OBJECT_KEY, _base_frame_actions, record_robosuite_demos, scripted_action
 
 VARIANTS = ("float32_start", "port_iterations", "port_cone", "port_solver")
+# robosuite 1.5.1 Lift: BoxObject("cube", size_min=[0.020] * 3, size_max=[0.022] * 3), density 1000
+CUBE_HALF_SIZES = {"cube_min": 0.020, "cube_max": 0.022}
+CUBE_DENSITY = 1000.0
 
 
-def variants_of(task: str, cone: str | None = None) -> tuple[str, ...]:
-    """The variants that differ from the reference for `task` (port_cone only where the cone changes)."""
+def variants_of(task: str, cone: str | None = None, cube_sizes: bool = False) -> tuple[str, ...]:
+    """The variants that differ from the reference for `task` (port_cone only where the cone
+    changes; the cube sizes only for Lift, when asked)."""
     changes = _port_cone(task, cone) != int(mujoco.mjtCone.mjCONE_ELLIPTIC)
-    return tuple(v for v in VARIANTS if v != "port_cone" or changes)
+    sizes = tuple(CUBE_HALF_SIZES) if cube_sizes and task == "lift" else ()
+    return tuple(v for v in VARIANTS if v != "port_cone" or changes) + sizes
+
+
+def _resize_cube(rs, half: float) -> None:
+    """robosuite's Lift model with its cube at half-size `half` on every axis: geoms, mass and
+    inertia as BoxObject makes them, derived constants recomputed (mj_setConst)."""
+    m = rs.sim.model._model
+    geoms = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("cube_g0", "cube_g0_vis")]
+    if min(geoms) < 0:
+        raise ValueError("the model has no cube_g0 / cube_g0_vis geoms (not robosuite's Lift)")
+    body = int(m.geom_bodyid[geoms[0]])
+    for g in geoms:
+        m.geom_size[g] = half
+        m.geom_rbound[g] = half * np.sqrt(3.0)
+        m.geom_aabb[g] = [0.0, 0.0, 0.0, half, half, half]
+    mass = CUBE_DENSITY * (2 * half) ** 3
+    m.body_mass[body] = mass
+    m.body_inertia[body] = mass * (2 * half) ** 2 / 6.0  # a cube: m (a^2 + a^2) / 12
+    mujoco.mj_setConst(m, rs.sim.data._data)
 
 
 def _object_keys(task: str) -> tuple[str, ...]:
@@ -77,6 +104,9 @@ def _apply_variant(rs, task: str, variant: str, flat0: np.ndarray, cone: str | N
         start = flat0.astype(np.float32).astype(np.float64)
     elif variant == "reference":
         start = flat0
+    elif variant in CUBE_HALF_SIZES:
+        _resize_cube(rs, CUBE_HALF_SIZES[variant])
+        start = flat0
     else:
         raise ValueError(f"variant must be one of {('reference',) + VARIANTS}, got {variant!r}")
     rs.sim.set_state_from_flattened(start)
@@ -84,10 +114,11 @@ def _apply_variant(rs, task: str, variant: str, flat0: np.ndarray, cone: str | N
     return rs._get_observations(force_update=True)
 
 
-def scripted_divergence(task: str, steps: int, episodes: int, seed: int = 0, cone: str | None = None) -> dict:
+def scripted_divergence(task: str, steps: int, episodes: int, seed: int = 0, cone: str | None = None,
+                        cube_sizes: bool = False) -> dict:
     """Per variant and episode: the object and eef divergence from the reference at every step."""
     ref = build.make_robosuite_env(task)
-    variants = variants_of(task, cone)
+    variants = variants_of(task, cone, cube_sizes)
     others = {v: build.make_robosuite_env(task) for v in variants}
     keys = _object_keys(task)
     out = {v: [] for v in variants}
@@ -130,12 +161,13 @@ def scripted_divergence(task: str, steps: int, episodes: int, seed: int = 0, con
             for v in variants}
 
 
-def replay_divergence(task: str, demos: list[dict], extra_steps: int = 10, cone: str | None = None) -> dict:
+def replay_divergence(task: str, demos: list[dict], extra_steps: int = 10, cone: str | None = None,
+                      cube_sizes: bool = False) -> dict:
     """Per variant: each demo replayed open-loop; success within its length (+ held steps) and the
     object error at its last step against the recorded final objects."""
     keys = _object_keys(task)
     out = {}
-    for v in ("reference",) + variants_of(task, cone):
+    for v in ("reference",) + variants_of(task, cone, cube_sizes):
         rs = build.make_robosuite_env(task)
         rows = []
         for i, demo in enumerate(demos):
@@ -166,6 +198,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cone", default=None, choices=("pyramidal", "elliptic"),
                    help="the port_cone variant's cone (default: each task's build)")
+    p.add_argument("--cube-sizes", action="store_true", help="Lift: also the cube at robosuite's smallest and "
+                   "largest size (cube_min / cube_max)")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
     tasks = [t for t in args.tasks.split(",") if t]
@@ -186,9 +220,10 @@ def main(argv=None):
         t0 = time.perf_counter()
         if args.replay:
             demos = record_robosuite_demos(task, args.replay, seed=args.seed)
-            entry = replay_divergence(task, demos, cone=args.cone)
+            entry = replay_divergence(task, demos, cone=args.cone, cube_sizes=args.cube_sizes)
         else:
-            entry = scripted_divergence(task, args.steps, args.episodes, seed=args.seed, cone=args.cone)
+            entry = scripted_divergence(task, args.steps, args.episodes, seed=args.seed, cone=args.cone,
+                                        cube_sizes=args.cube_sizes)
         entry["seconds"] = time.perf_counter() - t0
         results["tasks"][task] = entry
         write_results(args.out, results, indent=1)
