@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import functools
 import os
 import platform
@@ -329,7 +330,8 @@ def _base_frame_actions(rs, a: np.ndarray) -> np.ndarray:
 
 def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: int | None = None,
                cone: str | None = None, ls_iterations: int | None = None,
-               palm_hull_error: float | None = None, reference_cone: str | None = None) -> dict:
+               palm_hull_error: float | None = None, reference_cone: str | None = None,
+               object_hull_error: float | None = None) -> dict:
     """reference_cone "pyramidal" / "elliptic": robosuite runs that friction cone (MuJoCo C,
     robosuite's 100 / 50 iterations) instead of its own elliptic one, which tells what the
     port's cone change costs (Square, Transport) from what the rest of the port costs."""
@@ -341,7 +343,7 @@ def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: 
         rs.sim.model.opt.cone = cones[reference_cone]  # hard_reset=False: the model outlives resets
     ls_iterations = iterations if ls_iterations is None else ls_iterations
     env = make_env(task, EnvConfig(solver_iterations=iterations, ls_iterations=ls_iterations, cone=cone,
-                                   palm_hull_error=palm_hull_error))
+                                   palm_hull_error=palm_hull_error, object_hull_error=object_hull_error))
     step = jax.jit(env.step)
     from_flat = jax.jit(env.state_from_flat)
     per_episode = []
@@ -458,11 +460,13 @@ def _cone_name(m) -> str:
     return {0: "pyramidal", 1: "elliptic"}[int(m.opt.cone)]
 
 
-def rest_drift(task: str, steps: int, batch: int, cone: str | None, settle: int = 10, seed: int = 3) -> dict:
+def rest_drift(task: str, steps: int, batch: int, cone: str | None, settle: int = 10, seed: int = 3,
+               config: EnvConfig | None = None) -> dict:
     """Objects at rest: B envs from the port's reset, zero action (the arm holds its pose, well
     clear of the objects), `settle` control steps to land, then how far each free body moves
-    and turns in `steps` more. MuJoCo C keeps them still on the same model."""
-    env = make_env(task, EnvConfig(cone=cone))
+    and turns in `steps` more. MuJoCo C keeps them still on the same model. `config`: the
+    port's other EnvConfig fields (its cone is replaced by `cone`)."""
+    env = make_env(task, dataclasses.replace(config or EnvConfig(), cone=cone))
     m = env.mj_model
     free = [j for j in range(m.njnt) if m.jnt_type[j] == 0]
     reset = jax.jit(jax.vmap(lambda k: env.state_from_flat(env.flat_state(env.reset(k)))))
@@ -507,6 +511,8 @@ def main(argv=None):
                    "(default: --iterations if given, else the model's)")
     p.add_argument("--palm-hull-mm", type=float, default=None, help="the palms collide as hulls within this many "
                    "mm inside their full ones (EnvConfig.palm_hull_error; default: the full hulls)")
+    p.add_argument("--object-hull-mm", type=float, default=None, help="the objects' meshes collide as hulls within "
+                   "this many mm inside their full ones (EnvConfig.object_hull_error; default: the full hulls)")
     p.add_argument("--cones-only", action="store_true", help="with --cones: only those cones, not the model's own")
     p.add_argument("--reference-cone", default=None, choices=("pyramidal", "elliptic"),
                    help="--crosscheck: robosuite runs this friction cone instead of its own")
@@ -550,6 +556,7 @@ def main(argv=None):
     }
     ls_iterations = args.iterations if args.ls_iterations is None else args.ls_iterations
     palm = None if args.palm_hull_mm is None else 1e-3 * args.palm_hull_mm
+    obj = None if args.object_hull_mm is None else 1e-3 * args.object_hull_mm
     cone_runs = [(t, c) for t in tasks for c in args.cones.split(",") if c]
     if args.cones_only and not cone_runs:
         p.error("--cones-only needs --cones")
@@ -560,28 +567,32 @@ def main(argv=None):
         entry = results["tasks"].setdefault(label, {})
         if args.replay:
             config = EnvConfig(solver_iterations=args.iterations, ls_iterations=ls_iterations, cone=cone,
-                               palm_hull_error=palm)
+                               palm_hull_error=palm, object_hull_error=obj)
             entry["replay"] = replay_in_port(task, record_robosuite_demos(task, args.replay), config=config)
-            entry["replay"].update(palm_hull_mm=args.palm_hull_mm, cone=cone or "the model's", solver_iterations=[
+            entry["replay"].update(palm_hull_mm=args.palm_hull_mm, object_hull_mm=args.object_hull_mm, cone=cone or "the model's", solver_iterations=[
                 args.iterations or build.SOLVER_ITERATIONS, ls_iterations or build.LS_ITERATIONS])
             write_results(args.out, results, indent=1)
             continue
         if args.rest:
-            entry["rest"] = rest_drift(task, args.rest, batches[0], cone)
+            entry["rest"] = rest_drift(task, args.rest, batches[0], cone,
+                                       config=EnvConfig(palm_hull_error=palm, object_hull_error=obj))
             write_results(args.out, results, indent=1)
             continue
         if args.crosscheck:
             entry["crosscheck"] = crosscheck(task, args.crosscheck_steps, args.episodes, iterations=args.iterations,
                                              cone=cone, ls_iterations=ls_iterations, palm_hull_error=palm,
+                                             object_hull_error=obj,
                                              reference_cone=args.reference_cone)
             entry["crosscheck"]["palm_hull_mm"] = args.palm_hull_mm
+            entry["crosscheck"]["object_hull_mm"] = args.object_hull_mm
             entry["crosscheck"]["solver_iterations"] = [args.iterations or build.SOLVER_ITERATIONS,
                                                         ls_iterations or build.LS_ITERATIONS]
             write_results(args.out, results, indent=1)
             continue
         env = make_env(task, EnvConfig(cone=cone, solver_iterations=args.iterations, ls_iterations=ls_iterations,
-                                       palm_hull_error=palm))
+                                       palm_hull_error=palm, object_hull_error=obj))
         entry["palm_hull_mm"] = args.palm_hull_mm
+        entry["object_hull_mm"] = args.object_hull_mm
         entry["cone"] = _cone_name(env.mj_model)
         entry["solver_iterations"] = [int(env.mj_model.opt.iterations), int(env.mj_model.opt.ls_iterations)]
         entry["horizon"] = env.horizon

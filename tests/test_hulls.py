@@ -140,3 +140,55 @@ def test_the_fast_env_config_builds_all_three_levers():
     before, after = env.meta["patches"]["palm_hull"]["vertices"]["gripper0_right_hand"]
     assert m.mesh_vertnum[m.geom_dataid[palm]] == after < before
     assert EnvConfig.fast(palm_hull_error=None).palm_hull_error is None
+
+
+def test_msh_reader_reads_mujocos_binary_mesh_and_refuses_others(tmp_path):
+    from gsrl_jax.sim.build import read_mesh_vertices
+
+    verts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    faces = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int32)
+    good = tmp_path / "tet.msh"
+    good.write_bytes(np.array([4, 0, 0, 4], np.int32).tobytes() + verts.tobytes() + faces.tobytes())
+    np.testing.assert_array_equal(read_mesh_vertices(str(good)), verts.astype(np.float64))
+    bad = tmp_path / "bad.msh"
+    bad.write_bytes(np.array([4, 0, 0, 4], np.int32).tobytes() + verts.tobytes())  # faces missing
+    with pytest.raises(ValueError, match="not a MuJoCo .msh"):
+        read_mesh_vertices(str(bad))
+
+
+def test_a_build_with_reduced_object_hulls_keeps_the_objects_mass_and_place():
+    """Can's object hull within 1 mm: fewer vertices, all of them the full hull's in the world at
+    the same state, the can's mass, inertia and centre of mass unchanged (as robosuite's mesh gives
+    them), and nothing else in the model changed."""
+    import mujoco
+
+    from gsrl_jax.sim import build
+
+    full, _ = build.load_model("can")
+    reduced, meta = build.load_model("can", object_hull_error=1e-3)
+    before, after = meta["patches"]["object_hull"]["vertices"]["Can_can_mesh"]
+    assert after < before
+    can = mujoco.mj_name2id(full, mujoco.mjtObj.mjOBJ_GEOM, "Can_g0")
+    body = full.geom_bodyid[can]
+    for name in ("body_mass", "body_inertia", "body_ipos", "body_iquat", "body_subtreemass"):
+        np.testing.assert_allclose(getattr(reduced, name), getattr(full, name), rtol=1e-12, err_msg=name)
+    others = [g for g in range(full.ngeom) if g != can]
+    np.testing.assert_array_equal(full.geom_size[others], reduced.geom_size[others])
+    np.testing.assert_array_equal(full.geom_pos[others], reduced.geom_pos[others])
+
+    def world(m, qpos):
+        d = mujoco.MjData(m)
+        d.qpos[:] = qpos
+        mujoco.mj_forward(m, d)
+        i = m.geom_dataid[can]
+        v = m.mesh_vert[m.mesh_vertadr[i]: m.mesh_vertadr[i] + m.mesh_vertnum[i]]
+        return v @ d.geom_xmat[can].reshape(3, 3).T + d.geom_xpos[can], d
+
+    qpos = full.qpos0.copy()
+    adr = full.jnt_qposadr[full.body_jntadr[body]]
+    qpos[adr : adr + 7] = [0.1, -0.2, 0.9, np.cos(0.3), 0.0, np.sin(0.3), 0.0]  # moved and tipped
+    (vf, df), (vr, dr) = world(full, qpos), world(reduced, qpos)
+    assert len(vr) == after
+    assert np.min(np.linalg.norm(vr[:, None] - vf[None], axis=-1), axis=1).max() < 1e-6
+    np.testing.assert_allclose(dr.xipos[body], df.xipos[body], atol=1e-9)
+    assert euclidean_outside(vf, vr).max() <= 1e-3 + 1e-6

@@ -273,12 +273,14 @@ def _robosuite_version() -> str:
         return ROBOSUITE_VERSION
 
 
-def _cache_paths(task: str, robosuite_version: str | None = None,
-                 palm_hull_error: float | None = None) -> tuple[Path, Path, Path]:
+def _cache_paths(task: str, robosuite_version: str | None = None, palm_hull_error: float | None = None,
+                 object_hull_error: float | None = None) -> tuple[Path, Path, Path]:
     v = versions()
     key = f"{task}-rs{robosuite_version or v['robosuite']}-mj{v['mujoco']}-b{v['build']}"
     if palm_hull_error is not None:
         key += f"-palm{1e3 * palm_hull_error:g}mm"
+    if object_hull_error is not None:
+        key += f"-obj{1e3 * object_hull_error:g}mm"
     root = cache_dir("models")
     return root / f"{key}.mjb", root / f"{key}.robosuite.xml", root / f"{key}.json"
 
@@ -442,33 +444,97 @@ def _transport_meta(env) -> dict:
     }
 
 
-def reduce_palm_hulls(spec: mujoco.MjSpec, max_error: float) -> dict:
-    """Give each palm's collision mesh the vertices of `hulls.reduced_hull` (within max_error
-    metres inside its full hull) in place; return {mesh: [vertices before, after]}."""
+def read_mesh_vertices(path: str) -> np.ndarray:
+    """(V, 3) float64 vertices of a mesh file in its own frame: MuJoCo's legacy binary .msh
+    (int32 counts of vertices, normals, texture coordinates and faces, then float32 vertex
+    triples), or any format trimesh reads (STL, OBJ)."""
+    if path.lower().endswith(".msh"):
+        raw = Path(path).read_bytes()
+        if len(raw) < 16:
+            raise ValueError(f"{path}: too short for a .msh header ({len(raw)} bytes)")
+        nvert, nnormal, ntex, nface = (int(x) for x in np.frombuffer(raw[:16], np.int32))
+        size = 16 + 4 * (3 * nvert + 3 * nnormal + 2 * ntex + 3 * nface)
+        if min(nvert, nnormal, ntex, nface) < 0 or nvert == 0 or size != len(raw):
+            raise ValueError(f"{path}: not a MuJoCo .msh file (header {nvert}, {nnormal}, {ntex}, {nface}; "
+                             f"{len(raw)} bytes, expected {size})")
+        return np.frombuffer(raw[16 : 16 + 12 * nvert], np.float32).reshape(-1, 3).astype(np.float64)
     import trimesh
 
+    return np.asarray(trimesh.load(path, force="mesh").vertices, np.float64)
+
+
+def reduce_mesh_hulls(spec: mujoco.MjSpec, geom_patterns, max_error: float, what: str = "mesh") -> dict:
+    """Give the collision mesh of every mesh geom whose name fully matches one of
+    `geom_patterns` the vertices of `hulls.reduced_hull` (within max_error metres inside its
+    full hull), in place; return {mesh: [vertices before, after]}. `what` names the geoms in
+    the error raised when none matches."""
     from gsrl_jax.sim.hulls import reduced_hull
 
     meshes = {mesh.name: mesh for mesh in spec.meshes}
-    done = {}
-    for body in spec.bodies:
-        for geom in body.geoms:
-            if not (geom.name and re.fullmatch(_PALM_GEOM, geom.name)) or geom.meshname in done:
-                continue
-            mesh = meshes[geom.meshname]
-            if not mesh.file:
-                raise ValueError(f"palm mesh {mesh.name!r} has no file to read its vertices from")
-            verts = np.asarray(trimesh.load(mesh.file, force="mesh").vertices, np.float64)
-            keep = verts[reduced_hull(verts, max_error)]
-            mesh.file = ""
-            mesh.uservert = keep.reshape(-1).tolist()
-            done[mesh.name] = [int(len(verts)), int(len(keep))]
+    geoms = [g for body in spec.bodies for g in body.geoms if g.type == mujoco.mjtGeom.mjGEOM_MESH]
+    chosen = [g for g in geoms if g.name and any(re.fullmatch(p, g.name) for p in geom_patterns)]
+    # A mesh a non-chosen geom also draws (robosuite's objects share one mesh between the
+    # collision geom and the visual one) is copied, so that only the collision shape changes.
+    shared = {g.meshname for g in geoms if g not in chosen}
+    done, renamed = {}, {}
+    for geom in chosen:
+        if geom.meshname in renamed:
+            geom.meshname = renamed[geom.meshname]
+            continue
+        if geom.meshname in done:
+            continue
+        mesh = meshes[geom.meshname]
+        if not mesh.file:
+            raise ValueError(f"{what} mesh {mesh.name!r} has no file to read its vertices from")
+        verts = read_mesh_vertices(mesh.file) * np.asarray(mesh.scale, np.float64)
+        keep = verts[reduced_hull(verts, max_error)]
+        if mesh.name in shared:
+            target = spec.add_mesh(name=f"{mesh.name}_reduced_hull")
+            target.refpos, target.refquat = mesh.refpos, mesh.refquat
+            target.inertia = mesh.inertia
+            renamed[mesh.name] = target.name
+            geom.meshname = target.name
+        else:
+            target = mesh
+            target.file = ""
+        target.scale = [1.0, 1.0, 1.0]
+        target.uservert = keep.reshape(-1).tolist()
+        done[mesh.name] = [int(len(verts)), int(len(keep))]
     if not done:
-        raise ValueError("no palm collision mesh found")
+        raise ValueError(f"no {what} collision mesh found")
     return done
 
 
-def _build(task: str, palm_hull_error: float | None = None) -> tuple[mujoco.MjModel, str, dict]:
+def reduce_palm_hulls(spec: mujoco.MjSpec, max_error: float) -> dict:
+    """`reduce_mesh_hulls` for the palms' collision meshes."""
+    return reduce_mesh_hulls(spec, [_PALM_GEOM], max_error, what="palm")
+
+
+def reduce_object_hulls(spec: mujoco.MjSpec, task: str, max_error: float) -> dict:
+    """`reduce_mesh_hulls` for the task's colliding object meshes (PortPatch.collision["object"],
+    its geom-name patterns). The objects' masses and inertias are kept as the full meshes give
+    them (`_keep_inertia`), so that only their collision shapes change."""
+    patterns = [p for p in PORT_PATCHES[task].collision.get("object", []) if not p.startswith("@")]
+    return reduce_mesh_hulls(spec, patterns, max_error, what=f"{task} object")
+
+
+def _keep_inertia(model: mujoco.MjModel, reference: mujoco.MjModel, bodies) -> None:
+    """Give `bodies` of `model` the mass, inertia and inertial frame they have in `reference`,
+    and recompute the constants derived from them. Their geoms and sites then place themselves
+    by their own pos / quat: the compiler marks a geom that sits at its body's inertial frame
+    (geom_sameframe) and MuJoCo copies that frame to it, which would now be the reference's."""
+    for b in bodies:
+        model.body_mass[b] = reference.body_mass[b]
+        model.body_inertia[b] = reference.body_inertia[b]
+        model.body_ipos[b] = reference.body_ipos[b]
+        model.body_iquat[b] = reference.body_iquat[b]
+        model.geom_sameframe[model.geom_bodyid == b] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE
+        model.site_sameframe[model.site_bodyid == b] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE
+    mujoco.mj_setConst(model, mujoco.MjData(model))
+
+
+def _build(task: str, palm_hull_error: float | None = None,
+           object_hull_error: float | None = None) -> tuple[mujoco.MjModel, str, dict]:
     env = make_robosuite_env(task)
     xml = env.model.get_xml()
     meta = {
@@ -489,7 +555,17 @@ def _build(task: str, palm_hull_error: float | None = None) -> tuple[mujoco.MjMo
     if palm_hull_error is not None:
         meta["patches"]["palm_hull"] = {"max_error": palm_hull_error,
                                         "vertices": reduce_palm_hulls(spec, palm_hull_error)}
+    reference = spec.copy().compile() if object_hull_error is not None else None
+    if object_hull_error is not None:
+        meta["patches"]["object_hull"] = {"max_error": object_hull_error,
+                                          "vertices": reduce_object_hulls(spec, task, object_hull_error)}
     model = spec.compile()
+    if reference is not None:
+        reduced = {m.name for m in spec.meshes if m.name in meta["patches"]["object_hull"]["vertices"]}
+        bodies = sorted({int(model.geom_bodyid[g]) for g in range(model.ngeom)
+                         if int(model.geom_type[g]) == mujoco.mjtGeom.mjGEOM_MESH
+                         and mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_MESH, int(model.geom_dataid[g])) in reduced})
+        _keep_inertia(model, reference, bodies)
     # robosuite's reset moves some bodies in the compiled model (PickPlace's bins and visual
     # target objects); take those poses from its live model.
     names = lambda mm: [mujoco.mj_id2name(mm, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(mm.nbody)]
@@ -501,17 +577,21 @@ def _build(task: str, palm_hull_error: float | None = None) -> tuple[mujoco.MjMo
     return model, xml, meta
 
 
-def load_model(task: str, rebuild: bool = False,
-               palm_hull_error: float | None = None) -> tuple[mujoco.MjModel, dict]:
+def load_model(task: str, rebuild: bool = False, palm_hull_error: float | None = None,
+               object_hull_error: float | None = None) -> tuple[mujoco.MjModel, dict]:
     """The MJX-ready MjModel for `task` and its build record, from the cache or robosuite.
     palm_hull_error (metres): the palms collide as hulls of fewer vertices, within that distance
-    inside their full hulls (`reduce_palm_hulls`); None keeps robosuite's full hulls."""
+    inside their full hulls (`reduce_palm_hulls`); object_hull_error: the same for the task's
+    object meshes (`reduce_object_hulls`; their masses and inertias kept); None keeps
+    robosuite's full hulls."""
     check_task(task)
-    if palm_hull_error is not None and not palm_hull_error >= 0:
-        raise ValueError(f"palm_hull_error must be None or >= 0 metres, got {palm_hull_error}")
-    mjb, xml_path, meta_path = _cache_paths(task, palm_hull_error=palm_hull_error)
+    for name, value in (("palm_hull_error", palm_hull_error), ("object_hull_error", object_hull_error)):
+        if value is not None and not value >= 0:
+            raise ValueError(f"{name} must be None or >= 0 metres, got {value}")
+    mjb, xml_path, meta_path = _cache_paths(task, palm_hull_error=palm_hull_error,
+                                            object_hull_error=object_hull_error)
     if rebuild or not (mjb.exists() and meta_path.exists()):
-        model, xml, meta = _build(task, palm_hull_error)
+        model, xml, meta = _build(task, palm_hull_error, object_hull_error)
         atomic_write_text(xml_path, xml)
         atomic_write_text(meta_path, json.dumps(meta, indent=1))
         with atomic_path(mjb) as tmp:

@@ -49,6 +49,9 @@ class EnvConfig:
     # None: the palms collide as robosuite's full hulls. Metres: as hulls of fewer vertices
     # within that distance inside them (build.reduce_palm_hulls), a cheaper collision step.
     palm_hull_error: float | None = None
+    # None: the objects collide as robosuite's full hulls. Metres: their collision meshes as hulls
+    # within that distance inside (build.reduce_object_hulls; masses and inertias kept).
+    object_hull_error: float | None = None
 
     @classmethod
     def fast(cls, **overrides) -> "EnvConfig":
@@ -83,7 +86,8 @@ class Env:
         self.camera_names = spec.camera_names
         self.env_name = spec.env_name
         self.mj_model, self.meta = build.load_model(task, rebuild=self.config.rebuild_model,
-                                                    palm_hull_error=self.config.palm_hull_error)
+                                                    palm_hull_error=self.config.palm_hull_error,
+                                                    object_hull_error=self.config.object_hull_error)
         if self.config.solver_iterations is not None:
             self.mj_model.opt.iterations = self.config.solver_iterations
         if self.config.ls_iterations is not None:
