@@ -28,7 +28,8 @@
 #      iterations, the palms' hulls within 2 mm): Lift's env step at 1024 and 4096 with
 #      agentview and robot0_eye_in_hand rendered (RGB-D, 84x84), the render alone and the env
 #      step alone; Lift's model as built at 4096 beside it (the same machine's baseline); then
-#      Square and Transport at 4096 and Can at FAST_CAN_BATCH (1024) with the levers.
+#      Square and Transport at 4096 and Can at FAST_CAN_BATCH (1024) with the levers, then Can
+#      with its own hull within 1 mm too (EnvConfig.object_hull_error), if time is left.
 # PARTS (default "stages variants pyramidal iterations tasks camera flags") picks parts (run in
 # the order above; names: stages variants pyramidal iterations tasks camera flags ls cmdbuf palm fast), e.g.
 # PARTS="tasks flags" for a second call that runs what a first one had no time left for.
@@ -110,5 +111,7 @@ part fast "${FAST_TASKS_CAP:-220}" $SIM --tasks square,transport --physics-batch
      --out "$OUT/sim_fast_tasks.json"
 part fast "${FAST_CAN_CAP:-120}" $SIM --tasks can --batch-sizes "${FAST_CAN_BATCH:-1024}" --steps 2 \
      --physics-batch-sizes "" $FAST --out "$OUT/sim_fast_can.json"
+part fast "${FAST_CAN_CAP:-120}" $SIM --tasks can --batch-sizes "${FAST_CAN_BATCH:-1024}" --steps 2 \
+     --physics-batch-sizes "" $FAST --object-hull-mm 1 --out "$OUT/sim_fast_can_object1.json"
 echo "total $(( $(date +%s) - T0 )) s" | tee -a "$LOG"
 grep -E "^===|^== |ms/call|env B=|env\+cameras B=|physics\[|sum of parts|^total|^setup" "$LOG" | tail -n 60
