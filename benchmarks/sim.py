@@ -337,10 +337,8 @@ def crosscheck(task: str, steps: int, episodes: int, seed: int = 0, iterations: 
     port's cone change costs (Square, Transport) from what the rest of the port costs."""
     rs = build.make_robosuite_env(task)
     if reference_cone is not None:
-        cones = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
-        if reference_cone not in cones:
-            raise ValueError(f"reference_cone must be one of {sorted(cones)} or None, got {reference_cone!r}")
-        rs.sim.model.opt.cone = cones[reference_cone]  # hard_reset=False: the model outlives resets
+        # hard_reset=False: the model outlives resets
+        rs.sim.model.opt.cone = build.friction_cone(reference_cone, "reference_cone (or None)")
     ls_iterations = iterations if ls_iterations is None else ls_iterations
     env = make_env(task, EnvConfig(solver_iterations=iterations, ls_iterations=ls_iterations, cone=cone,
                                    palm_hull_error=palm_hull_error, object_hull_error=object_hull_error))
@@ -569,8 +567,9 @@ def main(argv=None):
             config = EnvConfig(solver_iterations=args.iterations, ls_iterations=ls_iterations, cone=cone,
                                palm_hull_error=palm, object_hull_error=obj)
             entry["replay"] = replay_in_port(task, record_robosuite_demos(task, args.replay), config=config)
-            entry["replay"].update(palm_hull_mm=args.palm_hull_mm, object_hull_mm=args.object_hull_mm, cone=cone or "the model's", solver_iterations=[
-                args.iterations or build.SOLVER_ITERATIONS, ls_iterations or build.LS_ITERATIONS])
+            entry["replay"].update(
+                palm_hull_mm=args.palm_hull_mm, object_hull_mm=args.object_hull_mm, cone=cone or "the model's",
+                solver_iterations=[args.iterations or build.SOLVER_ITERATIONS, ls_iterations or build.LS_ITERATIONS])
             write_results(args.out, results, indent=1)
             continue
         if args.rest:

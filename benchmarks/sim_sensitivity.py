@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+import sys
 import time
 
 import gsrl_jax  # noqa: F401  (sets XLA flags before jax starts a backend)
@@ -55,7 +56,7 @@ CUBE_DENSITY = 1000.0
 def variants_of(task: str, cone: str | None = None, cube_sizes: bool = False) -> tuple[str, ...]:
     """The variants that differ from the reference for `task` (port_cone only where the cone
     changes; the cube sizes only for Lift, when asked)."""
-    changes = _port_cone(task, cone) != int(mujoco.mjtCone.mjCONE_ELLIPTIC)
+    changes = _port_cone(task, cone) != build.friction_cone("elliptic")
     sizes = tuple(CUBE_HALF_SIZES) if cube_sizes and task == "lift" else ()
     return tuple(v for v in VARIANTS if v != "port_cone" or changes) + sizes
 
@@ -86,9 +87,7 @@ def _port_cone(task: str, cone: str | None = None) -> int:
     """The cone the port runs: `cone` ("pyramidal" / "elliptic") or, None, the task's build."""
     if cone is None:
         cone = "pyramidal" if build.PORT_PATCHES[task].pyramidal_cone else "elliptic"
-    if cone not in ("pyramidal", "elliptic"):
-        raise ValueError(f"cone must be 'pyramidal', 'elliptic' or None, got {cone!r}")
-    return int(mujoco.mjtCone.mjCONE_PYRAMIDAL if cone == "pyramidal" else mujoco.mjtCone.mjCONE_ELLIPTIC)
+    return build.friction_cone(cone, "cone (or None)")
 
 
 def _apply_variant(rs, task: str, variant: str, flat0: np.ndarray, cone: str | None = None) -> dict:
@@ -207,7 +206,7 @@ def main(argv=None):
     if unknown:
         p.error(f"unknown tasks {unknown}; known: {list(TASKS)}")
     results = {
-        "command": "python benchmarks/sim_sensitivity.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:]),
+        "command": "python benchmarks/sim_sensitivity.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": platform.processor() or platform.machine(),
         "versions": build.versions(),

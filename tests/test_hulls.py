@@ -192,3 +192,12 @@ def test_a_build_with_reduced_object_hulls_keeps_the_objects_mass_and_place():
     assert np.min(np.linalg.norm(vr[:, None] - vf[None], axis=-1), axis=1).max() < 1e-6
     np.testing.assert_allclose(dr.xipos[body], df.xipos[body], atol=1e-9)
     assert euclidean_outside(vf, vr).max() <= 1e-3 + 1e-6
+
+
+def test_an_unknown_friction_cone_is_refused_by_name():
+    from gsrl_jax.sim import build
+    from gsrl_jax.sim.env import EnvConfig, make_env
+
+    assert build.friction_cone("pyramidal") == 0 and build.friction_cone("elliptic") == 1
+    with pytest.raises(ValueError, match="EnvConfig.cone .*'elliptic', 'pyramidal'.*got 'conic'"):
+        make_env("lift", EnvConfig(cone="conic"))

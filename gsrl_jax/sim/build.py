@@ -273,6 +273,14 @@ def _robosuite_version() -> str:
         return ROBOSUITE_VERSION
 
 
+def friction_cone(name: str, what: str = "cone") -> int:
+    """MuJoCo's mjtCone for "pyramidal" or "elliptic"; `what` names the setting in the error."""
+    cones = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
+    if name not in cones:
+        raise ValueError(f"{what} must be one of {sorted(cones)}, got {name!r}")
+    return int(cones[name])
+
+
 def _cache_paths(task: str, robosuite_version: str | None = None, palm_hull_error: float | None = None,
                  object_hull_error: float | None = None) -> tuple[Path, Path, Path]:
     v = versions()
@@ -510,12 +518,16 @@ def reduce_palm_hulls(spec: mujoco.MjSpec, max_error: float) -> dict:
     return reduce_mesh_hulls(spec, [_PALM_GEOM], max_error, what="palm")
 
 
+def _object_geom_patterns(task: str) -> list[str]:
+    """The geom-name patterns of the task's colliding objects (PortPatch.collision["object"])."""
+    return [p for p in PORT_PATCHES[task].collision.get("object", []) if not p.startswith("@")]
+
+
 def reduce_object_hulls(spec: mujoco.MjSpec, task: str, max_error: float) -> dict:
-    """`reduce_mesh_hulls` for the task's colliding object meshes (PortPatch.collision["object"],
-    its geom-name patterns). The objects' masses and inertias are kept as the full meshes give
-    them (`_keep_inertia`), so that only their collision shapes change."""
-    patterns = [p for p in PORT_PATCHES[task].collision.get("object", []) if not p.startswith("@")]
-    return reduce_mesh_hulls(spec, patterns, max_error, what=f"{task} object")
+    """`reduce_mesh_hulls` for the task's colliding object meshes. `_build` keeps the objects'
+    masses and inertias as the full meshes give them (`_keep_inertia`), so that only their
+    collision shapes change."""
+    return reduce_mesh_hulls(spec, _object_geom_patterns(task), max_error, what=f"{task} object")
 
 
 def _keep_inertia(model: mujoco.MjModel, reference: mujoco.MjModel, bodies) -> None:
@@ -555,16 +567,18 @@ def _build(task: str, palm_hull_error: float | None = None,
     if palm_hull_error is not None:
         meta["patches"]["palm_hull"] = {"max_error": palm_hull_error,
                                         "vertices": reduce_palm_hulls(spec, palm_hull_error)}
-    reference = spec.copy().compile() if object_hull_error is not None else None
+    reference = None
     if object_hull_error is not None:
+        reference = spec.copy().compile()
         meta["patches"]["object_hull"] = {"max_error": object_hull_error,
                                           "vertices": reduce_object_hulls(spec, task, object_hull_error)}
     model = spec.compile()
     if reference is not None:
-        reduced = {m.name for m in spec.meshes if m.name in meta["patches"]["object_hull"]["vertices"]}
-        bodies = sorted({int(model.geom_bodyid[g]) for g in range(model.ngeom)
+        patterns = _object_geom_patterns(task)
+        names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or "" for g in range(model.ngeom)]
+        bodies = sorted({int(model.geom_bodyid[g]) for g, name in enumerate(names)
                          if int(model.geom_type[g]) == mujoco.mjtGeom.mjGEOM_MESH
-                         and mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_MESH, int(model.geom_dataid[g])) in reduced})
+                         and any(re.fullmatch(p, name) for p in patterns)})
         _keep_inertia(model, reference, bodies)
     # robosuite's reset moves some bodies in the compiled model (PickPlace's bins and visual
     # target objects); take those poses from its live model.

@@ -20,7 +20,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from flax import struct
 from mujoco import mjx
@@ -93,10 +92,7 @@ class Env:
         if self.config.ls_iterations is not None:
             self.mj_model.opt.ls_iterations = self.config.ls_iterations
         if self.config.cone is not None:
-            cones = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
-            if self.config.cone not in cones:
-                raise ValueError(f"EnvConfig.cone must be one of {sorted(cones)} or None, got {self.config.cone!r}")
-            self.mj_model.opt.cone = cones[self.config.cone]
+            self.mj_model.opt.cone = build.friction_cone(self.config.cone, "EnvConfig.cone (or None)")
         self.mjx_model = mjx.put_model(self.mj_model)
         self.robots = [osc.RobotIndex.from_names(self.mj_model, r) for r in self.meta["robots"]]
         self.prefixes = [r["prefix"] for r in self.meta["robots"]]
