@@ -15,6 +15,9 @@ reference robosuite env and a variant run the same actions from the same reset:
     pyramidal, build.PortPatch.pyramidal_cone), or the cone --cone names (a speed lever's,
     `EnvConfig(cone=...)`), robosuite's iterations kept;
   * port_solver: both;
+  * object_shift (--object-shift-mm D): every free body (the task's objects) starts D mm further
+    along world x, nothing else changed: how far a grasp or push the script makes amplifies a
+    small change of the scene, the measure of a marginal grasp;
   * cube_min / cube_max (Lift, --cube-sizes): the cube at the smallest / largest size robosuite's
     Lift draws at a hard reset (half-size 20 / 22 mm on every axis, density 1000, so its mass and
     inertia follow), where the port and the reference keep the size drawn when the model was
@@ -53,12 +56,25 @@ CUBE_HALF_SIZES = {"cube_min": 0.020, "cube_max": 0.022}
 CUBE_DENSITY = 1000.0
 
 
-def variants_of(task: str, cone: str | None = None, cube_sizes: bool = False) -> tuple[str, ...]:
+def variants_of(task: str, cone: str | None = None, cube_sizes: bool = False,
+                object_shift: float | None = None) -> tuple[str, ...]:
     """The variants that differ from the reference for `task` (port_cone only where the cone
-    changes; the cube sizes only for Lift, when asked)."""
+    changes; the cube sizes only for Lift, when asked; object_shift when a shift is given)."""
     changes = _port_cone(task, cone) != build.friction_cone("elliptic")
     sizes = tuple(CUBE_HALF_SIZES) if cube_sizes and task == "lift" else ()
-    return tuple(v for v in VARIANTS if v != "port_cone" or changes) + sizes
+    shift = ("object_shift",) if object_shift else ()
+    return tuple(v for v in VARIANTS if v != "port_cone" or changes) + sizes + shift
+
+
+def _shift_free_bodies(rs, dx: float) -> None:
+    """Every free joint's position moved `dx` metres along world x (robosuite's objects are the
+    only free bodies of its tasks)."""
+    m, d = rs.sim.model._model, rs.sim.data._data
+    free = [j for j in range(m.njnt) if int(m.jnt_type[j]) == mujoco.mjtJoint.mjJNT_FREE]
+    if not free:
+        raise ValueError("the model has no free joint to shift")
+    for j in free:
+        d.qpos[int(m.jnt_qposadr[j])] += dx
 
 
 def _resize_cube(rs, half: float) -> None:
@@ -90,7 +106,8 @@ def _port_cone(task: str, cone: str | None = None) -> int:
     return build.friction_cone(cone, "cone (or None)")
 
 
-def _apply_variant(rs, task: str, variant: str, flat0: np.ndarray, cone: str | None = None) -> dict:
+def _apply_variant(rs, task: str, variant: str, flat0: np.ndarray, cone: str | None = None,
+                   object_shift: float | None = None) -> dict:
     """Put `rs` (just reset, or about to replay from flat0) in the variant's start; its observations."""
     opt = rs.sim.model.opt
     if variant in ("port_iterations", "port_cone", "port_solver"):
@@ -106,18 +123,24 @@ def _apply_variant(rs, task: str, variant: str, flat0: np.ndarray, cone: str | N
     elif variant in CUBE_HALF_SIZES:
         _resize_cube(rs, CUBE_HALF_SIZES[variant])
         start = flat0
+    elif variant == "object_shift":
+        if not object_shift:
+            raise ValueError("the object_shift variant needs a nonzero object_shift (metres)")
+        start = flat0
     else:
-        raise ValueError(f"variant must be one of {('reference',) + VARIANTS}, got {variant!r}")
+        raise ValueError(f"variant must be one of {('reference',) + VARIANTS + ('object_shift',)}, got {variant!r}")
     rs.sim.set_state_from_flattened(start)
+    if variant == "object_shift":
+        _shift_free_bodies(rs, object_shift)
     rs.sim.forward()
     return rs._get_observations(force_update=True)
 
 
 def scripted_divergence(task: str, steps: int, episodes: int, seed: int = 0, cone: str | None = None,
-                        cube_sizes: bool = False) -> dict:
+                        cube_sizes: bool = False, object_shift: float | None = None) -> dict:
     """Per variant and episode: the object and eef divergence from the reference at every step."""
     ref = build.make_robosuite_env(task)
-    variants = variants_of(task, cone, cube_sizes)
+    variants = variants_of(task, cone, cube_sizes, object_shift)
     others = {v: build.make_robosuite_env(task) for v in variants}
     keys = _object_keys(task)
     out = {v: [] for v in variants}
@@ -131,7 +154,7 @@ def scripted_divergence(task: str, steps: int, episodes: int, seed: int = 0, con
         for v, rs in others.items():
             np.random.seed(seed + ep)
             rs.reset()  # same draws as the reference, so the same placement and controller state
-            _apply_variant(rs, task, v, flat0, cone)
+            _apply_variant(rs, task, v, flat0, cone, object_shift)
         memory = {}
         errs = {v: {"object": [], "eef": [], "agree": []} for v in variants}
         for t in range(steps):
@@ -161,17 +184,17 @@ def scripted_divergence(task: str, steps: int, episodes: int, seed: int = 0, con
 
 
 def replay_divergence(task: str, demos: list[dict], extra_steps: int = 10, cone: str | None = None,
-                      cube_sizes: bool = False) -> dict:
+                      cube_sizes: bool = False, object_shift: float | None = None) -> dict:
     """Per variant: each demo replayed open-loop; success within its length (+ held steps) and the
     object error at its last step against the recorded final objects."""
     keys = _object_keys(task)
     out = {}
-    for v in ("reference",) + variants_of(task, cone, cube_sizes):
+    for v in ("reference",) + variants_of(task, cone, cube_sizes, object_shift):
         rs = build.make_robosuite_env(task)
         rows = []
         for i, demo in enumerate(demos):
             rs.reset()
-            _apply_variant(rs, task, v, np.asarray(demo["flat0"], np.float64), cone)
+            _apply_variant(rs, task, v, np.asarray(demo["flat0"], np.float64), cone, object_shift)
             actions = np.asarray(demo["actions"])
             success, last_err = False, None
             for t in range(len(actions) + extra_steps):
@@ -199,8 +222,11 @@ def main(argv=None):
                    help="the port_cone variant's cone (default: each task's build)")
     p.add_argument("--cube-sizes", action="store_true", help="Lift: also the cube at robosuite's smallest and "
                    "largest size (cube_min / cube_max)")
+    p.add_argument("--object-shift-mm", type=float, default=None, help="also the object_shift variant: the "
+                   "free bodies start this many mm further along x")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
+    shift = None if args.object_shift_mm is None else 1e-3 * args.object_shift_mm
     tasks = [t for t in args.tasks.split(",") if t]
     unknown = sorted(set(tasks) - set(TASKS))
     if unknown:
@@ -211,6 +237,7 @@ def main(argv=None):
         "machine": platform.processor() or platform.machine(),
         "versions": build.versions(),
         "port_solver": {"iterations": [build.SOLVER_ITERATIONS, build.LS_ITERATIONS], "cone": args.cone or "the build's"},
+        "object_shift_m": shift,
         "protocol": "replay" if args.replay else "scripted",
         "tasks": {},
     }
@@ -219,10 +246,10 @@ def main(argv=None):
         t0 = time.perf_counter()
         if args.replay:
             demos = record_robosuite_demos(task, args.replay, seed=args.seed)
-            entry = replay_divergence(task, demos, cone=args.cone, cube_sizes=args.cube_sizes)
+            entry = replay_divergence(task, demos, cone=args.cone, cube_sizes=args.cube_sizes, object_shift=shift)
         else:
             entry = scripted_divergence(task, args.steps, args.episodes, seed=args.seed, cone=args.cone,
-                                        cube_sizes=args.cube_sizes)
+                                        cube_sizes=args.cube_sizes, object_shift=shift)
         entry["seconds"] = time.perf_counter() - t0
         results["tasks"][task] = entry
         write_results(args.out, results, indent=1)
