@@ -29,8 +29,11 @@ def test_specs_parse_to_configs_and_refuse_what_the_renderer_refuses():
     assert config_from_spec("flat::triangles") == RenderConfig(meshes="triangles")
     assert config_from_spec("mujoco:4:triangles@1.5") == RenderConfig(shading="mujoco", samples=4, meshes="triangles",
                                                                       mesh_error=1.5e-3)
+    assert config_from_spec("mujoco:4:triangles@1:2") == RenderConfig(shading="mujoco", samples=4, meshes="triangles",
+                                                                      mesh_error=1e-3, transparent_layers=2)
     for bad, words in (("", "SHADING"), ("glossy", "shading"), ("flat:2", "samples"), ("flat:x", "number"),
-                       ("flat:1:wire", "meshes"), ("a:1:b:c", "SHADING"), ("flat:1:triangles@x", "millimetres"),
+                       ("flat:1:wire", "meshes"), ("a:1:b:c:d", "SHADING"), ("flat:1:proxies:x", "LAYERS"),
+                       ("flat:1:proxies:3", "transparent_layers"), ("flat:1:triangles@x", "millimetres"),
                        ("flat:1:proxies@1", "triangles"), ("flat:1:triangles@-1", "mesh_error")):
         with pytest.raises(ValueError, match=words):
             config_from_spec(bad)

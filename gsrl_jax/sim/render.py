@@ -61,7 +61,11 @@ from gsrl_jax.types import Camera
 # rendered by an older renderer are told apart (they store RENDERER). 2: greedy hull
 # simplification, 192-plane hands, convex pieces, flat shading. 3: shading "mujoco".
 # 4: meshes "triangles" (either shading). 5: shading "mujoco" with several samples, each shaded
-# at the pixel centre (either mesh mode).
+# at the pixel centre (either mesh mode). 6: two transparent layers (transparent_layers=2).
+
+# How far beyond the first transparent hit the second layer's cast starts (metres): past the
+# first polytope's entry, well inside any geom's thickness.
+_LAYER_GAP = 1e-5
 
 # OpenCV camera axes in MuJoCo's camera frame (x right, y up, looking down -z).
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
@@ -119,6 +123,12 @@ class RenderConfig:
     # (gsrl_jax.sim.decimate); 0 keeps every triangle. The scene must be built with the same
     # value (build_render_scene(..., mesh_config=MeshConfig(max_error=...))).
     mesh_error: float = 0.0
+    # Transparent geoms composited in front of the opaque hit: 1 (the nearest) or 2 (the two
+    # nearest). mjr_render leaves transparent geoms out of the depth buffer and draws them all
+    # twice, front to back and then back to front, so it composites every layer a ray crosses:
+    # behind Transport's lid a bin wall, then the table, where one layer shows the bare table
+    # (robot0's hand camera, 75 levels too bright there).
+    transparent_layers: int = 1
 
     def __post_init__(self):
         if self.shading not in SHADINGS:
@@ -135,6 +145,8 @@ class RenderConfig:
         if self.mesh_error and self.meshes != "triangles":
             raise ValueError(f'RenderConfig.mesh_error decimates the meshes\' triangles: it needs meshes="triangles", '
                              f"got meshes={self.meshes!r}")
+        if self.transparent_layers not in (1, 2):
+            raise ValueError(f"RenderConfig.transparent_layers must be 1 or 2, got {self.transparent_layers}")
         if self.samples not in (None, 1, 4):
             raise ValueError(f"RenderConfig.samples must be None, 1 or 4, got {self.samples}")
         if self.tile is not None and int(self.tile) < 1:
@@ -161,17 +173,20 @@ class RenderConfig:
 def renderer_id(config: "RenderConfig") -> tuple[int, str]:
     """(RENDER_VERSION, RENDERER) of the pixels a config makes; datasets and caches store them."""
     # v5: MuJoCo's lighting with several samples shades each sample's hit at the pixel centre.
+    # v6: two transparent layers (looks with transparent_layers=2 only).
     centred = config.shading == "mujoco" and config.num_samples > 1
     samples = f"{config.num_samples} samples" + (" shaded at the pixel centre" if centred else "")
+    layered = config.transparent_layers > 1
+    layers = f", {config.transparent_layers} transparent layers" if layered else ""
     if config.meshes == "triangles":
-        version = 5 if centred else 4
+        version = 6 if layered else 5 if centred else 4
         decimated = f", decimated within {_mm(config.mesh_error)} mm" if config.mesh_error else ""
         return version, (f"gsrl_jax.sim.render v{version} (ray-cast convex proxies and mesh triangles{decimated}, "
-                         f"{config.shading} shading, {samples})")
-    if config.shading == "flat" and config.num_samples == 1:
+                         f"{config.shading} shading, {samples}{layers})")
+    if config.shading == "flat" and config.num_samples == 1 and not layered:
         return 2, "gsrl_jax.sim.render v2 (ray-cast convex proxies)"
-    version = 5 if centred else 3
-    return version, f"gsrl_jax.sim.render v{version} (ray-cast convex proxies, {config.shading} shading, {samples})"
+    version = 6 if layered else 5 if centred else 3
+    return version, f"gsrl_jax.sim.render v{version} (ray-cast convex proxies, {config.shading} shading, {samples}{layers})"
 
 
 def _mm(metres: float) -> str:
@@ -184,10 +199,10 @@ RENDER_VERSION, RENDERER = renderer_id(RenderConfig())
 
 # The fields that change a frame's pixels; the rest (culling, chunking) only change the cost.
 LOOK_FIELDS = ("shading", "samples", "meshes", "light_dir", "ambient", "diffuse", "headlight",
-               "background_rgb", "opengl_rows", "mesh_error")
+               "background_rgb", "opengl_rows", "mesh_error", "transparent_layers")
 # Fields a record leaves out at their default, so that the records of looks that existed before
 # the field (and the run keys made of them) stay what they were.
-_OMITTED_AT_DEFAULT = {"mesh_error": 0.0}
+_OMITTED_AT_DEFAULT = {"mesh_error": 0.0, "transparent_layers": 1}
 
 
 def renderer_tag(config: "RenderConfig") -> str:
@@ -198,18 +213,24 @@ def renderer_tag(config: "RenderConfig") -> str:
     if version == RENDER_VERSION:  # renderer_id gives the default's version to the default look only
         return f"r{version}"
     decimated = f"{_mm(config.mesh_error)}mm" if config.mesh_error else ""
-    return f"r{version}-{config.shading}{config.num_samples}-{config.meshes}{decimated}"
+    layers = f"-{config.transparent_layers}layers" if config.transparent_layers > 1 else ""
+    return f"r{version}-{config.shading}{config.num_samples}-{config.meshes}{decimated}{layers}"
 
 
 def config_from_spec(spec: str) -> "RenderConfig":
-    """A look written as "SHADING[:SAMPLES[:MESHES]]", e.g. "flat" (the default), "mujoco"
-    (MuJoCo's lighting, 4 samples), "mujoco:1", "mujoco:4:triangles" (the meshes' own
-    triangles) or "mujoco:4:triangles@1" (decimated within 1 mm, RenderConfig.mesh_error); an
+    """A look written as "SHADING[:SAMPLES[:MESHES[:LAYERS]]]", e.g. "flat" (the default),
+    "mujoco" (MuJoCo's lighting, 4 samples), "mujoco:1", "mujoco:4:triangles" (the meshes' own
+    triangles), "mujoco:4:triangles@1" (decimated within 1 mm, RenderConfig.mesh_error) or
+    "mujoco:4:triangles@1:2" (two transparent layers, RenderConfig.transparent_layers); an
     empty SAMPLES keeps the shading's own count. Raises ValueError naming the part RenderConfig
     refuses."""
     parts = spec.split(":")
-    if not spec or len(parts) > 3:
-        raise ValueError(f"render look {spec!r}: expected SHADING[:SAMPLES[:MESHES]], e.g. 'mujoco:4:triangles'")
+    if not spec or len(parts) > 4:
+        raise ValueError(f"render look {spec!r}: expected SHADING[:SAMPLES[:MESHES[:LAYERS]]], "
+                         "e.g. 'mujoco:4:triangles'")
+    layers = parts[3] if len(parts) > 3 else "1"
+    if not layers.isdigit():
+        raise ValueError(f"render look {spec!r}: LAYERS must be a number, got {layers!r}")
     samples = parts[1] if len(parts) > 1 else ""
     if samples and not samples.isdigit():
         raise ValueError(f"render look {spec!r}: SAMPLES must be a number, got {samples!r}")
@@ -218,7 +239,8 @@ def config_from_spec(spec: str) -> "RenderConfig":
         error = float(error_mm) * 1e-3 if error_mm else 0.0
     except ValueError:
         raise ValueError(f"render look {spec!r}: the decimation after '@' must be millimetres, got {error_mm!r}") from None
-    return RenderConfig(shading=parts[0], samples=int(samples) if samples else None, meshes=meshes, mesh_error=error)
+    return RenderConfig(shading=parts[0], samples=int(samples) if samples else None, meshes=meshes, mesh_error=error,
+                        transparent_layers=int(layers))
 
 
 def look_record(config: "RenderConfig") -> dict:
@@ -448,9 +470,9 @@ def _view_visible(c_cam, radius, half_angle, near):
     return ((dist <= radius) | (off_axis - half_angle[:, None] <= reach)) & (c_cam[..., 2] + radius > near)
 
 
-def _cast_view(scene, n_all, rays, config, offsets, near=None, opaque_only=False):
+def _cast_view(scene, n_all, rays, config, offsets, near=None, opaque_only=False, transparent_only=False):
     """The "view" cull: every ray against every polytope of the view, in scanned chunks.
-    near, opaque_only: as in `_cast_tiles`."""
+    near, opaque_only, transparent_only: as in `_cast_tiles`."""
     C, P = rays.shape[:2]
     half_angle = jnp.arctan(jnp.max(jnp.linalg.norm(rays, axis=-1), axis=-1))  # (C,)
     near_px = jnp.full((C, P), scene.near_depth) if near is None else jnp.maximum(near, scene.near_depth)
@@ -467,7 +489,7 @@ def _cast_view(scene, n_all, rays, config, offsets, near=None, opaque_only=False
 
     def cast(part):
         rays_part, near_part = part
-        opaque = cast_set(rays_part, near_part, False)
+        opaque = _no_hits(rays_part.shape[:2]) if transparent_only else cast_set(rays_part, near_part, False)
         return opaque + (_no_hits(rays_part.shape[:2]) if opaque_only else cast_set(rays_part, near_part, True))
 
     chunk = config.pixel_chunk
@@ -674,12 +696,14 @@ def _tiles(rays, H: int, W: int, tile: int):
     return layout, rays_t, jnp.min(rays_t, axis=2) - _RAY_MARGIN, jnp.max(rays_t, axis=2) + _RAY_MARGIN
 
 
-def _cast_tiles(scene, n_all, rays, H, W, config, offsets, near=None, opaque_only=False, meshes=None):
+def _cast_tiles(scene, n_all, rays, H, W, config, offsets, near=None, opaque_only=False, meshes=None,
+                transparent_only=False):
     """The "tiles" cull: each tile casts against the polytopes its pyramid of rays may meet.
 
     near: None (the scene's near clip) or per pixel (C, P), nothing at or before it is hit (a
     tile culls the polytopes wholly nearer than its pixels' smallest). opaque_only: the
-    transparent layer's hits come back empty. meshes: None, or `_mesh_geometry`'s output for
+    transparent layer's hits come back empty; transparent_only: the opaque ones do (the second
+    transparent layer's cast). meshes: None, or `_mesh_geometry`'s output for
     scene.meshes: the polytopes of those meshes are left out and their triangles cast instead;
     a triangle hit's face is -1 - its index in scene.meshes.tri flattened to (N * K, 3, 3)."""
     C, P = rays.shape[:2]
@@ -710,7 +734,10 @@ def _cast_tiles(scene, n_all, rays, H, W, config, offsets, near=None, opaque_onl
                                  jnp.where(g >= 0, -1 - (gi * mc.tri.shape[1] + k), 0)))
         return _no_hits(rays_t.shape[:3]) if best is None else best
 
-    hits = cast_set(False) + (_no_hits(rays_t.shape[:3]) if opaque_only else cast_set(True))
+    if opaque_only and transparent_only:
+        raise ValueError("_cast_tiles: opaque_only and transparent_only exclude each other")
+    opaque = _no_hits(rays_t.shape[:3]) if transparent_only else cast_set(False)
+    hits = opaque + (_no_hits(rays_t.shape[:3]) if opaque_only else cast_set(True))
     # Back to (C, P): each pixel's first place in the tiles (border repeats dropped).
     first = np.full(P, -1)
     flat = layout.reshape(-1)
@@ -939,14 +966,33 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig, 
     if config.shading == "mujoco" and scene.shade.mirror_geom >= 0:
         color = _add_reflection(scene, data, cams, config, rays, rot, eye, offsets, g, f, color,
                                 face_normal, geom_tab, shade_view)
-    # One transparent layer in front of the opaque hit: alpha-blend it, and label it.
+    # The transparent layers in front of the opaque hit: alpha-blend them, and label the nearest.
     front = (g_tr >= 0) & (t_tr < t)
     a = jnp.where(front, alpha_tab[jnp.maximum(g_tr, 0)], 0.0)[..., None]
-    if config.shading == "mujoco":
-        # mjr_render draws the transparent geoms twice, front to back and then back to front,
-        # each time blended with alpha a: one layer shows with alpha 1 - (1 - a)^2.
-        a = 1.0 - (1.0 - a) ** 2
-    color = a * shaded(g_tr, f_tr, t_tr) + (1.0 - a) * color
+    if config.transparent_layers == 1:
+        if config.shading == "mujoco":
+            # mjr_render draws the transparent geoms twice, front to back and then back to
+            # front, each time blended with alpha a: one layer shows with alpha 1 - (1 - a)^2.
+            a = 1.0 - (1.0 - a) ** 2
+        color = a * shaded(g_tr, f_tr, t_tr) + (1.0 - a) * color
+    else:
+        # The next transparent hit beyond the first (a polytope entered at t_tr is not entered
+        # again beyond it), and in front of the opaque one.
+        beyond = jnp.where(front, t_tr + _LAYER_GAP, jnp.inf)
+        if config.cull == "tiles":
+            second = _cast_tiles(scene, n_all, rays, H, W, config, offsets, beyond, meshes=mesh_geo,
+                                 transparent_only=True)
+        else:
+            second = _cast_view(scene, n_all, rays, config, offsets, beyond, transparent_only=True)
+        t_2, g_2, f_2 = second[3:]
+        a_2 = jnp.where((g_2 >= 0) & (t_2 < t), alpha_tab[jnp.maximum(g_2, 0)], 0.0)[..., None]
+        near_rgb, far_rgb = shaded(g_tr, f_tr, t_tr), shaded(g_2, f_2, t_2)
+        # mjr_render's order (measured on two coloured layers, tests/test_render_transparent_layers.py):
+        # near, far, then far, near again. The flat look blends once, back to front.
+        order = ((near_rgb, a), (far_rgb, a_2), (far_rgb, a_2), (near_rgb, a)) if config.shading == "mujoco" \
+            else ((far_rgb, a_2), (near_rgb, a))
+        for layer_rgb, layer_a in order:
+            color = layer_a * layer_rgb + (1.0 - layer_a) * color
     depth = jnp.where(hit, t, scene.background_depth).astype(jnp.float32).reshape(C, H, W)
     label = jnp.where(front, g_tr, g)
     seg = jnp.where(label >= 0, body_tab[jnp.maximum(label, 0)], -1).astype(jnp.int32).reshape(C, H, W)
