@@ -455,7 +455,7 @@ def replay_in_port(task: str, demos: list[dict], extra_steps: int = 10, config: 
 
 
 def _cone_name(m) -> str:
-    return {0: "pyramidal", 1: "elliptic"}[int(m.opt.cone)]
+    return next(name for name in ("pyramidal", "elliptic") if build.friction_cone(name) == int(m.opt.cone))
 
 
 def rest_drift(task: str, steps: int, batch: int, cone: str | None, settle: int = 10, seed: int = 3,
