@@ -969,7 +969,9 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig, 
     # The transparent layers in front of the opaque hit: alpha-blend them, and label the nearest.
     front = (g_tr >= 0) & (t_tr < t)
     a = jnp.where(front, alpha_tab[jnp.maximum(g_tr, 0)], 0.0)[..., None]
-    if config.transparent_layers == 1:
+    if not any(grp.transparent and not grp.mesh_only for grp in scene.groups):
+        pass  # nothing to blend (Lift, Square): skip the layers' shading, which would weigh 0
+    elif config.transparent_layers == 1:
         if config.shading == "mujoco":
             # mjr_render draws the transparent geoms twice, front to back and then back to
             # front, each time blended with alpha a: one layer shows with alpha 1 - (1 - a)^2.
