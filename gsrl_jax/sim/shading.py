@@ -24,8 +24,10 @@ What robosuite 1.5.1 renders with (installed sources, mujoco 3.9.0):
   reflectance (the floor, 0.01, reflects: `reflecting_geom`; the table legs' 0.8 does nothing,
   they are cylinders). Textures: a gradient skybox, 2D textures on the floor (texrepeat 2 2,
   texuniform) and walls (3 3), cube textures on the table and the objects.
-- Transparent geoms (alpha < 1: Transport's bin walls and lid, 0.3) are drawn twice, front to
-  back and back to front, so a single layer shows with alpha 1 - (1 - a)^2 (gsrl_jax.sim.render).
+- Transparent geoms (alpha < 1: Transport's bin walls and lid, 0.3) stay out of the depth
+  buffer and are drawn twice, front to back and back to front, so a single layer shows with
+  alpha 1 - (1 - a)^2, and two blend as near, far, far, near (gsrl_jax.sim.render,
+  RenderConfig.transparent_layers).
 """
 
 from __future__ import annotations
