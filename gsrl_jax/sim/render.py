@@ -745,6 +745,16 @@ def _cast_tiles(scene, n_all, rays, H, W, config, offsets, near=None, opaque_onl
     return tuple(a.reshape(C, -1)[:, first] for a in hits)
 
 
+def _cast(scene, n_all, rays, H, W, config, offsets, near=None, meshes=None, opaque_only=False, transparent_only=False):
+    """The cast `config.cull` names: `_cast_tiles`, or `_cast_view` (which draws no triangles:
+    RenderConfig refuses meshes="triangles" with it)."""
+    if config.cull == "tiles":
+        return _cast_tiles(scene, n_all, rays, H, W, config, offsets, near, opaque_only=opaque_only, meshes=meshes,
+                           transparent_only=transparent_only)
+    return _cast_view(scene, n_all, rays, config, offsets, near, opaque_only=opaque_only,
+                      transparent_only=transparent_only)
+
+
 def _camera_geometry(scene: RenderScene, data, cams: Camera):
     """Pixel rays (C, P, 2) at depth 1, world-to-camera rotations (C, 3, 3), and per group the
     camera-frame planes n (C, G, F, 3), d (C, G, F), bound centres (C, G, 3), box axes
@@ -830,11 +840,7 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig, 
                          f"build_render_scene(..., mesh_config=scene_mesh_config(config))")
     trans = cams.world_to_cam[:, :3, 3].astype(jnp.float32)
     mesh_geo = _mesh_geometry(scene.meshes, data, rot, trans) if triangles else None
-    if config.cull == "tiles":
-        hits = _cast_tiles(scene, n_all, rays, H, W, config, offsets, meshes=mesh_geo)
-    else:
-        hits = _cast_view(scene, n_all, rays, config, offsets)
-    t, g, f, t_tr, g_tr, f_tr = hits
+    t, g, f, t_tr, g_tr, f_tr = _cast(scene, n_all, rays, H, W, config, offsets, meshes=mesh_geo)
 
     normals_w = jnp.concatenate([a[-1] for a in n_all], 0)  # (Gtot, Fmax, 3)
     geom_tab = jnp.concatenate([grp.geom for grp in scene.groups], 0)
@@ -969,9 +975,7 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig, 
     # The transparent layers in front of the opaque hit: alpha-blend them, and label the nearest.
     front = (g_tr >= 0) & (t_tr < t)
     a = jnp.where(front, alpha_tab[jnp.maximum(g_tr, 0)], 0.0)[..., None]
-    if not any(grp.transparent and not grp.mesh_only for grp in scene.groups):
-        pass  # nothing to blend (Lift, Square): skip the layers' shading, which would weigh 0
-    elif config.transparent_layers == 1:
+    if config.transparent_layers == 1:
         if config.shading == "mujoco":
             # mjr_render draws the transparent geoms twice, front to back and then back to
             # front, each time blended with alpha a: one layer shows with alpha 1 - (1 - a)^2.
@@ -981,12 +985,8 @@ def _render_views(scene: RenderScene, data, cams: Camera, config: RenderConfig, 
         # The next transparent hit beyond the first (a polytope entered at t_tr is not entered
         # again beyond it), and in front of the opaque one.
         beyond = jnp.where(front, t_tr + _LAYER_GAP, jnp.inf)
-        if config.cull == "tiles":
-            second = _cast_tiles(scene, n_all, rays, H, W, config, offsets, beyond, meshes=mesh_geo,
-                                 transparent_only=True)
-        else:
-            second = _cast_view(scene, n_all, rays, config, offsets, beyond, transparent_only=True)
-        t_2, g_2, f_2 = second[3:]
+        t_2, g_2, f_2 = _cast(scene, n_all, rays, H, W, config, offsets, beyond, meshes=mesh_geo,
+                              transparent_only=True)[3:]
         a_2 = jnp.where((g_2 >= 0) & (t_2 < t), alpha_tab[jnp.maximum(g_2, 0)], 0.0)[..., None]
         near_rgb, far_rgb = shaded(g_tr, f_tr, t_tr), shaded(g_2, f_2, t_2)
         # mjr_render's order (measured on two coloured layers, tests/test_render_transparent_layers.py):
@@ -1027,13 +1027,9 @@ def _add_reflection(scene, data, cams, config, rays, rot, eye, offsets, g, f, co
     on = ((g >= 0) & (geom_tab[gi] == mg) & (jnp.sum(face_normal(g, f) * n_m, -1) > 0.99)
           & (height[:, None] > 0) & (t_plane > 0))
     near = jnp.where(on, t_plane, jnp.inf)
-    if config.cull == "tiles":
-        mesh_geo = _mesh_geometry(scene.meshes, data, rot_m, trans_m) if config.meshes == "triangles" else None
-        hits = _cast_tiles(scene, n_all_m, rays, cams.height, cams.width, config, offsets, near, opaque_only=True,
-                           meshes=mesh_geo)
-    else:
-        hits = _cast_view(scene, n_all_m, rays, config, offsets, near, opaque_only=True)
-    t_r, g_r, f_r = hits[:3]
+    mesh_geo = _mesh_geometry(scene.meshes, data, rot_m, trans_m) if config.meshes == "triangles" else None
+    t_r, g_r, f_r = _cast(scene, n_all_m, rays, cams.height, cams.width, config, offsets, near, meshes=mesh_geo,
+                          opaque_only=True)[:3]
     refl = shade_view(g_r, f_r, t_r, rot_m, eye_m, rgb_scale=shade.mirror_reflectance)
     refl = jnp.where((on & (g_r >= 0))[..., None], refl, 0.0)
     return jnp.clip(color + refl, 0.0, 1.0)
