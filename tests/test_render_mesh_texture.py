@@ -13,9 +13,6 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import jax  # noqa: E402
-import mujoco  # noqa: E402
-
 SIZE = 32
 
 
@@ -58,31 +55,17 @@ def png(tmp_path_factory):
     return path
 
 
-def _mujoco_frame(m, d):
-    with mujoco.Renderer(m, SIZE, SIZE) as r:
-        r.update_scene(d, camera="top")
-        return r.render()
-
-
-def _port_frame(m, d):
-    from gsrl_jax.sim.render import RenderConfig, build_render_scene, poses_from_mjdata, render_cameras
-
-    scene = build_render_scene(m, shading="mujoco", meshes=True)
-    cfg = RenderConfig(shading="mujoco", meshes="triangles")
-    rgb, _, _ = jax.jit(lambda p: render_cameras(scene, p, ("top",), SIZE, SIZE, cfg))(poses_from_mjdata(d))
-    return np.asarray(rgb[0])
-
-
 @pytest.mark.parametrize("repeat", [1.0, 2.0])
 def test_a_mesh_texture_follows_its_coordinates_as_mujoco_maps_them(png, repeat):
-    m = mujoco.MjModel.from_xml_string(_scene_xml(png, repeat))
-    d = mujoco.MjData(m)
-    mujoco.mj_forward(m, d)
+    from gsrl_jax.sim.render import RenderConfig
+    from xml_scenes import load_scene, mujoco_frame, port_frame
+
+    m, d, scene, poses = load_scene(_scene_xml(png, repeat), meshes=True)
     try:
-        ref = _mujoco_frame(m, d)
+        ref = mujoco_frame(m, d, SIZE)
     except Exception as e:  # no GL on this machine
         pytest.skip(f"MuJoCo's renderer is unavailable: {e!r}")
-    ours = _port_frame(m, d)
+    ours = port_frame(scene, poses, SIZE, RenderConfig(shading="mujoco", meshes="triangles"))[0]
     quad = ref.reshape(-1, 3).std(0).max() > 20  # the quad fills the view with four colours
     assert quad
     diff = np.abs(ours.astype(float) - ref.astype(float))

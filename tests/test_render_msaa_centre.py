@@ -18,7 +18,6 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402
-import mujoco  # noqa: E402
 
 SIZE = 32
 
@@ -44,20 +43,14 @@ _XML = """
 def frames():
     import jax.numpy as jnp
 
-    from gsrl_jax.sim.render import (_MSAA4, RenderConfig, build_render_scene, camera_from_pose, poses_from_mjdata,
-                                     render_cameras, render_views)
+    from gsrl_jax.sim.render import _MSAA4, RenderConfig, camera_from_pose, render_views
     from gsrl_jax.types import Camera
+    from xml_scenes import load_scene, mujoco_frame, port_frame
 
-    m = mujoco.MjModel.from_xml_string(_XML)
-    d = mujoco.MjData(m)
-    mujoco.mj_forward(m, d)
-    scene = build_render_scene(m, shading="mujoco")
-    poses = poses_from_mjdata(d)
+    m, d, scene, poses = load_scene(_XML)
     out = {}
     for samples in (1, 4):
-        cfg = RenderConfig(shading="mujoco", samples=samples)
-        rgb, _, _ = jax.jit(lambda p, cfg=cfg: render_cameras(scene, p, ("top",), SIZE, SIZE, cfg))(poses)
-        out[samples] = np.asarray(rgb[0]).astype(np.int32)
+        out[samples] = port_frame(scene, poses, SIZE, RenderConfig(shading="mujoco", samples=samples))[0].astype(np.int32)
     # What shading each sample where it lands gives: the mean of four single-sample frames with
     # the pixel centre moved to each sample point.
     cam = camera_from_pose(poses.cam_xpos[0], poses.cam_xmat[0], scene.cam_fovy[0], SIZE, SIZE)
@@ -69,9 +62,7 @@ def frames():
         rgb, _, _ = render_views(scene, poses, shifted, one)
         per_sample = per_sample + np.asarray(rgb[0]).astype(np.float64) / len(_MSAA4)
     out["per_sample"] = per_sample
-    with mujoco.Renderer(m, SIZE, SIZE) as r:
-        r.update_scene(d, camera="top")
-        out["mujoco"] = r.render().astype(np.int32)
+    out["mujoco"] = mujoco_frame(m, d, SIZE).astype(np.int32)
     return out
 
 

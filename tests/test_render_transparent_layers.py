@@ -16,9 +16,6 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import jax  # noqa: E402
-import mujoco  # noqa: E402
-
 SIZE = 16
 
 _XML = """
@@ -45,22 +42,16 @@ NEAR, FAR, FLOOR = ((1.0, 0.0, 0.0), 0.3), ((0.0, 0.0, 1.0), 0.4), (0.2, 0.2, 0.
 
 @pytest.fixture(scope="module")
 def frames():
-    from gsrl_jax.sim.render import RenderConfig, build_render_scene, poses_from_mjdata, render_cameras
+    from gsrl_jax.sim.render import RenderConfig
+    from xml_scenes import load_scene, mujoco_frame, port_frame
 
-    m = mujoco.MjModel.from_xml_string(_XML)
-    d = mujoco.MjData(m)
-    mujoco.mj_forward(m, d)
-    scene = build_render_scene(m, shading="mujoco")
-    poses = poses_from_mjdata(d)
+    m, d, scene, poses = load_scene(_XML)
     out = {}
     for layers in (1, 2):
         for shading in ("mujoco", "flat"):
-            cfg = RenderConfig(shading=shading, transparent_layers=layers)
-            rgb, _, seg = jax.jit(lambda p, cfg=cfg: render_cameras(scene, p, ("top",), SIZE, SIZE, cfg))(poses)
-            out[shading, layers] = (np.asarray(rgb[0]).astype(np.float64), np.asarray(seg[0]))
-    with mujoco.Renderer(m, SIZE, SIZE) as r:
-        r.update_scene(d, camera="top")
-        out["mujoco"] = r.render().astype(np.float64)
+            rgb, seg = port_frame(scene, poses, SIZE, RenderConfig(shading=shading, transparent_layers=layers))
+            out[shading, layers] = (rgb.astype(np.float64), seg)
+    out["mujoco"] = mujoco_frame(m, d, SIZE).astype(np.float64)
     return out
 
 
